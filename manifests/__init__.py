@@ -1,0 +1,1 @@
+"""Manifests: content hashing and atomic, sharded Parquet storage of stage rows."""

@@ -1,0 +1,123 @@
+"""Sharded Parquet manifests that survive ``kill -9`` at any instant.
+
+A stage's manifest is a folder of parts. A part is written in two atomic steps (Luigi's
+``atomic_file``: temp file, fsync, ``os.replace``): first ``part-SEQ-ID.parquet``, then its
+commit marker ``part-SEQ-ID.commit``. Readers only trust parts that have a marker, so a
+half-written part is never visible; an orphan is removed the next time a run opens the
+store. Every row carries the ``item_key`` of the work that produced it. When an item is
+re-run (``--retry-failed``) its new rows land in a later part, and readers keep, for each
+item, only the rows of its latest part: no lost and no duplicated rows.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import uuid
+from pathlib import Path
+from typing import Iterable
+
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from manifests.schema import BASE_COLUMNS, arrow_schema
+
+_PART = re.compile(r"^part-(\d{8})-([0-9a-f]{8})\.parquet$")
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex}-{path.name}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+class ManifestStore:
+    """All committed rows of one stage."""
+
+    def __init__(self, root: Path, columns: dict[str, pa.DataType]):
+        self.root = Path(root)
+        self.schema = arrow_schema(columns)
+        self._cache: tuple[tuple, pa.Table] | None = None
+
+    # -- writing -------------------------------------------------------------------------
+    def recover(self) -> list[str]:
+        """Delete temp files and parts without a commit marker (only call under the run lock)."""
+        removed = []
+        if not self.root.exists():
+            return removed
+        for path in self.root.iterdir():
+            orphan = path.name.startswith(".tmp-") or (
+                path.suffix == ".parquet" and not path.with_suffix(".commit").exists())
+            if orphan:
+                path.unlink(missing_ok=True)
+                removed.append(path.name)
+        return removed
+
+    def _next_seq(self) -> int:
+        seqs = [int(m.group(1)) for p in self.root.iterdir() if (m := _PART.match(p.name))]
+        return max(seqs, default=0) + 1
+
+    def append(self, rows: list[dict]) -> Path | None:
+        if not rows:
+            return None
+        self.root.mkdir(parents=True, exist_ok=True)
+        table = pa.Table.from_pylist(rows, schema=self.schema)
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, compression="zstd")
+        name = f"part-{self._next_seq():08d}-{uuid.uuid4().hex[:8]}"
+        part = self.root / f"{name}.parquet"
+        atomic_write_bytes(part, sink.getvalue().to_pybytes())
+        items = len({r["item_key"] for r in rows})
+        marker = {"rows": len(rows), "items": items, "bytes": part.stat().st_size}
+        atomic_write_bytes(self.root / f"{name}.commit", json.dumps(marker).encode())
+        self._cache = None
+        return part
+
+    # -- reading -------------------------------------------------------------------------
+    def committed_parts(self) -> list[Path]:
+        if not self.root.exists():
+            return []
+        parts = [p for p in self.root.iterdir()
+                 if _PART.match(p.name) and p.with_suffix(".commit").exists()]
+        return sorted(parts)
+
+    def read(self) -> pa.Table:
+        """Every item's latest rows (the history of all params ever run included)."""
+        parts = self.committed_parts()
+        signature = tuple((p.name, p.stat().st_size) for p in parts)
+        if self._cache and self._cache[0] == signature:
+            return self._cache[1]
+        kept, seen = [], pa.array([], pa.string())
+        for path in reversed(parts):  # newest first: a later part supersedes an item
+            table = pq.read_table(path, schema=self.schema)
+            if len(seen):
+                table = table.filter(pc.invert(pc.is_in(table["item_key"], value_set=seen)))
+            kept.append(table)
+            seen = pa.concat_arrays([seen, pc.unique(table["item_key"])])
+        table = pa.concat_tables(kept[::-1]) if kept else self.schema.empty_table()
+        self._cache = (signature, table)
+        return table
+
+    def view(self, item_keys) -> pa.Table:
+        """Rows of exactly these items (the current run's), in a stable order."""
+        table = self.read()
+        keys = item_keys if isinstance(item_keys, pa.Array) else pa.array(list(item_keys), pa.string())
+        picked = table.filter(pc.is_in(table["item_key"], value_set=keys))
+        return picked.sort_by([("item_key", "ascending"), ("row_index", "ascending")])
+
+
+def payload_columns(table: pa.Table) -> list[str]:
+    return [c for c in table.column_names if c not in BASE_COLUMNS]

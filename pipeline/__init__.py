@@ -1,0 +1,1 @@
+"""DroneMotion pipeline: stage contract, DAG runner, executors and the ``pipeline`` CLI."""

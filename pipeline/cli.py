@@ -1,0 +1,218 @@
+"""``pipeline``: run, inspect and unlock a DroneMotion pipeline workdir."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections import Counter
+from pathlib import Path
+
+from pipeline.config import RunConfig, apply_overrides, field_docs, load_config, params_help
+from pipeline.lock import RunLock
+
+
+def _stages():
+    from stages import default_stages
+    return default_stages()
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    docs = field_docs(RunConfig)
+    parser.add_argument("--config", help="TOML config file (see README)")
+    parser.add_argument("--workdir", help=docs["workdir"] + " Default: ./work")
+    parser.add_argument("--source", action="append", default=[], metavar="URL|PATH|QUERY",
+                        help=docs["sources"] + " Repeatable; replaces the config's sources.")
+    parser.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
+                        help="Override a stage parameter (see `pipeline params`).")
+
+
+def _config(args) -> RunConfig:
+    config = load_config(args.config)
+    if args.workdir:
+        config.workdir = args.workdir
+    if args.source:
+        config.sources = list(args.source)
+    apply_overrides(config, args.set)
+    for name in ("executor", "workers", "scheduler"):
+        value = getattr(args, name, None)
+        if value is not None:
+            setattr(config, name, value)
+    return config
+
+
+def _pipeline(config: RunConfig):
+    from pipeline.runner import Pipeline
+    return Pipeline(_stages(), config)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    docs = field_docs(RunConfig)
+    parser = argparse.ArgumentParser(prog="pipeline", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run the stages (cached items are skipped)")
+    _add_common(run)
+    run.add_argument("--until", metavar="STAGE", help="run up to and including this stage")
+    run.add_argument("--only", metavar="STAGE", help="run only this stage, on its upstream's current rows")
+    run.add_argument("--retry-failed", action="store_true", help="run failed items again")
+    run.add_argument("--dry-run", action="store_true", help="print the plan and run nothing")
+    run.add_argument("--workers", type=int, help=docs["workers"])
+    run.add_argument("--executor", choices=["local", "dask"], help=docs["executor"])
+    run.add_argument("--scheduler", metavar="ADDR", help=docs["scheduler"])
+    run.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    status = sub.add_parser("status", help="per stage: done / cached / to do / dropped / failed, and why")
+    _add_common(status)
+
+    show = sub.add_parser("show", help="rows and statistics of one stage")
+    _add_common(show)
+    show.add_argument("stage")
+    show.add_argument("--json", action="store_true", help="one JSON object per manifest row")
+    show.add_argument("--status", choices=["ok", "dropped", "failed"], help="only rows with this status")
+
+    unlock = sub.add_parser("unlock", help="remove the run lock of a dead run")
+    unlock.add_argument("--workdir", default="work")
+
+    sub.add_parser("params", help="every stage parameter with its default and meaning")
+
+    demo = sub.add_parser("demo", help="render demo drone videos, serve them on 127.0.0.1, run the pipeline")
+    demo.add_argument("--workdir", default="work/demo")
+    demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--executor", choices=["local", "dask"], default="local")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"pipeline {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - LockedError and friends: a clear line, no trace
+        from pipeline.lock import LockedError
+        if isinstance(exc, LockedError):
+            print(f"pipeline {args.command}: {exc}", file=sys.stderr)
+            return 3
+        raise
+
+
+def cmd_run(args) -> int:
+    config = _config(args)
+    pipe = _pipeline(config)
+    if args.dry_run:
+        print_plan(pipe, args.only or args.until, args.retry_failed)
+        return 0
+    summaries = pipe.run(until=args.until, only=args.only, retry_failed=args.retry_failed,
+                         progress=not args.no_progress)
+    failed = sum(s.statuses["failed"] for s in summaries)
+    for s in summaries:
+        for reason, n in s.reasons.most_common(3):
+            print(f"  {s.name} dropped {n}: {reason}")
+        for error, n in s.errors.most_common(3):
+            print(f"  {s.name} failed {n}: {error[:200]}")
+    if failed:
+        print(f"{failed} failed row(s); fix the cause and run again with --retry-failed")
+    return 0
+
+
+def print_plan(pipe, until, retry_failed) -> None:
+    for plan in pipe.plan(until, retry_failed=retry_failed):
+        waiting = " (+ whatever upstream's pending items yield)" if plan.waiting else ""
+        retry = f", {plan.retry} failed to retry" if plan.retry else ""
+        print(f"{plan.stage.name:<16} {len(plan.keys)} items known: {plan.cached} cached, "
+              f"{len(plan.todo)} to do{retry}{waiting}")
+
+
+def cmd_status(args) -> int:
+    pipe = _pipeline(_config(args))
+    holder = RunLock(pipe.workdir).holder()
+    if holder:
+        print(f"locked by pid {holder['pid']} on {holder['host']}")
+    for plan in pipe.plan():
+        view = pipe.view(plan.stage, plan.keys)
+        rows = Counter(view["status"].to_pylist())
+        items_done = len(set(view["item_key"].to_pylist()))
+        pending = " (upstream not finished)" if plan.waiting else ""
+        print(f"{plan.stage.name:<16} items: {items_done} done, {plan.cached} cached, "
+              f"{len(plan.todo)} to do{pending} | rows: {rows['ok']} ok, {rows['dropped']} dropped, "
+              f"{rows['failed']} failed")
+        for reason, n in Counter(r for r in view["reason"].to_pylist() if r).most_common(5):
+            print(f"    dropped {n}: {reason}")
+        errors = Counter(f"{c}: {m}" for c, m in zip(view["error_class"].to_pylist(),
+                                                    view["error_message"].to_pylist()) if c)
+        for error, n in errors.most_common(5):
+            print(f"    failed {n}: {error[:200]}")
+    return 0
+
+
+def _clean(value):
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value
+
+
+def cmd_show(args) -> int:
+    pipe = _pipeline(_config(args))
+    if args.stage not in pipe.by_name:
+        raise ValueError(f"unknown stage {args.stage!r}; stages: {list(pipe.by_name)}")
+    view = pipe.current_view(args.stage)
+    rows = view.to_pylist()
+    if args.status:
+        rows = [r for r in rows if r["status"] == args.status]
+    if args.json:
+        for row in rows:
+            print(json.dumps({k: _clean(v) for k, v in row.items()}, ensure_ascii=False))
+        return 0
+    counts = Counter(r["status"] for r in rows)
+    print(f"{args.stage}: {len(rows)} rows ({counts['ok']} ok, {counts['dropped']} dropped, "
+          f"{counts['failed']} failed)")
+    stage = pipe.by_name[args.stage]
+    shown = [c for c in ("video_id", "clip_id", "title", "start_s", "end_s", "duration_s", "width",
+                         "height", "caption_kinds") if c in stage.columns][:6]
+    for row in rows[:50]:
+        detail = row["reason"] or (f"{row['error_class']}: {row['error_message']}" if row["error_class"] else "")
+        cells = "  ".join(f"{c}={_fmt(row.get(c))}" for c in shown)
+        print(f"  {row['status']:<8} {cells}  {detail[:120]}")
+    if len(rows) > 50:
+        print(f"  … {len(rows) - 50} more (use --json)")
+    durations = [r["duration_s"] for r in rows if r["status"] == "ok" and r.get("duration_s")]
+    if durations:
+        print(f"  ok duration: total {sum(durations) / 3600:.3f} h, mean {sum(durations) / len(durations):.2f} s")
+    return 0
+
+
+def _fmt(value):
+    return f"{value:.3f}" if isinstance(value, float) else value
+
+
+def cmd_unlock(args) -> int:
+    lock = RunLock(Path(args.workdir))
+    holder = lock.holder()
+    if holder is None:
+        print(f"{args.workdir}: not locked")
+        return 0
+    lock.path.unlink(missing_ok=True)
+    print(f"{args.workdir}: removed lock of pid {holder.get('pid')} on {holder.get('host')}")
+    return 0
+
+
+def cmd_params(args) -> int:
+    for stage in _stages():
+        print(f"[stages.{stage.name}]  (code_version {stage.code_version})")
+        for line in params_help(stage.Params):
+            print(f"  {line}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from sim.demo import run_demo
+    return run_demo(Path(args.workdir), workers=args.workers, executor=args.executor)
+
+
+COMMANDS = {"run": cmd_run, "status": cmd_status, "show": cmd_show, "unlock": cmd_unlock,
+            "params": cmd_params, "demo": cmd_demo}
+
+if __name__ == "__main__":
+    sys.exit(main())

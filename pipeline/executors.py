@@ -1,0 +1,143 @@
+"""Where per-item work runs. Both executors yield each item's finished rows as they come.
+
+``local``: loky worker processes (joblib's engine). At most ``2 × workers`` tasks are in
+flight, so when a worker dies (segfault, OOM kill) the suspects are known: they are run
+again one at a time in a fresh pool, and the one that kills its worker alone becomes a
+``failed: crashed`` row. Everything else carries on.
+
+``dask``: dask.distributed futures (``pure=False``: re-running an item must not be
+deduplicated by the scheduler). Tasks retry their own transient errors (``run_item``), so
+dask's ``retries`` stays 0; a task that kills its worker too often comes back as
+``KilledWorker`` and becomes a ``failed: crashed`` row.
+"""
+from __future__ import annotations
+
+from collections import deque
+from typing import Callable, Iterable, Iterator
+
+from pipeline.stage import Task, crashed_rows, run_item
+
+Outcome = list[dict]
+
+
+class LocalExecutor:
+    name = "local"
+
+    def __init__(self, workers: int = 1):
+        self.workers = max(1, int(workers))
+
+    def map(self, tasks: Iterable[Task], fn: Callable[[Task], Outcome] = run_item) -> Iterator[Outcome]:
+        if self.workers == 1:
+            for task in tasks:  # in-process: no pickling, easy to debug
+                yield fn(task)
+            return
+        yield from self._map_pool(iter(tasks), fn, self.workers)
+
+    def _map_pool(self, tasks: Iterator[Task], fn, workers: int) -> Iterator[Outcome]:
+        from joblib.externals.loky import get_reusable_executor
+        from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
+
+        executor = get_reusable_executor(max_workers=workers, reuse=True)
+        in_flight: dict = {}
+        suspects: deque[Task] = deque()
+
+        def refill():
+            while len(in_flight) < 2 * workers:
+                task = next(tasks, None)
+                if task is None:
+                    return
+                in_flight[executor.submit(fn, task)] = task
+
+        from concurrent.futures import FIRST_COMPLETED, wait
+        refill()
+        while in_flight:
+            done, _ = wait(list(in_flight), return_when=FIRST_COMPLETED)
+            broken = False
+            for future in done:
+                task = in_flight.pop(future)
+                try:
+                    yield future.result()
+                except (TerminatedWorkerError, BrokenProcessPool):
+                    suspects.append(task)
+                    broken = True
+            if broken:
+                suspects.extend(in_flight.values())
+                in_flight.clear()
+                executor = get_reusable_executor(max_workers=workers, reuse=True)
+                yield from self._isolate(suspects, fn)
+                suspects.clear()
+            refill()
+
+    @staticmethod
+    def _isolate(suspects: Iterable[Task], fn) -> Iterator[Outcome]:
+        from joblib.externals.loky import get_reusable_executor
+        from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
+
+        for task in suspects:
+            executor = get_reusable_executor(max_workers=1, reuse=True)
+            try:
+                yield executor.submit(fn, task).result()
+            except (TerminatedWorkerError, BrokenProcessPool) as exc:
+                yield crashed_rows(task, f"worker process died running this item: {exc}"[:500])
+
+    def close(self) -> None:
+        pass
+
+
+class DaskExecutor:
+    name = "dask"
+
+    def __init__(self, scheduler: str | None = None, workers: int = 2):
+        from distributed import Client, LocalCluster
+
+        self._cluster = None
+        if scheduler:
+            self.client = Client(scheduler)
+        else:
+            self._cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
+                                         processes=True, host="127.0.0.1",
+                                         dashboard_address="127.0.0.1:0")
+            self.client = Client(self._cluster)
+        self.window = 4 * max(1, workers)
+
+    def map(self, tasks: Iterable[Task], fn: Callable[[Task], Outcome] = run_item) -> Iterator[Outcome]:
+        from distributed import as_completed
+        from distributed.scheduler import KilledWorker
+
+        tasks = iter(tasks)
+        owner: dict = {}
+
+        def submit(task: Task):
+            resources = task.stage.resources or None
+            future = self.client.submit(fn, task, pure=False, retries=0, resources=resources,
+                                        key=f"{task.stage.name}-{task.item_key[:16]}-{id(task):x}")
+            owner[future.key] = task
+            return future
+
+        first = [submit(t) for _, t in zip(range(self.window), tasks)]
+        pending = as_completed(first)
+        for future in pending:
+            task = owner.pop(future.key)
+            try:
+                yield future.result()
+            except KilledWorker as exc:
+                yield crashed_rows(task, f"dask worker died running this item: {exc}"[:500])
+            except Exception as exc:  # noqa: BLE001 - e.g. unpicklable result
+                yield crashed_rows(task, f"{type(exc).__name__}: {exc}"[:500])
+            future.release()
+            nxt = next(tasks, None)
+            if nxt is not None:
+                pending.add(submit(nxt))
+
+    def close(self) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+def make_executor(kind: str, workers: int, scheduler: str | None = None):
+    if kind == "local":
+        return LocalExecutor(workers)
+    if kind == "dask":
+        return DaskExecutor(scheduler=scheduler, workers=workers)
+    raise ValueError(f"unknown executor {kind!r} (choose local or dask)")

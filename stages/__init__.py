@@ -1,0 +1,10 @@
+"""One module per pipeline stage. ``default_stages()`` is the DroneMotion DAG, in order."""
+from __future__ import annotations
+
+
+def default_stages():
+    from stages.caption_filter import CaptionFilter
+    from stages.scrape import Scrape
+    from stages.shot_split import ShotSplit
+
+    return [Scrape(), ShotSplit(), CaptionFilter()]
