@@ -36,7 +36,7 @@ class RunConfig:
     """Parallel worker processes (local) or LocalCluster workers (dask without --scheduler)."""
     scheduler: str | None = None
     """Address of an existing Dask scheduler, e.g. ``tcp://10.0.0.5:8786``."""
-    part_items: int = 200
+    part_items: int = 1000
     """Items per Parquet part: how much finished work a kill can cost at most."""
     max_attempts: int = 3
     """Attempts for an item whose failure is transient (HTTP 429, bot check, timeouts)."""

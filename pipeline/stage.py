@@ -116,7 +116,9 @@ def finish_rows(task: Task, result: Result, attempt: int, elapsed: float) -> lis
     """Attach the base columns; a result with no rows still leaves one status row."""
     host = f"{socket.gethostname()}:{os.getpid()}"
     now = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    rows = result.rows if result.rows else [{}]
+    # A result without rows still leaves one status row, carrying whatever of the input
+    # fits this stage's columns (source, video_id, clip_id…) so the failure names its item.
+    rows = result.rows or [{k: v for k, v in task.input_row.items() if k in task.stage.columns}]
     out = []
     for index, payload in enumerate(rows):
         payload = dict(payload)

@@ -60,14 +60,6 @@ def classify_cue(text: str) -> CueKind:
     return CueKind.DIALOG
 
 
-def _seconds(timestamp: str) -> float:
-    parts = timestamp.replace(",", ".").split(":")
-    total = 0.0
-    for part in parts:
-        total = total * 60 + float(part)
-    return total
-
-
 def parse_captions(path: str | Path) -> list[Cue]:
     """All cues of a WebVTT or SRT file; ``CaptionParseError`` names the file and cause."""
     import webvtt
@@ -86,9 +78,32 @@ def parse_captions(path: str | Path) -> list[Cue]:
     except (MalformedFileError, UnicodeDecodeError, ValueError) as exc:
         raise CaptionParseError(f"{path}: not a valid {'WebVTT' if head == b'WEBVTT' else 'SRT'} "
                                 f"file ({type(exc).__name__}: {exc})") from None
-    cues = [Cue(_seconds(c.start), _seconds(c.end), c.text, classify_cue(c.text)) for c in captions]
+    # Cue.start_in_seconds is truncated to whole seconds in webvtt-py 0.6; parse the text.
+    cues = [Cue(_seconds(c.start), _seconds(c.end), c.raw_text, classify_cue(c.raw_text))
+            for c in captions]
+    if not cues:
+        _check_no_stray_text(path, raw)
     _check_complete(path, cues)
     return cues
+
+
+def _seconds(timestamp: str) -> float:
+    total = 0.0
+    for part in timestamp.replace(",", ".").split(":"):
+        total = total * 60 + float(part)
+    return total
+
+
+_HEADER_LINE = re.compile(r"^(WEBVTT|NOTE|STYLE|REGION|Kind:|Language:|::cue|\}|##)")
+
+
+def _check_no_stray_text(path: Path, raw: bytes) -> None:
+    """No cues is fine for a header-only file; not when text was there and nothing parsed."""
+    lines = raw.decode("utf-8", "replace").splitlines()
+    stray = [ln for ln in lines if ln.strip() and not _HEADER_LINE.match(ln.strip())]
+    if stray:
+        raise CaptionParseError(f"{path}: no caption cue could be parsed from {len(stray)} line(s) "
+                                f"of text, first: {stray[0][:60]!r}")
 
 
 def _check_complete(path: Path, cues: list[Cue]) -> None:

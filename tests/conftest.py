@@ -1,0 +1,71 @@
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+sys.path.insert(0, str(ROOT))
+
+
+def shared(*parts: str) -> Path:
+    path = SHARED.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"shared test data not found: {path} (CI lays ../shared beside the clone)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_site(tmp_path_factory):
+    """Small demo videos (rendered once per test session) and their pages."""
+    from sim.paths import Shot
+    from sim.video import Caption, DemoVideo, render_frames_noise, render_video, write_page
+
+    root = tmp_path_factory.mktemp("site")
+    site, truth = root / "site", root / "truth"
+    videos = [
+        DemoVideo("two-shots", "Cinematic drone footage: two shots",
+                  shots=[Shot("flyover", 2.5, "meadow", origin=(-150, -100), heading_deg=30),
+                         Shot("reveal", 2.0, "alpine", origin=(40, -160), heading_deg=80)],
+                  captions=[Caption(0.0, 4.5, "[Music]"), Caption(0.5, 1.5, "Hi everyone, welcome back!")],
+                  fps=12, width=160, height=96, seed=1),
+        DemoVideo("no-captions", "Drone over the desert",
+                  shots=[Shot("orbit", 2.0, "desert", origin=(120, 80))],
+                  fps=12, width=160, height=96, seed=2),
+    ]
+    for video in videos:
+        render_video(video, site, truth)
+        write_page(site, video)
+    render_frames_noise(site / "broken.mp4")
+    (site / "broken.html").write_text(
+        '<html><head><title>Broken</title></head><body><video><source src="broken.mp4" '
+        'type="video/mp4"></video></body></html>')
+    return site
+
+
+@pytest.fixture
+def server(tiny_site):
+    from sim.server import LoopbackServer
+
+    with LoopbackServer(tiny_site) as url:
+        yield url
+
+
+@pytest.fixture
+def local_videos(tmp_path):
+    """Copies of the real test video under different names (distinct sources, same content)."""
+    src = shared("shots", "testvideo.mp4")
+
+    def make(n: int) -> list[str]:
+        paths = []
+        for i in range(n):
+            dst = tmp_path / "videos" / f"clip{i}.mp4"
+            dst.parent.mkdir(exist_ok=True)
+            shutil.copy(src, dst)
+            paths.append(str(dst))
+        return paths
+
+    return make
