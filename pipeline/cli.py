@@ -27,12 +27,20 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
                         help="Override a stage parameter (see `pipeline params`).")
 
 
-def _config(args) -> RunConfig:
+LAST_RUN = "last-run.json"
+
+
+def _config(args, remember: bool = False) -> RunConfig:
     config = load_config(args.config)
     if args.workdir:
         config.workdir = args.workdir
     if args.source:
         config.sources = list(args.source)
+    last = Path(config.workdir) / LAST_RUN
+    if not remember and not args.config and not args.source and last.exists():
+        # status/show with no sources given: describe what the last run of this workdir ran
+        saved = json.loads(last.read_text())
+        config.sources, config.stages = saved["sources"], saved["stages"]
     apply_overrides(config, args.set)
     for name in ("executor", "workers", "scheduler"):
         value = getattr(args, name, None)
@@ -99,13 +107,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def cmd_run(args) -> int:
-    config = _config(args)
+    config = _config(args, remember=True)
     pipe = _pipeline(config)
+    if not config.sources:
+        raise ValueError("no sources: give --source URL|PATH|QUERY or a --config with sources")
     if args.dry_run:
         print_plan(pipe, args.only or args.until, args.retry_failed)
         return 0
     summaries = pipe.run(until=args.until, only=args.only, retry_failed=args.retry_failed,
                          progress=not args.no_progress)
+    from manifests.store import atomic_write_bytes
+    atomic_write_bytes(pipe.workdir / LAST_RUN, json.dumps(
+        {"sources": config.sources, "stages": config.stages}, indent=1).encode())
     failed = sum(s.statuses["failed"] for s in summaries)
     for s in summaries:
         for reason, n in s.reasons.most_common(3):
