@@ -30,6 +30,15 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
 LAST_RUN = "last-run.json"
 
 
+def remember_run(config: RunConfig) -> None:
+    """Let `status` and `show` describe this run when no sources are given to them."""
+    from manifests.store import atomic_write_bytes
+    path = Path(config.workdir) / LAST_RUN
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, json.dumps({"sources": config.sources, "stages": config.stages},
+                                        indent=1).encode())
+
+
 def _config(args, remember: bool = False) -> RunConfig:
     config = load_config(args.config)
     if args.workdir:
@@ -116,9 +125,7 @@ def cmd_run(args) -> int:
         return 0
     summaries = pipe.run(until=args.until, only=args.only, retry_failed=args.retry_failed,
                          progress=not args.no_progress)
-    from manifests.store import atomic_write_bytes
-    atomic_write_bytes(pipe.workdir / LAST_RUN, json.dumps(
-        {"sources": config.sources, "stages": config.stages}, indent=1).encode())
+    remember_run(config)
     failed = sum(s.statuses["failed"] for s in summaries)
     for s in summaries:
         for reason, n in s.reasons.most_common(3):

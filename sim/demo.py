@@ -80,6 +80,8 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
         print(f"demo: serving {len(pages)} pages on {url}")
         pipe = Pipeline(default_stages(), config)
         pipe.run(progress=True)
+        from pipeline.cli import remember_run
+        remember_run(config)
         print()
         for stage in pipe.stages:
             view = pipe.current_view(stage.name)
@@ -87,6 +89,6 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
                 what = row.get("clip_id") or row.get("video_id") or row.get("source")
                 why = row["reason"] or (f"{row['error_class']}: {row['error_message']}" if row["error_class"] else "")
                 print(f"  {stage.name:<15} {row['status']:<8} {what}  {why[:110]}")
-    print(f"\nInspect: pipeline status --workdir {config.workdir} --source … ; "
-          f"rows: pipeline show caption-filter --json --workdir {config.workdir}")
+    print(f"\nInspect: .venv/bin/pipeline status --workdir {config.workdir}\n"
+          f"         .venv/bin/pipeline show caption-filter --json --workdir {config.workdir}")
     return 0
