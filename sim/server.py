@@ -9,6 +9,10 @@ from pathlib import Path
 
 
 class _Handler(SimpleHTTPRequestHandler):
+    status_for: dict[str, int] = {}
+    """Paths answered with a fixed HTTP status (e.g. 429) instead of a file: failure tests."""
+    hits: dict[str, int] = {}
+
     def log_message(self, *args):  # quiet: tests and the demo print their own lines
         pass
 
@@ -18,6 +22,11 @@ class _Handler(SimpleHTTPRequestHandler):
         return super().guess_type(path)
 
     def send_head(self):
+        path_only = self.path.split("?", 1)[0]
+        self.hits[path_only] = self.hits.get(path_only, 0) + 1
+        if path_only in self.status_for:
+            self.send_error(self.status_for[path_only])
+            return None
         rng = self.headers.get("Range")
         path = Path(self.translate_path(self.path))
         if not rng or not rng.startswith("bytes=") or not path.is_file():
@@ -55,8 +64,11 @@ class _Handler(SimpleHTTPRequestHandler):
 class LoopbackServer:
     """``with LoopbackServer(folder) as url: ...`` serves folder on 127.0.0.1, a free port."""
 
-    def __init__(self, folder: str | os.PathLike, host: str = "127.0.0.1", port: int = 0):
-        self.httpd = ThreadingHTTPServer((host, port), partial(_Handler, directory=str(folder)))
+    def __init__(self, folder: str | os.PathLike, host: str = "127.0.0.1", port: int = 0,
+                 status_for: dict[str, int] | None = None):
+        handler = type("Handler", (_Handler,), {"status_for": dict(status_for or {}), "hits": {}})
+        self.handler = handler
+        self.httpd = ThreadingHTTPServer((host, port), partial(handler, directory=str(folder)))
         self.httpd.daemon_threads = True
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
 

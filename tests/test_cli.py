@@ -32,7 +32,7 @@ def test_run_until_shot_split_then_read_the_clips_back_as_json(tmp_path):
     clips = [json.loads(line) for line in shown.stdout.splitlines()]
     assert [round(c["start_s"], 3) for c in clips][:4] == [0.0, 1.001, 6.006, 13.146]
     assert all(c["status"] == "ok" and c["duration_s"] <= 10 for c in clips)
-    assert {c["video_path"] for c in clips} == {str(video)}
+    assert {c["video_path"] for c in clips} == {str(video.resolve())}
 
     status = pipeline("status", "--workdir", "w", cwd=tmp_path)
     assert "shot-split       items: 1 done, 1 cached, 0 to do" in status.stdout

@@ -63,3 +63,18 @@ def test_download_errors_are_classified():
     assert classify_download_error("Sign in to confirm you’re not a bot") == ("TransientDownloadError", True)
     assert classify_download_error("ERROR: [youtube] x: Private video") == ("Unavailable", False)
     assert classify_download_error("ERROR: [youtube] x: Video unavailable") == ("Unavailable", False)
+
+
+def test_rate_limited_source_is_retried_with_backoff_then_failed_as_transient(tmp_path, tiny_site):
+    from sim.server import LoopbackServer
+
+    server = LoopbackServer(tiny_site, status_for={"/busy.html": 429})
+    with server as url:
+        pipe = _pipe(tmp_path, [f"{url}/busy.html", f"{url}/no-captions.html"])
+        pipe.run(until="scrape", progress=False, log=lambda *a: None)
+    rows = {r["source"].rsplit("/", 1)[1]: r for r in pipe.current_view("scrape").to_pylist()}
+    busy = rows["busy.html"]
+    assert busy["status"] == "failed" and busy["error_class"] == "TransientDownloadError"
+    assert busy["attempt"] == 2 and "429" in busy["error_message"]
+    assert server.handler.hits["/busy.html"] >= 2  # really asked again after the backoff
+    assert rows["no-captions.html"]["status"] == "ok"  # the run went on
