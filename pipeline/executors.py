@@ -63,9 +63,9 @@ class LocalExecutor:
             if broken:
                 suspects.extend(in_flight.values())
                 in_flight.clear()
-                executor = get_reusable_executor(max_workers=workers, reuse=True)
-                yield from self._isolate(suspects, fn)
+                yield from self._isolate(list(suspects), fn)
                 suspects.clear()
+                executor = get_reusable_executor(max_workers=workers, reuse=True)
             refill()
 
     @staticmethod
