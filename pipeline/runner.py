@@ -30,11 +30,16 @@ SOURCE_COLUMNS = {"source": pa.string()}
 
 
 def expand_sources(sources: Iterable[str]) -> list[str]:
-    """A ``.txt`` source is a list of sources, one per line (``#`` comments allowed)."""
+    """A ``.txt`` source is a list of sources, one per line (``#`` comments allowed); a
+    folder stands for the video files in it."""
+    from stages.scrape import VIDEO_SUFFIXES
+
     out: list[str] = []
     for source in sources:
         path = Path(source)
-        if path.suffix == ".txt" and path.is_file():
+        if path.is_dir():
+            out.extend(str(p) for p in sorted(path.iterdir()) if p.suffix.lower() in VIDEO_SUFFIXES)
+        elif path.suffix == ".txt" and path.is_file():
             for line in path.read_text().splitlines():
                 line = line.split("#", 1)[0].strip()
                 if line:

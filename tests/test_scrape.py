@@ -78,3 +78,13 @@ def test_rate_limited_source_is_retried_with_backoff_then_failed_as_transient(tm
     assert busy["attempt"] == 2 and "429" in busy["error_message"]
     assert server.handler.hits["/busy.html"] >= 2  # really asked again after the backoff
     assert rows["no-captions.html"]["status"] == "ok"  # the run went on
+
+
+def test_a_folder_source_stands_for_its_videos_and_a_txt_for_its_lines(tmp_path, tiny_site):
+    listing = tmp_path / "sources.txt"
+    listing.write_text(f"# my videos\n{tiny_site / 'two-shots.mp4'}\n\n")
+    pipe = _pipe(tmp_path, [str(tiny_site), str(listing)])
+    [summary] = pipe.run(until="scrape", progress=False, log=lambda *a: None)
+    names = sorted(Path(r["source"]).name for r in pipe.current_view("scrape").to_pylist())
+    assert names == ["broken.mp4", "no-captions.mp4", "two-shots.mp4"]  # listed twice, run once
+    assert summary.statuses == {"ok": 2, "failed": 1}
