@@ -15,13 +15,12 @@ import os
 import re
 import uuid
 from pathlib import Path
-from typing import Iterable
 
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from manifests.schema import BASE_COLUMNS, arrow_schema
+from manifests.schema import arrow_schema
 
 _PART = re.compile(r"^part-(\d{8})-([0-9a-f]{8})\.parquet$")
 
@@ -118,6 +117,3 @@ class ManifestStore:
         picked = table.filter(pc.is_in(table["item_key"], value_set=keys))
         return picked.sort_by([("item_key", "ascending"), ("row_index", "ascending")])
 
-
-def payload_columns(table: pa.Table) -> list[str]:
-    return [c for c in table.column_names if c not in BASE_COLUMNS]

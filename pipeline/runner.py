@@ -8,7 +8,6 @@ is the rows of the current keys, which become the next stage's inputs.
 """
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections import Counter

@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 
 import pyarrow as pa
 
-from manifests.hashing import canonical_json, sha256_json, sha256_text
+from manifests.hashing import sha256_json, sha256_text
 
 
 @dataclass
@@ -178,6 +178,3 @@ def crashed_rows(task: Task, message: str) -> list[dict]:
 def params_dict(params: Any) -> dict:
     return dataclasses.asdict(params) if dataclasses.is_dataclass(params) else dict(params)
 
-
-def describe_params(params: Any) -> str:
-    return canonical_json(params_dict(params))

@@ -1,6 +1,5 @@
 """The dask executor on a real LocalCluster bound to 127.0.0.1."""
 import dask
-import pytest
 
 from manifests.schema import VOLATILE_COLUMNS
 from pipeline.config import RunConfig
