@@ -27,26 +27,15 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
                         help="Override a stage parameter (see `pipeline params`).")
 
 
-LAST_RUN = "last-run.json"
-
-
-def remember_run(config: RunConfig) -> None:
-    """Let `status` and `show` describe this run when no sources are given to them."""
-    from manifests.store import atomic_write_bytes
-    path = Path(config.workdir) / LAST_RUN
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, json.dumps({"sources": config.sources, "stages": config.stages},
-                                        indent=1).encode())
-
-
-def _config(args, remember: bool = False) -> RunConfig:
+def _config(args, use_last_run: bool = True) -> RunConfig:
     config = load_config(args.config)
     if args.workdir:
         config.workdir = args.workdir
     if args.source:
         config.sources = list(args.source)
-    last = Path(config.workdir) / LAST_RUN
-    if not remember and not args.config and not args.source and last.exists():
+    from pipeline.runner import Pipeline
+    last = Path(config.workdir) / Pipeline.LAST_RUN
+    if use_last_run and not args.config and not args.source and last.exists():
         # status/show with no sources given: describe what the last run of this workdir ran
         saved = json.loads(last.read_text())
         config.sources, config.stages = saved["sources"], saved["stages"]
@@ -116,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def cmd_run(args) -> int:
-    config = _config(args, remember=True)
+    config = _config(args, use_last_run=False)
     pipe = _pipeline(config)
     if not config.sources:
         raise ValueError("no sources: give --source URL|PATH|QUERY or a --config with sources")
@@ -125,7 +114,7 @@ def cmd_run(args) -> int:
         return 0
     summaries = pipe.run(until=args.until, only=args.only, retry_failed=args.retry_failed,
                          progress=not args.no_progress)
-    remember_run(config)
+    pipe.remember()
     failed = sum(s.statuses["failed"] for s in summaries)
     for s in summaries:
         for reason, n in s.reasons.most_common(3):

@@ -13,7 +13,11 @@ dask's ``retries`` stays 0; a task that kills its worker too often comes back as
 from __future__ import annotations
 
 from collections import deque
+from concurrent.futures import FIRST_COMPLETED, wait
 from typing import Callable, Iterable, Iterator
+
+from joblib.externals.loky import get_reusable_executor
+from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
 
 from pipeline.stage import Task, crashed_rows, run_item
 
@@ -34,9 +38,6 @@ class LocalExecutor:
         yield from self._map_pool(iter(tasks), fn, self.workers)
 
     def _map_pool(self, tasks: Iterator[Task], fn, workers: int) -> Iterator[Outcome]:
-        from joblib.externals.loky import get_reusable_executor
-        from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
-
         executor = get_reusable_executor(max_workers=workers, reuse=True)
         in_flight: dict = {}
         suspects: deque[Task] = deque()
@@ -48,7 +49,6 @@ class LocalExecutor:
                     return
                 in_flight[executor.submit(fn, task)] = task
 
-        from concurrent.futures import FIRST_COMPLETED, wait
         refill()
         while in_flight:
             done, _ = wait(list(in_flight), return_when=FIRST_COMPLETED)
@@ -70,9 +70,6 @@ class LocalExecutor:
 
     @staticmethod
     def _isolate(suspects: Iterable[Task], fn) -> Iterator[Outcome]:
-        from joblib.externals.loky import get_reusable_executor
-        from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
-
         for task in suspects:
             executor = get_reusable_executor(max_workers=1, reuse=True)
             try:

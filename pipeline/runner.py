@@ -8,61 +8,24 @@ is the rows of the current keys, which become the next stage's inputs.
 """
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from manifests.hashing import ItemKeyer, sha256_json, sha256_text
+from manifests.hashing import ItemKeyer
 from manifests.store import ManifestStore
 from pipeline.config import RunConfig, build_params
 from pipeline.executors import make_executor
 from pipeline.lock import RunLock
+from pipeline.sources import expand_sources, source_table
 from pipeline.stage import Stage, Task, params_dict
-
-SOURCE_COLUMNS = {"source": pa.string()}
-
-
-def expand_sources(sources: Iterable[str]) -> list[str]:
-    """A ``.txt`` source is a list of sources, one per line (``#`` comments allowed); a
-    folder stands for the video files in it."""
-    from stages.scrape import VIDEO_SUFFIXES
-
-    out: list[str] = []
-    for source in sources:
-        path = Path(source)
-        if path.is_dir():
-            out.extend(str(p) for p in sorted(path.iterdir()) if p.suffix.lower() in VIDEO_SUFFIXES)
-        elif path.suffix == ".txt" and path.is_file():
-            for line in path.read_text().splitlines():
-                line = line.split("#", 1)[0].strip()
-                if line:
-                    out.append(line)
-        else:
-            out.append(source)
-    return list(dict.fromkeys(out))  # keep order, drop repeats
-
-
-def source_version(source: str) -> str:
-    """A local file's version follows its size and mtime (cheap); the scrape stage hashes
-    its content, and downstream keys follow that content hash."""
-    path = Path(source)
-    if path.is_file():
-        st = path.stat()
-        return sha256_json({"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns})
-    return sha256_text(source)
-
-
-def source_table(sources: list[str]) -> pa.Table:
-    versions = [source_version(s) for s in sources]
-    return pa.table({"row_id": [sha256_text(s)[:32] for s in sources], "data_version": versions,
-                     "status": ["ok"] * len(sources), "source": sources})
-
 
 @dataclass
 class StagePlan:
@@ -183,6 +146,16 @@ class Pipeline:
             plan = self.plan_stage(stage, self.inputs(stage, views), retry_failed=False)
             views[stage.name] = self.view(stage, plan.keys)
         return views[name]
+
+    # -- what the last run ran ------------------------------------------------------------
+    LAST_RUN = "last-run.json"
+
+    def remember(self) -> None:
+        """Record sources and params so `status`/`show` without them describe this run."""
+        from manifests.store import atomic_write_bytes
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        doc = {"sources": self.config.sources, "stages": self.config.stages}
+        atomic_write_bytes(self.workdir / self.LAST_RUN, json.dumps(doc, indent=1).encode())
 
     # -- running -------------------------------------------------------------------------
     def run(self, until: str | None = None, only: str | None = None, retry_failed: bool = False,

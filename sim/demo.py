@@ -80,8 +80,7 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
         print(f"demo: serving {len(pages)} pages on {url}")
         pipe = Pipeline(default_stages(), config)
         pipe.run(progress=True)
-        from pipeline.cli import remember_run
-        remember_run(config)
+        pipe.remember()
         print()
         for stage in pipe.stages:
             view = pipe.current_view(stage.name)

@@ -17,6 +17,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from manifests.hashing import sha256_file
+from pipeline.sources import VIDEO_SUFFIXES
 from pipeline.stage import Context, Result, Stage, drop, fail, ok
 from stages.media import CorruptVideo, probe_video
 
@@ -31,7 +32,6 @@ UNAVAILABLE_PATTERNS = [r"HTTP Error 404", r"HTTP Error 410", r"HTTP Error 403",
                         r"Video unavailable", r"[Pp]rivate video", r"has been removed",
                         r"not available", r"Unsupported URL", r"does not exist"]
 
-VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".avi", ".m4v"}
 CAPTION_SUFFIXES = (".en.vtt", ".vtt", ".en.srt", ".srt", ".SRT")
 
 

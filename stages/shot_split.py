@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.stage import Context, Result, Stage, fail, ok
+from stages.media import CorruptVideo
 
 CARRIED = ("video_id", "video_path", "video_sha256", "captions_path", "captions_sha256",
            "captions_kind", "width", "height")
@@ -48,6 +49,15 @@ class Shots:
 
 def detect_shots(path: str, threshold: float = 27.0, min_scene_len: int = 15,
                  decode_threads: int = 0) -> Shots:
+    import av
+
+    try:
+        return _detect_shots(path, threshold, min_scene_len, decode_threads)
+    except av.error.FFmpegError as exc:
+        raise CorruptVideo(f"{path}: cannot be decoded ({type(exc).__name__}: {exc})") from None
+
+
+def _detect_shots(path: str, threshold: float, min_scene_len: int, decode_threads: int) -> Shots:
     import av
     import cv2
     from scenedetect.common import FrameTimecode, Timecode
@@ -84,7 +94,7 @@ def detect_shots(path: str, threshold: float = 27.0, min_scene_len: int = 15,
         if timecode is not None:
             cuts.extend(float(c.seconds) for c in detector.post_process(timecode))
     if not times:
-        raise ValueError(f"{path}: no decodable frames")
+        raise CorruptVideo(f"{path}: no decodable frames")
     pts = np.asarray(times)
     return Shots(cuts_s=cuts, pts_s=pts, end_s=float(pts[-1] + max(last_duration, 0.0)),
                  fps=float(rate))
@@ -128,8 +138,8 @@ class ShotSplit(Stage):
         path = row["video_path"]
         try:
             shots = detect_shots(path, params.threshold, params.min_scene_len, params.decode_threads)
-        except Exception as exc:  # noqa: BLE001 - a broken video is this item's failure
-            return fail("CorruptVideo", f"{row['video_id']}: {path}: {type(exc).__name__}: {exc}")
+        except CorruptVideo as exc:
+            return fail("CorruptVideo", f"{row['video_id']}: {exc}")
         carried = {k: row.get(k) for k in CARRIED}
         rows = []
         for scene, part, a, b, start_s, end_s, keep in clip_bounds(shots, params.min_clip_s, params.max_clip_s):

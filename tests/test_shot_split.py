@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from stages.media import CorruptVideo
 from stages.shot_split import Shots, clip_bounds, detect_shots
 from tests.conftest import shared
 
@@ -57,6 +58,6 @@ def test_a_shot_of_exactly_ten_seconds_plus_a_frame_is_split():
 def test_corrupt_video_raises_a_clear_error(tmp_path):
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"not a video at all" * 100)
-    with pytest.raises(Exception) as info:
+    with pytest.raises(CorruptVideo) as info:
         detect_shots(str(bad))
-    assert "bad.mp4" in str(info.value) or info.type.__module__.startswith("av")
+    assert str(bad) in str(info.value) and "cannot be decoded" in str(info.value)
