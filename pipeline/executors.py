@@ -91,11 +91,29 @@ class DaskExecutor:
         if scheduler:
             self.client = Client(scheduler)
         else:
+            # Each worker gets one slot of every named resource (e.g. one SfM task at a time).
             self._cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
                                          processes=True, host="127.0.0.1",
-                                         dashboard_address="127.0.0.1:0")
+                                         dashboard_address="127.0.0.1:0",
+                                         resources={"sfm": 1})
             self.client = Client(self._cluster)
         self.window = 4 * max(1, workers)
+        self._warned: set[str] = set()
+
+    def _resources_for(self, wanted: dict[str, float]) -> dict[str, float] | None:
+        """A resource no worker offers would leave tasks waiting forever: drop it, and say so."""
+        if not wanted:
+            return None
+        offered = set()
+        for info in self.client.scheduler_info().get("workers", {}).values():
+            offered |= set(info.get("resources") or {})
+        missing = set(wanted) - offered
+        for name in missing - self._warned:
+            print(f"warning: no dask worker offers resource {name!r} (start workers with "
+                  f"`dask worker ... --resources {name}=1`); running without it")
+            self._warned.add(name)
+        kept = {k: v for k, v in wanted.items() if k not in missing}
+        return kept or None
 
     def map(self, tasks: Iterable[Task], fn: Callable[[Task], Outcome] = run_item) -> Iterator[Outcome]:
         from distributed import as_completed
@@ -105,7 +123,7 @@ class DaskExecutor:
         owner: dict = {}
 
         def submit(task: Task):
-            resources = task.stage.resources or None
+            resources = self._resources_for(task.stage.resources)
             future = self.client.submit(fn, task, pure=False, retries=0, resources=resources,
                                         key=f"{task.stage.name}-{task.item_key[:16]}-{id(task):x}")
             owner[future.key] = task

@@ -43,7 +43,8 @@ def build_demo_site(root: Path, videos=DEMO_VIDEOS, log=print) -> Path:
     """Render (once; cached by spec) the demo videos and their pages under ``root/site``."""
     site, truth = root / "site", root / "groundtruth"
     stamp = root / "site.spec.json"
-    spec = json.dumps([repr(v) for v in videos])
+    from sim.world import RENDER_VERSION
+    spec = json.dumps([RENDER_VERSION] + [repr(v) for v in videos])
     if stamp.exists() and stamp.read_text() == spec:
         return site
     site.mkdir(parents=True, exist_ok=True)
@@ -68,7 +69,13 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
     from stages import default_stages
 
     workdir = Path(workdir)
+    stamp = workdir / "site.spec.json"
+    before = stamp.read_text() if stamp.exists() else None
     site = build_demo_site(workdir)
+    if before is not None and stamp.read_text() != before:
+        # New videos at the same URLs: yt-dlp's cached downloads are stale, start over.
+        import shutil
+        shutil.rmtree(workdir / "work", ignore_errors=True)
     try:  # a fixed port keeps source URLs, hence cached downloads, stable across demo runs
         server = LoopbackServer(site, port=DEMO_PORT)
     except OSError:

@@ -5,6 +5,7 @@ from __future__ import annotations
 def default_stages():
     from stages.caption_filter import CaptionFilter
     from stages.scrape import Scrape
+    from stages.sfm import Sfm
     from stages.shot_split import ShotSplit
 
-    return [Scrape(), ShotSplit(), CaptionFilter()]
+    return [Scrape(), ShotSplit(), CaptionFilter(), Sfm()]

@@ -69,3 +69,16 @@ def local_videos(tmp_path):
         return paths
 
     return make
+
+
+@pytest.fixture(scope="session")
+def flight(tmp_path_factory):
+    """A 3-second drone flyover at 640x360, 15 fps, with its ground truth."""
+    from sim.paths import Shot
+    from sim.video import DemoVideo, render_video
+
+    root = tmp_path_factory.mktemp("flight")
+    spec = DemoVideo("flyover", "flyover", shots=[Shot("flyover", 3.0, "meadow", origin=(-150, -100),
+                                                       heading_deg=30)], fps=15, width=640, height=360, seed=1)
+    truth = render_video(spec, root / "site", root / "truth")
+    return root / "site" / "flyover.mp4", truth

@@ -16,7 +16,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def cli(*args, workdir, config):
-    return [sys.executable, "-m", "pipeline.cli", *args, "--workdir", str(workdir), "--config", str(config)]
+    # up to caption-filter: the resume mechanics under test are the same for every stage,
+    # and SfM on five 24-second clips would take minutes (test_sfm covers that stage)
+    return [sys.executable, "-m", "pipeline.cli", *args, "--until", "caption-filter",
+            "--workdir", str(workdir), "--config", str(config)]
 
 
 def write_config(path: Path, sources, part_items=1):

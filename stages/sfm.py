@@ -1,0 +1,438 @@
+"""sfm: one clip → camera poses of its frames (pycolmap).
+
+The clip's time range is decoded once (seek to its start, no full-video re-decode) and
+sampled at 15 fps. COLMAP runs in a child process (``python -m stages.sfm SPEC``) so that
+a per-clip wall-time limit can stop it (``failed: timeout``) and a segfault in C++ cannot
+take the worker down. SIFT extraction, sequential matching, then mapping; the largest
+model is kept. If the first round gives no model, a second round runs the incremental
+mapper with relaxed thresholds (``RELAXED``).
+
+Presets (``PRESETS``): ``paper`` is the paper's configuration; ``fast`` (default) is what
+measured as accurate for far less CPU (see README, bench/sfm.py). A reconstruction that
+registers every frame can still be wrong (seen: focal 40 % off, k1 ≈ 0.5, a bent path);
+``suspect_reasons`` flags the signs, and a suspect incremental result is cross-checked by
+the global mapper on the same matches.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.stage import Context, Result, Stage, fail, ok
+from stages.caption_filter import CaptionFilter
+from stages.geometry import interpolate_poses, qvec_to_rotmat, rotmat_to_qvec, trajectory_error
+from stages.media import CorruptVideo
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    max_height: int
+    """Frames are downscaled to at most this height before SIFT."""
+    max_num_features: int
+    estimate_affine_shape: bool
+    domain_size_pooling: bool
+    first_octave: int
+    """-1 doubles the image first (COLMAP default); 0 starts at full size (≈2× cheaper)."""
+    frame_step: int
+    """Reconstruct every n-th 15-fps frame; the rest are interpolated (slerp / linear)."""
+    mapper: str  # "incremental" | "global"
+    overlap: int
+    quadratic_overlap: bool = True
+    guided_matching: bool = True
+
+
+PRESETS = {
+    "paper": Preset("paper", 1080, 512, True, True, -1, 1, "incremental", 10),
+    "fast": Preset("fast", 540, 1024, False, False, 0, 2, "global", 10),
+}
+
+# Second round when the first gives no model: COLMAP's defaults in brackets.
+RELAXED = {"init_min_num_inliers": 50,   # [100]
+           "init_min_tri_angle": 4.0,     # [16°]: forward flight rarely triangulates 16°
+           "abs_pose_min_num_inliers": 15,  # [30]
+           "abs_pose_min_inlier_ratio": 0.15,  # [0.25]
+           "init_max_forward_motion": 0.99}  # [0.95]
+
+
+@dataclass
+class SfmParams:
+    preset: str = "fast"
+    """``fast`` (default) or ``paper`` (exactly the paper's COLMAP settings)."""
+    fps: float = 15.0
+    """Frame rate at which the clip is sampled (the paper: 15 fps)."""
+    threads: int = 1
+    """COLMAP threads per clip. COLMAP's default (all cores) oversubscribes under a pool:
+    set workers × threads ≈ cores."""
+    timeout_s: float = 1800.0
+    """Wall-time limit per clip; past it the clip is a ``failed: timeout`` row."""
+    keep_scratch: bool = False
+    """Keep the extracted frames and COLMAP database of successful clips."""
+    min_registered: float = 0.5
+    """A model registering fewer of the clip's frames than this is a failure."""
+
+
+TRAJECTORY_SCHEMA = pa.schema([
+    ("frame", pa.int32()), ("t", pa.float64()), ("video_frame", pa.int64()),
+    ("registered", pa.bool_()), ("interpolated", pa.bool_()),
+    ("qw", pa.float64()), ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()),
+    ("tx", pa.float64()), ("ty", pa.float64()), ("tz", pa.float64()),
+    ("cx", pa.float64()), ("cy", pa.float64()), ("cz", pa.float64()),
+])
+
+
+# -- frames ------------------------------------------------------------------------------
+def extract_frames(video: str, start_s: float, end_s: float, fps: float, out_dir: Path,
+                   max_height: int, step: int = 1) -> list[dict]:
+    """Decode [start_s, end_s) once, keep the frame nearest each 1/fps tick, write every
+    ``step``-th as JPEG. Returns one record per tick (written or not)."""
+    import av
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ticks = np.arange(start_s, end_s - 1e-6, 1.0 / fps)
+    records, k = [], 0
+    try:
+        with av.open(video) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            tb = float(stream.time_base)
+            first_pts = stream.start_time or 0
+            container.seek(int(start_s / tb) + first_pts, stream=stream, backward=True, any_frame=False)
+            rate = float(stream.average_rate or 30)
+            for frame in container.decode(stream):
+                t = float(frame.pts * tb)
+                if t < ticks[0] - 0.5 / rate:
+                    continue
+                while k < len(ticks) and t >= ticks[k] - 0.5 / rate:
+                    name = f"{k:05d}.jpg"
+                    if k % step == 0 or k == len(ticks) - 1:
+                        image = frame.to_ndarray(format="bgr24")
+                        if image.shape[0] > max_height:
+                            scale = max_height / image.shape[0]
+                            image = cv2.resize(image, (round(image.shape[1] * scale), max_height),
+                                               interpolation=cv2.INTER_AREA)
+                        cv2.imwrite(str(out_dir / name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+                        written = True
+                    else:
+                        written = False
+                    records.append({"frame": k, "t": t, "video_frame": int(round(t * rate)),
+                                    "name": name, "written": written})
+                    k += 1
+                if k >= len(ticks):
+                    break
+    except av.error.FFmpegError as exc:
+        raise CorruptVideo(f"{video}: cannot be decoded ({exc})") from None
+    return records
+
+
+# -- COLMAP (runs in the child process) ---------------------------------------------------
+def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
+               image_names: list[str] | None = None) -> dict:
+    import pycolmap
+
+    work.mkdir(parents=True, exist_ok=True)
+    db = work / "database.db"
+    db.unlink(missing_ok=True)
+    timings = {}
+    started = time.process_time()
+    wall = time.perf_counter()
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = threads
+    extraction.max_image_size = -1  # frames are already at the preset's size
+    extraction.sift.max_num_features = preset.max_num_features
+    extraction.sift.estimate_affine_shape = preset.estimate_affine_shape
+    extraction.sift.domain_size_pooling = preset.domain_size_pooling
+    extraction.sift.first_octave = preset.first_octave
+    pycolmap.extract_features(db, image_dir, image_names=image_names or [],
+                              camera_mode=pycolmap.CameraMode.SINGLE,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    timings["extract_cpu_s"] = time.process_time() - started
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    matching.guided_matching = preset.guided_matching
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = preset.overlap
+    pairing.quadratic_overlap = preset.quadratic_overlap
+    pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                              device=pycolmap.Device.cpu)
+    timings["match_cpu_s"] = time.process_time() - started - timings["extract_cpu_s"]
+
+    def incremental(relaxed: bool, out: Path):
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = threads
+        options.mapper.num_threads = threads
+        if relaxed:
+            for key, value in RELAXED.items():
+                setattr(options.mapper, key, value)
+        return pycolmap.incremental_mapping(db, image_dir, out, options=options)
+
+    def global_(out: Path):
+        options = pycolmap.GlobalPipelineOptions()
+        options.num_threads = threads
+        options.mapper.num_threads = threads
+        return pycolmap.global_mapping(db, image_dir, out, options=options)
+
+    out = work / "sparse"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    round_used, mapper_used = 1, preset.mapper
+    models = dict(global_(out) if preset.mapper == "global" else incremental(False, out))
+    if not models:
+        round_used, mapper_used = 2, "incremental-relaxed"
+        models = dict(incremental(True, out))
+    result = {"models": len(models), "round": round_used, "mapper": mapper_used}
+    if models:
+        best = max(models.values(), key=lambda r: r.num_reg_images())
+        result.update(summarise(best))
+        suspect = suspect_reasons(result)
+        if suspect and mapper_used != "global":
+            cross = dict(global_(work / "sparse-check"))
+            if cross:
+                other = max(cross.values(), key=lambda r: r.num_reg_images())
+                check = summarise(other)
+                result["cross_check"] = {"first_mapper": mapper_used, "first_suspect_reasons": suspect,
+                                         "mapper": "global", "registered": check["registered"],
+                                         "suspect_reasons": suspect_reasons(check)}
+                if not check_suspect(check) and check["registered"] >= result["registered"]:
+                    best, result["mapper"] = other, "global (cross-check)"
+                    result.update(check)
+        result["suspect_reasons"] = suspect_reasons(result)
+        model_dir = work / "model"
+        shutil.rmtree(model_dir, ignore_errors=True)
+        model_dir.mkdir()
+        best.write(model_dir)
+        result["model_dir"] = str(model_dir)
+    timings["map_cpu_s"] = time.process_time() - started - timings["extract_cpu_s"] - timings["match_cpu_s"]
+    timings["wall_s"] = time.perf_counter() - wall
+    result["timings"] = timings
+    return result
+
+
+def summarise(rec) -> dict:
+    poses = {}
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        pose = image.cam_from_world()
+        x, y, z, w = pose.rotation.quat  # pycolmap gives [x, y, z, w]
+        poses[image.name] = {"qvec": [float(w), float(x), float(y), float(z)],
+                             "tvec": [float(v) for v in pose.translation]}
+    camera = next(iter(rec.cameras.values()))
+    params = [float(p) for p in camera.params]
+    return {"registered": len(poses), "points": rec.num_points3D(),
+            "reproj_error": float(rec.compute_mean_reprojection_error()),
+            "track_length": float(rec.compute_mean_track_length()),
+            "camera_model": camera.model_name, "camera_params": params,
+            "width": camera.width, "height": camera.height,
+            "focal_px": float(camera.mean_focal_length()), "poses": poses}
+
+
+def suspect_reasons(summary: dict) -> list[str]:
+    reasons = []
+    if summary.get("camera_model") in ("SIMPLE_RADIAL", "RADIAL") and len(summary["camera_params"]) > 3:
+        k1 = summary["camera_params"][3]
+        if abs(k1) > 0.25:
+            reasons.append(f"radial distortion k1={k1:.2f} beyond ±0.25")
+    ratio = summary["focal_px"] / max(summary["width"], summary["height"])
+    if not 0.3 <= ratio <= 3.0:
+        reasons.append(f"focal {ratio:.2f}× image size outside [0.3, 3]")
+    if summary["reproj_error"] > 2.0:
+        reasons.append(f"mean reprojection error {summary['reproj_error']:.2f} px > 2")
+    if summary["track_length"] < 2.5:
+        reasons.append(f"mean track length {summary['track_length']:.1f} < 2.5")
+    return reasons
+
+
+def check_suspect(summary: dict) -> bool:
+    return bool(suspect_reasons(summary))
+
+
+def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int = 1,
+                       timeout_s: float = 1800.0, image_names: list[str] | None = None) -> dict:
+    """Run COLMAP on a folder of images in a child process; raises TimeoutError."""
+    work.mkdir(parents=True, exist_ok=True)
+    spec = work / "spec.json"
+    out = work / "result.json"
+    out.unlink(missing_ok=True)
+    spec.write_text(json.dumps({"image_dir": str(image_dir), "work": str(work), "preset": asdict(preset),
+                                "threads": threads, "image_names": image_names, "out": str(out)}))
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    try:
+        proc = subprocess.run([sys.executable, "-m", "stages.sfm", str(spec)], env=env,
+                              capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise TimeoutError(f"COLMAP did not finish within {timeout_s:g} s") from None
+    if proc.returncode != 0 or not out.exists():
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        raise RuntimeError(f"COLMAP process exited with {proc.returncode}: {' | '.join(tail)[:300]}")
+    return json.loads(out.read_text())
+
+
+# -- the stage -----------------------------------------------------------------------------
+class Sfm(Stage):
+    name = "sfm"
+    upstream = "caption-filter"
+    code_version = "1"
+    Params = SfmParams
+    libraries = ("pycolmap", "av", "opencv-python-headless")
+    resources = {"sfm": 1}
+    columns = {
+        **CaptionFilter.columns,
+        "preset": pa.string(), "pycolmap_version": pa.string(), "frames": pa.int32(),
+        "reconstructed": pa.int32(), "registered": pa.int32(), "registered_fraction": pa.float64(),
+        "frame_gaps": pa.string(), "models": pa.int32(), "round": pa.int32(), "mapper": pa.string(),
+        "points": pa.int32(), "reproj_error": pa.float64(), "track_length": pa.float64(),
+        "focal_px": pa.float64(), "camera_model": pa.string(), "camera_params": pa.string(),
+        "suspect_reasons": pa.string(), "cross_check": pa.string(), "timings": pa.string(), "model_dir": pa.string(),
+        "trajectory_path": pa.string(), "tum_path": pa.string(),
+    }
+
+    def process(self, row: dict, params: SfmParams, ctx: Context) -> Result:
+        import pycolmap
+
+        if params.preset not in PRESETS:
+            return fail("ValueError", f"unknown sfm preset {params.preset!r}; choose {sorted(PRESETS)}")
+        preset = PRESETS[params.preset]
+        key = row["row_id"]
+        scratch = ctx.workdir / "scratch" / "sfm" / key
+        out_dir = ctx.media_dir(self.name) / key
+        shutil.rmtree(scratch, ignore_errors=True)
+        started = time.perf_counter()
+        try:
+            records = extract_frames(row["video_path"], row["start_s"], row["end_s"], params.fps,
+                                     scratch / "images", preset.max_height, preset.frame_step)
+        except CorruptVideo as exc:
+            return fail("CorruptVideo", f"{row['clip_id']}: {exc}")
+        decode_s = time.perf_counter() - started
+        names = [r["name"] for r in records if r["written"]]
+        if len(names) < 3:
+            return fail("NoReconstruction", f"{row['clip_id']}: only {len(names)} frames decoded")
+        try:
+            result = reconstruct_images(scratch / "images", scratch, preset, params.threads,
+                                        params.timeout_s, names)
+        except TimeoutError as exc:
+            return fail("timeout", f"{row['clip_id']}: {exc}")
+        except RuntimeError as exc:
+            return fail("ColmapError", f"{row['clip_id']}: {exc}")
+        clip = {k: row.get(k) for k in CaptionFilter.columns}
+        registered = len(result.get("poses", {}))
+        if not result["models"] or registered / len(names) < params.min_registered:
+            return fail("NoReconstruction",
+                        f"{row['clip_id']}: {'no model' if not result['models'] else f'only {registered} of {len(names)} frames registered'} "
+                        f"after {result['round']} round(s) ({result['mapper']})")
+        table, gaps = trajectory_table(records, result["poses"], preset.frame_step)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        import pyarrow.parquet as pq
+        pq.write_table(table, out_dir / "trajectory.parquet")
+        write_tum(table, out_dir / "trajectory.tum")
+        model_dir = out_dir / "model"
+        shutil.rmtree(model_dir, ignore_errors=True)
+        shutil.move(result["model_dir"], model_dir)
+        if not params.keep_scratch:
+            shutil.rmtree(scratch, ignore_errors=True)
+        timings = {**result["timings"], "decode_s": decode_s}
+        return ok([{**clip, "preset": preset.name, "pycolmap_version": pycolmap.__version__,
+                    "frames": len(records), "reconstructed": len(names), "registered": registered,
+                    "registered_fraction": round(registered / len(names), 4),
+                    "frame_gaps": json.dumps(gaps), "models": result["models"],
+                    "round": result["round"], "mapper": result["mapper"], "points": result["points"],
+                    "reproj_error": result["reproj_error"], "track_length": result["track_length"],
+                    "focal_px": result["focal_px"], "camera_model": result["camera_model"],
+                    "camera_params": json.dumps(result["camera_params"]),
+                    "suspect_reasons": json.dumps(result["suspect_reasons"]),
+                    "cross_check": json.dumps(result.get("cross_check")),
+                    "timings": json.dumps({k: round(v, 3) for k, v in timings.items()}),
+                    "model_dir": str(model_dir), "trajectory_path": str(out_dir / "trajectory.parquet"),
+                    "tum_path": str(out_dir / "trajectory.tum")}])
+
+
+def trajectory_table(records: list[dict], poses: dict, step: int) -> tuple[pa.Table, list]:
+    """One row per 15-fps frame. Frames not reconstructed (subsampled) are interpolated
+    between registered neighbours at most ``step`` apart; anything else is a gap."""
+    known = [(r, poses[r["name"]]) for r in records if r["written"] and r["name"] in poses]
+    t_known = np.array([r["t"] for r, _ in known])
+    R_c2w = np.array([qvec_to_rotmat(p["qvec"]).T for _, p in known])
+    centers = np.array([-qvec_to_rotmat(p["qvec"]).T @ np.array(p["tvec"]) for _, p in known])
+    index_known = np.array([r["frame"] for r, _ in known])
+    rows, gaps, gap_start = [], [], None
+    for r in records:
+        pos = np.searchsorted(index_known, r["frame"])
+        exact = pos < len(index_known) and index_known[pos] == r["frame"]
+        inside = 0 < pos < len(index_known) and index_known[pos] - index_known[pos - 1] <= step
+        if exact or inside:
+            if exact:
+                c, Rcw = centers[pos], R_c2w[pos]
+            else:
+                c, Rcw = (a[0] for a in interpolate_poses(t_known[pos - 1:pos + 1], centers[pos - 1:pos + 1],
+                                                           R_c2w[pos - 1:pos + 1], [r["t"]]))
+            q = rotmat_to_qvec(Rcw.T)
+            tvec = -Rcw.T @ c
+            rows.append({"frame": r["frame"], "t": r["t"], "video_frame": r["video_frame"],
+                         "registered": bool(exact), "interpolated": not exact,
+                         "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3], "tx": tvec[0], "ty": tvec[1],
+                         "tz": tvec[2], "cx": c[0], "cy": c[1], "cz": c[2]})
+            if gap_start is not None:
+                gaps.append([gap_start, r["frame"]])
+                gap_start = None
+        else:
+            rows.append({"frame": r["frame"], "t": r["t"], "video_frame": r["video_frame"],
+                         "registered": False, "interpolated": False})
+            gap_start = r["frame"] if gap_start is None else gap_start
+    if gap_start is not None:
+        gaps.append([gap_start, records[-1]["frame"] + 1])
+    return pa.Table.from_pylist(rows, schema=TRAJECTORY_SCHEMA), gaps
+
+
+def write_tum(table: pa.Table, path: Path) -> None:
+    """TUM format (``t x y z qx qy qz qw``, camera pose in the world), as ``evo`` reads it."""
+    lines = ["# t x y z qx qy qz qw  (camera-to-world; from COLMAP world-to-camera)"]
+    for r in table.to_pylist():
+        if r["qw"] is None:
+            continue
+        qc = rotmat_to_qvec(qvec_to_rotmat([r["qw"], r["qx"], r["qy"], r["qz"]]).T)
+        lines.append(f"{r['t']:.6f} {r['cx']:.6f} {r['cy']:.6f} {r['cz']:.6f} "
+                     f"{qc[1]:.8f} {qc[2]:.8f} {qc[3]:.8f} {qc[0]:.8f}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def accuracy_against(table: pa.Table, truth: dict) -> dict:
+    """ATE / rotation error of a trajectory table against demo ground truth (by video frame)."""
+    frames = {f["frame"]: f for f in truth["frames"]}
+    est_c, est_R, gt_c, gt_R = [], [], [], []
+    for r in table.to_pylist():
+        if r["qw"] is None or r["video_frame"] not in frames:
+            continue
+        g = frames[r["video_frame"]]
+        est_c.append([r["cx"], r["cy"], r["cz"]])
+        est_R.append(qvec_to_rotmat([r["qw"], r["qx"], r["qy"], r["qz"]]).T)
+        gt_c.append(g["center"])
+        gt_R.append(qvec_to_rotmat(g["qvec"]).T)
+    return trajectory_error(np.array(est_c), est_R, np.array(gt_c), gt_R)
+
+
+def _child_main(spec_path: str) -> int:
+    spec = json.loads(Path(spec_path).read_text())
+    result = run_colmap(Path(spec["image_dir"]), Path(spec["work"]), Preset(**spec["preset"]),
+                        spec["threads"], spec.get("image_names"))
+    tmp = Path(spec["out"] + ".tmp")
+    tmp.write_text(json.dumps(result))
+    os.replace(tmp, spec["out"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main(sys.argv[1]))

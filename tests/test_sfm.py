@@ -1,0 +1,92 @@
+"""The sfm stage on real frames and on rendered clips with ground truth."""
+import json
+from fractions import Fraction
+from pathlib import Path
+
+import cv2
+import pyarrow.parquet as pq
+
+from pipeline.config import RunConfig
+from pipeline.runner import Pipeline
+from stages import default_stages
+from stages.sfm import PRESETS, accuracy_against, reconstruct_images
+from tests.conftest import shared
+
+
+def run_sfm(tmp_path, sources, **sfm):
+    config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(s) for s in sources], workers=1,
+                       stages={"sfm": {"threads": 2, **sfm}})
+    pipe = Pipeline(default_stages(), config)
+    pipe.run(until="sfm", progress=False, log=lambda *a: None)
+    return pipe.current_view("sfm").to_pylist()
+
+
+def test_real_tum_office_frames_all_register():
+    folder = shared("sfm", "tum_fr3_office_superglue_frames", "rgb")
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        result = reconstruct_images(folder, Path(tmp), PRESETS["fast"], threads=2, timeout_s=600)
+    assert result["models"] >= 1 and result["registered"] == 17
+    assert result["suspect_reasons"] == []
+
+
+def test_rendered_flight_registers_every_frame_and_matches_ground_truth(tmp_path, flight):
+    video, truth = flight
+    [row] = run_sfm(tmp_path, [video])
+    assert row["status"] == "ok", row["error_message"]
+    assert row["frames"] == 45 and row["registered"] == row["reconstructed"]
+    assert json.loads(row["frame_gaps"]) == []
+    table = pq.read_table(row["trajectory_path"])
+    assert table.num_rows == 45 and table["qw"].null_count == 0
+    accuracy = accuracy_against(table, truth)
+    assert accuracy["ate_pct"] < 1.0 and accuracy["rot_err_deg"] < 1.0, accuracy
+    tum = Path(row["tum_path"]).read_text().splitlines()
+    assert len(tum) == 46 and len(tum[1].split()) == 8
+    assert (Path(row["model_dir"]) / "images.bin").exists()
+    assert not (tmp_path / "w" / "scratch" / "sfm" / row["row_id"]).exists()  # scratch removed
+    timings = json.loads(row["timings"])
+    assert {"extract_cpu_s", "match_cpu_s", "map_cpu_s"} <= set(timings)
+
+
+def test_paper_preset_runs_the_papers_settings_on_the_same_clip(tmp_path, flight):
+    video, truth = flight
+    [row] = run_sfm(tmp_path, [video], preset="paper")
+    assert row["status"] == "ok" and row["preset"] == "paper"
+    # incremental, unless its result looked wrong and the global mapper's was kept instead
+    cross = json.loads(row["cross_check"])
+    assert row["mapper"] == "incremental" or (row["mapper"] == "global (cross-check)" and cross["first_suspect_reasons"])
+    print("paper mapper:", row["mapper"], cross)
+    assert row["reconstructed"] == 45  # every 15-fps frame, no subsampling
+    accuracy = accuracy_against(pq.read_table(row["trajectory_path"]), truth)
+    assert accuracy["ate_pct"] < 1.0, accuracy
+
+
+def test_a_static_clip_is_a_failed_row_not_a_path(tmp_path):
+    import av
+
+    frames = sorted(shared("sfm", "kimera_micro_euroc_static", "mav0", "cam0", "data").glob("*.png"))
+    video = tmp_path / "static.mp4"
+    with av.open(str(video), "w") as out:
+        stream = out.add_stream("libx264", rate=Fraction(15, 1))
+        first = cv2.imread(str(frames[0]))
+        stream.width, stream.height, stream.pix_fmt = first.shape[1], first.shape[0], "yuv420p"
+        for i, path in enumerate(frames):
+            frame = av.VideoFrame.from_ndarray(cv2.imread(str(path)), format="bgr24")
+            frame.pts = i
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    rows = run_sfm(tmp_path, [video])
+    assert len(rows) == 1
+    [row] = rows
+    assert row["status"] == "failed" and row["error_class"] == "NoReconstruction"
+    assert "static.mp4" in row["clip_id"] or "static" in row["error_message"]
+    assert row["trajectory_path"] is None
+
+
+def test_wall_time_limit_becomes_a_timeout_row(tmp_path, flight):
+    video, _ = flight
+    [row] = run_sfm(tmp_path, [video], timeout_s=0.05)
+    assert row["status"] == "failed" and row["error_class"] == "timeout"
+    assert "0.05 s" in row["error_message"]
