@@ -21,6 +21,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/runner_overhead.py
 	$(BIN)/python bench/shot_split.py
+	$(BIN)/python bench/sfm.py
 
 clean:
 	rm -rf work tests/artifacts .pytest_cache

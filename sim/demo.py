@@ -62,6 +62,31 @@ def build_demo_site(root: Path, videos=DEMO_VIDEOS, log=print) -> Path:
     return site
 
 
+def print_sfm_accuracy(pipe, workdir: Path, site: Path) -> None:
+    """Per SfM clip: registered frames and accuracy against the rendered ground truth."""
+    import pyarrow.parquet as pq
+
+    from manifests.hashing import sha256_file
+    from stages.sfm import accuracy_against
+
+    truths = {}
+    for video in DEMO_VIDEOS:
+        mp4 = site / f"{video.name}.mp4"
+        if mp4.exists():
+            truths[sha256_file(mp4)] = json.loads((workdir / "groundtruth" / f"{video.name}.json").read_text())
+    print("\nSfM against ground truth (ATE after Sim(3) alignment, % of path length):")
+    for row in pipe.current_view("sfm").to_pylist():
+        if row["status"] != "ok":
+            print(f"  {row['clip_id']}: {row['status']} {row['error_class']}: {row['error_message']}")
+            continue
+        truth = truths.get(row["video_sha256"])
+        acc = accuracy_against(pq.read_table(row["trajectory_path"]), truth) if truth else None
+        accuracy = (f"ATE {acc['ate_pct']:.3f} %, rotation error {acc['rot_err_deg']:.2f}°"
+                    if acc else "no ground truth")
+        print(f"  {row['clip_id']}: {row['registered']}/{row['reconstructed']} frames registered "
+              f"({row['preset']}, {row['mapper']}), {accuracy}")
+
+
 def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
     from pipeline.config import RunConfig
     from pipeline.runner import Pipeline
@@ -95,6 +120,7 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
                 what = row.get("clip_id") or row.get("video_id") or row.get("source")
                 why = row["reason"] or (f"{row['error_class']}: {row['error_message']}" if row["error_class"] else "")
                 print(f"  {stage.name:<15} {row['status']:<8} {what}  {why[:110]}")
+        print_sfm_accuracy(pipe, workdir, site)
     print(f"\nInspect: .venv/bin/pipeline status --workdir {config.workdir}\n"
           f"         .venv/bin/pipeline show caption-filter --json --workdir {config.workdir}")
     return 0

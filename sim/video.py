@@ -27,8 +27,8 @@ class DemoVideo:
     shots: list[Shot]
     captions: list[Caption] = field(default_factory=list)
     fps: int = 24
-    width: int = 400
-    height: int = 224  # yuv420p needs even sizes (the paper renders 225 x 400)
+    width: int = 640
+    height: int = 360
     seed: int = 0
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from manifests.hashing import sha256_json
 from pipeline.stage import Context, Result, Stage, fail, ok
 from stages.caption_filter import CaptionFilter
 from stages.geometry import interpolate_poses, qvec_to_rotmat, rotmat_to_qvec, trajectory_error
@@ -47,13 +48,30 @@ class Preset:
     """Reconstruct every n-th 15-fps frame; the rest are interpolated (slerp / linear)."""
     mapper: str  # "incremental" | "global"
     overlap: int
+    """Sequential matching window, in 15-fps frames (so subsampled clips match as far in
+    time as full ones: ⌈overlap / step⌉ neighbours, at least 3)."""
     quadratic_overlap: bool = True
     guided_matching: bool = True
+    global_ba_rounds: int = 3
+    """Global mapper: rounds of bundle adjustment with outlier filtering (COLMAP default 3)."""
+    global_retriangulate: bool = True
+    """Global mapper: re-triangulate and bundle-adjust once more at the end (default on)."""
+    min_frames: int = 30
+    """Subsample no further than this many reconstructed frames (short clips use all)."""
+    focal_prior: float = 1.2
+    """Initial focal length as a multiple of the image width (COLMAP's default 1.2). Drone
+    cameras are ~24 mm-equivalent (≈0.67); a prior near it avoids a wrong-focal basin."""
+
+    def step_for(self, frames: int) -> int:
+        return max(1, min(self.frame_step, frames // self.min_frames))
 
 
 PRESETS = {
     "paper": Preset("paper", 1080, 512, True, True, -1, 1, "incremental", 10),
-    "fast": Preset("fast", 540, 1024, False, False, 0, 2, "global", 10),
+    # Chosen on bench/sfm.py clips (README: "SfM presets"): 360p, 384 plain DoG features,
+    # every 4th frame, unguided matching 20 frames (1.3 s) deep, global mapper.
+    "fast": Preset("fast", 360, 384, False, False, 0, 4, "global", 20, guided_matching=False,
+                   focal_prior=0.7),
 }
 
 # Second round when the first gives no model: COLMAP's defaults in brackets.
@@ -137,9 +155,12 @@ def extract_frames(video: str, start_s: float, end_s: float, fps: float, out_dir
 
 # -- COLMAP (runs in the child process) ---------------------------------------------------
 def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
-               image_names: list[str] | None = None) -> dict:
+               image_names: list[str] | None = None, step: int = 1) -> dict:
     import pycolmap
 
+    # Fixed seeds: the same clip gives the same poses run after run (RANSAC and mappers
+    # draw random samples; COLMAP's default seed is "random").
+    pycolmap.set_random_seed(0)
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
     db.unlink(missing_ok=True)
@@ -154,8 +175,10 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     extraction.sift.estimate_affine_shape = preset.estimate_affine_shape
     extraction.sift.domain_size_pooling = preset.domain_size_pooling
     extraction.sift.first_octave = preset.first_octave
+    reader = pycolmap.ImageReaderOptions()
+    reader.default_focal_length_factor = preset.focal_prior
     pycolmap.extract_features(db, image_dir, image_names=image_names or [],
-                              camera_mode=pycolmap.CameraMode.SINGLE,
+                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
     timings["extract_cpu_s"] = time.process_time() - started
 
@@ -163,25 +186,33 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     matching.num_threads = threads
     matching.guided_matching = preset.guided_matching
     pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = preset.overlap
+    pairing.overlap = max(3, -(-preset.overlap // step))
     pairing.quadratic_overlap = preset.quadratic_overlap
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
     pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
-                              device=pycolmap.Device.cpu)
+                              verification_options=verification, device=pycolmap.Device.cpu)
     timings["match_cpu_s"] = time.process_time() - started - timings["extract_cpu_s"]
 
-    def incremental(relaxed: bool, out: Path):
+    def incremental(relaxed: bool, out: Path, fix_distortion: bool = False):
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = threads
         options.mapper.num_threads = threads
+        options.ba_refine_extra_params = not fix_distortion
+        options.random_seed = options.mapper.random_seed = 0
         if relaxed:
             for key, value in RELAXED.items():
                 setattr(options.mapper, key, value)
         return pycolmap.incremental_mapping(db, image_dir, out, options=options)
 
-    def global_(out: Path):
+    def global_(out: Path, fix_distortion: bool = False):
         options = pycolmap.GlobalPipelineOptions()
         options.num_threads = threads
         options.mapper.num_threads = threads
+        options.mapper.bundle_adjustment.refine_extra_params = not fix_distortion
+        options.random_seed = options.mapper.random_seed = 0
+        options.mapper.ba_num_iterations = preset.global_ba_rounds
+        options.mapper.skip_retriangulation = not preset.global_retriangulate
         return pycolmap.global_mapping(db, image_dir, out, options=options)
 
     out = work / "sparse"
@@ -197,16 +228,34 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         best = max(models.values(), key=lambda r: r.num_reg_images())
         result.update(summarise(best))
         suspect = suspect_reasons(result)
-        if suspect and mapper_used != "global":
-            cross = dict(global_(work / "sparse-check"))
+        if suspect:
+            # Cross-check: map the same matches with the other mapper; keep whichever looks sound.
+            other_name = "incremental" if mapper_used == "global" else "global"
+            cross = dict(incremental(False, work / "sparse-check") if other_name == "incremental"
+                         else global_(work / "sparse-check"))
             if cross:
                 other = max(cross.values(), key=lambda r: r.num_reg_images())
                 check = summarise(other)
-                result["cross_check"] = {"first_mapper": mapper_used, "first_suspect_reasons": suspect,
-                                         "mapper": "global", "registered": check["registered"],
-                                         "suspect_reasons": suspect_reasons(check)}
-                if not check_suspect(check) and check["registered"] >= result["registered"]:
-                    best, result["mapper"] = other, "global (cross-check)"
+                result["cross_check"] = {
+                    "first_mapper": mapper_used, "first_suspect_reasons": suspect,
+                    "mapper": other_name, "registered": check["registered"],
+                    "suspect_reasons": suspect_reasons(check),
+                    "disagreement_pct": pose_disagreement(result["poses"], check["poses"])}
+                if not suspect_reasons(check) and check["registered"] >= 0.9 * result["registered"]:
+                    best, result["mapper"] = other, f"{other_name} (cross-check)"
+                    result.update(check)
+        if suspect_reasons(result) and any("distortion" in r for r in suspect_reasons(result)):
+            # Both mappers bought a wrong focal length with a large k1 (the known basin);
+            # with distortion held at 0 (most drone video is already undistorted) it goes.
+            fixed = dict(global_(work / "sparse-k0", fix_distortion=True) if preset.mapper == "global"
+                         else incremental(round_used == 2, work / "sparse-k0", fix_distortion=True))
+            if fixed:
+                candidate = max(fixed.values(), key=lambda r: r.num_reg_images())
+                check = summarise(candidate)
+                result["distortion_fixed"] = {"registered": check["registered"],
+                                              "suspect_reasons": suspect_reasons(check)}
+                if not suspect_reasons(check) and check["registered"] >= 0.9 * result["registered"]:
+                    best, result["mapper"] = candidate, f"{preset.mapper} (k1 fixed at 0)"
                     result.update(check)
         result["suspect_reasons"] = suspect_reasons(result)
         model_dir = work / "model"
@@ -239,12 +288,27 @@ def summarise(rec) -> dict:
             "focal_px": float(camera.mean_focal_length()), "poses": poses}
 
 
+def pose_disagreement(a: dict, b: dict) -> float | None:
+    """ATE (% of path) between two reconstructions of the same frames, after Sim(3)."""
+    common = sorted(set(a) & set(b))
+    if len(common) < 3:
+        return None
+
+    def centers_rots(poses):
+        Rs = [qvec_to_rotmat(poses[n]["qvec"]) for n in common]
+        return (np.array([-R.T @ np.array(poses[n]["tvec"]) for R, n in zip(Rs, common)]),
+                [R.T for R in Rs])
+
+    (ca, ra), (cb, rb) = centers_rots(a), centers_rots(b)
+    return round(trajectory_error(ca, ra, cb, rb)["ate_pct"], 4)
+
+
 def suspect_reasons(summary: dict) -> list[str]:
     reasons = []
     if summary.get("camera_model") in ("SIMPLE_RADIAL", "RADIAL") and len(summary["camera_params"]) > 3:
         k1 = summary["camera_params"][3]
-        if abs(k1) > 0.25:
-            reasons.append(f"radial distortion k1={k1:.2f} beyond ±0.25")
+        if abs(k1) > 0.15:
+            reasons.append(f"radial distortion k1={k1:.2f} beyond ±0.15")
     ratio = summary["focal_px"] / max(summary["width"], summary["height"])
     if not 0.3 <= ratio <= 3.0:
         reasons.append(f"focal {ratio:.2f}× image size outside [0.3, 3]")
@@ -255,25 +319,34 @@ def suspect_reasons(summary: dict) -> list[str]:
     return reasons
 
 
-def check_suspect(summary: dict) -> bool:
-    return bool(suspect_reasons(summary))
+def _die_with_parent() -> None:
+    """Linux: the COLMAP child gets SIGKILL when its parent dies (kill -9 of a run), so no
+    orphan keeps writing into a scratch folder that the resumed run reuses."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, 9)  # PR_SET_PDEATHSIG, SIGKILL
+    except OSError:
+        pass
 
 
 def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int = 1,
-                       timeout_s: float = 1800.0, image_names: list[str] | None = None) -> dict:
+                       timeout_s: float = 1800.0, image_names: list[str] | None = None,
+                       step: int = 1) -> dict:
     """Run COLMAP on a folder of images in a child process; raises TimeoutError."""
     work.mkdir(parents=True, exist_ok=True)
     spec = work / "spec.json"
     out = work / "result.json"
     out.unlink(missing_ok=True)
     spec.write_text(json.dumps({"image_dir": str(image_dir), "work": str(work), "preset": asdict(preset),
-                                "threads": threads, "image_names": image_names, "out": str(out)}))
+                                "threads": threads, "image_names": image_names, "step": step,
+                                "out": str(out)}))
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     try:
         proc = subprocess.run([sys.executable, "-m", "stages.sfm", str(spec)], env=env,
-                              capture_output=True, text=True, timeout=timeout_s)
+                              capture_output=True, text=True, timeout=timeout_s,
+                              preexec_fn=_die_with_parent)
     except subprocess.TimeoutExpired:
         raise TimeoutError(f"COLMAP did not finish within {timeout_s:g} s") from None
     if proc.returncode != 0 or not out.exists():
@@ -286,7 +359,9 @@ def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int
 class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
-    code_version = "1"
+    # A preset is code: editing one must re-run the clips it made.
+    code_version = "4-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+                                       "relaxed": RELAXED})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
@@ -297,7 +372,8 @@ class Sfm(Stage):
         "frame_gaps": pa.string(), "models": pa.int32(), "round": pa.int32(), "mapper": pa.string(),
         "points": pa.int32(), "reproj_error": pa.float64(), "track_length": pa.float64(),
         "focal_px": pa.float64(), "camera_model": pa.string(), "camera_params": pa.string(),
-        "suspect_reasons": pa.string(), "cross_check": pa.string(), "timings": pa.string(), "model_dir": pa.string(),
+        "suspect_reasons": pa.string(), "cross_check": pa.string(), "distortion_fixed": pa.string(),
+        "timings": pa.string(), "model_dir": pa.string(),
         "trajectory_path": pa.string(), "tum_path": pa.string(),
     }
 
@@ -312,9 +388,11 @@ class Sfm(Stage):
         out_dir = ctx.media_dir(self.name) / key
         shutil.rmtree(scratch, ignore_errors=True)
         started = time.perf_counter()
+        ticks = len(np.arange(row["start_s"], row["end_s"] - 1e-6, 1.0 / params.fps))
+        step = preset.step_for(ticks)
         try:
             records = extract_frames(row["video_path"], row["start_s"], row["end_s"], params.fps,
-                                     scratch / "images", preset.max_height, preset.frame_step)
+                                     scratch / "images", preset.max_height, step)
         except CorruptVideo as exc:
             return fail("CorruptVideo", f"{row['clip_id']}: {exc}")
         decode_s = time.perf_counter() - started
@@ -323,7 +401,7 @@ class Sfm(Stage):
             return fail("NoReconstruction", f"{row['clip_id']}: only {len(names)} frames decoded")
         try:
             result = reconstruct_images(scratch / "images", scratch, preset, params.threads,
-                                        params.timeout_s, names)
+                                        params.timeout_s, names, step)
         except TimeoutError as exc:
             return fail("timeout", f"{row['clip_id']}: {exc}")
         except RuntimeError as exc:
@@ -334,7 +412,7 @@ class Sfm(Stage):
             return fail("NoReconstruction",
                         f"{row['clip_id']}: {'no model' if not result['models'] else f'only {registered} of {len(names)} frames registered'} "
                         f"after {result['round']} round(s) ({result['mapper']})")
-        table, gaps = trajectory_table(records, result["poses"], preset.frame_step)
+        table, gaps = trajectory_table(records, result["poses"], step)
         out_dir.mkdir(parents=True, exist_ok=True)
         import pyarrow.parquet as pq
         pq.write_table(table, out_dir / "trajectory.parquet")
@@ -345,7 +423,7 @@ class Sfm(Stage):
         if not params.keep_scratch:
             shutil.rmtree(scratch, ignore_errors=True)
         timings = {**result["timings"], "decode_s": decode_s}
-        return ok([{**clip, "preset": preset.name, "pycolmap_version": pycolmap.__version__,
+        payload = {**clip, "preset": preset.name, "pycolmap_version": pycolmap.__version__,
                     "frames": len(records), "reconstructed": len(names), "registered": registered,
                     "registered_fraction": round(registered / len(names), 4),
                     "frame_gaps": json.dumps(gaps), "models": result["models"],
@@ -355,9 +433,14 @@ class Sfm(Stage):
                     "camera_params": json.dumps(result["camera_params"]),
                     "suspect_reasons": json.dumps(result["suspect_reasons"]),
                     "cross_check": json.dumps(result.get("cross_check")),
+                    "distortion_fixed": json.dumps(result.get("distortion_fixed")),
                     "timings": json.dumps({k: round(v, 3) for k, v in timings.items()}),
                     "model_dir": str(model_dir), "trajectory_path": str(out_dir / "trajectory.parquet"),
-                    "tum_path": str(out_dir / "trajectory.tum")}])
+                    "tum_path": str(out_dir / "trajectory.tum")}
+        if result["suspect_reasons"]:
+            # kept for review (annotator, calibration), but not passed on as a good path
+            payload.update(status="dropped", reason="suspect reconstruction: " + "; ".join(result["suspect_reasons"]))
+        return ok([payload])
 
 
 def trajectory_table(records: list[dict], poses: dict, step: int) -> tuple[pa.Table, list]:
@@ -427,7 +510,7 @@ def accuracy_against(table: pa.Table, truth: dict) -> dict:
 def _child_main(spec_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
     result = run_colmap(Path(spec["image_dir"]), Path(spec["work"]), Preset(**spec["preset"]),
-                        spec["threads"], spec.get("image_names"))
+                        spec["threads"], spec.get("image_names"), spec.get("step", 1))
     tmp = Path(spec["out"] + ".tmp")
     tmp.write_text(json.dumps(result))
     os.replace(tmp, spec["out"])

@@ -90,3 +90,46 @@ def test_wall_time_limit_becomes_a_timeout_row(tmp_path, flight):
     [row] = run_sfm(tmp_path, [video], timeout_s=0.05)
     assert row["status"] == "failed" and row["error_class"] == "timeout"
     assert "0.05 s" in row["error_message"]
+
+
+def test_kill_9_during_sfm_then_resume_recomputes_nothing_finished(tmp_path, flight):
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    video, _ = flight
+    sources = []
+    for i in range(3):
+        copy = tmp_path / f"flight{i}.mp4"
+        shutil.copy(video, copy)
+        sources.append(str(copy))
+    config = tmp_path / "cfg.toml"
+    config.write_text(f"sources = {json.dumps(sources)}\nworkers = 1\npart_items = 1\n"
+                      "[stages.sfm]\nthreads = 2\n")
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", "--until", "sfm", "--no-progress",
+           "--workdir", str(tmp_path / "w"), "--config", str(config)]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    proc = subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    parts = tmp_path / "w" / "manifests" / "sfm"
+    deadline = time.monotonic() + 300
+    while proc.poll() is None and time.monotonic() < deadline:
+        if parts.exists() and list(parts.glob("*.commit")):
+            break
+        time.sleep(0.05)
+    time.sleep(1.0)  # into the next clip's COLMAP run
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = len(list(parts.glob("*.commit")))
+    assert 1 <= finished < 3
+    resumed = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"sfm              items: {3 - finished} run, {finished} cached" in resumed.stdout
+    rows = Pipeline(default_stages(), RunConfig(workdir=str(tmp_path / "w"), sources=sources,
+                                                stages={"sfm": {"threads": 2}})).current_view("sfm").to_pylist()
+    assert len(rows) == 3 and len({r["row_id"] for r in rows}) == 3
+    assert all(r["status"] == "ok" and r["registered"] == r["reconstructed"] for r in rows)
