@@ -5,6 +5,7 @@ from pathlib import Path
 
 import cv2
 import pyarrow.parquet as pq
+import pytest
 
 from pipeline.config import RunConfig
 from pipeline.runner import Pipeline
@@ -15,7 +16,7 @@ from tests.conftest import shared
 
 def run_sfm(tmp_path, sources, **sfm):
     config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(s) for s in sources], workers=1,
-                       stages={"sfm": {"threads": 2, **sfm}})
+                       stages={"sfm": {"threads": 1, **sfm}})
     pipe = Pipeline(default_stages(), config)
     pipe.run(until="sfm", progress=False, log=lambda *a: None)
     return pipe.current_view("sfm").to_pylist()
@@ -25,7 +26,7 @@ def test_real_tum_office_frames_all_register():
     folder = shared("sfm", "tum_fr3_office_superglue_frames", "rgb")
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
-        result = reconstruct_images(folder, Path(tmp), PRESETS["fast"], threads=2, timeout_s=600)
+        result = reconstruct_images(folder, Path(tmp), PRESETS["fast"], threads=1, timeout_s=600)
     assert result["models"] >= 1 and result["registered"] == 17
     assert result["suspect_reasons"] == []
 
@@ -108,7 +109,7 @@ def test_kill_9_during_sfm_then_resume_recomputes_nothing_finished(tmp_path, fli
         sources.append(str(copy))
     config = tmp_path / "cfg.toml"
     config.write_text(f"sources = {json.dumps(sources)}\nworkers = 1\npart_items = 1\n"
-                      "[stages.sfm]\nthreads = 2\n")
+                      "[stages.sfm]\nthreads = 1\n")
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, "-m", "pipeline.cli", "run", "--until", "sfm", "--no-progress",
            "--workdir", str(tmp_path / "w"), "--config", str(config)]
@@ -130,6 +131,23 @@ def test_kill_9_during_sfm_then_resume_recomputes_nothing_finished(tmp_path, fli
     assert resumed.returncode == 0, resumed.stderr
     assert f"sfm              items: {3 - finished} run, {finished} cached" in resumed.stdout
     rows = Pipeline(default_stages(), RunConfig(workdir=str(tmp_path / "w"), sources=sources,
-                                                stages={"sfm": {"threads": 2}})).current_view("sfm").to_pylist()
+                                                stages={"sfm": {"threads": 1}})).current_view("sfm").to_pylist()
     assert len(rows) == 3 and len({r["row_id"] for r in rows}) == 3
     assert all(r["status"] == "ok" and r["registered"] == r["reconstructed"] for r in rows)
+
+
+def test_trajectory_table_interpolates_subsampled_frames_and_marks_gaps():
+    from stages.sfm import trajectory_table
+
+    records = [{"frame": k, "t": k / 15, "video_frame": 2 * k, "name": f"{k:05d}.jpg",
+                "written": k % 2 == 0 or k == 10} for k in range(11)]
+    # frames 0..10; every 2nd reconstructed; frame 6 failed to register -> 5..7 is a gap
+    poses = {f"{k:05d}.jpg": {"qvec": [1, 0, 0, 0], "tvec": [-float(k), 0, 0]}
+             for k in (0, 2, 4, 8, 10)}
+    table, gaps = trajectory_table(records, poses, step=2)
+    rows = table.to_pylist()
+    assert [r["registered"] for r in rows] == [k in (0, 2, 4, 8, 10) for k in range(11)]
+    assert rows[1]["interpolated"] and rows[1]["cx"] == pytest.approx(1.0)
+    assert rows[3]["cx"] == pytest.approx(3.0)
+    assert gaps == [[5, 8]] and all(rows[k]["qw"] is None for k in (5, 6, 7))
+    assert rows[9]["interpolated"] and rows[9]["cx"] == pytest.approx(9.0)
