@@ -46,10 +46,13 @@ def main() -> int:
     parser.add_argument("--height", type=int, default=540)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--presets", default="paper,fast")
+    parser.add_argument("--only", type=int, nargs="*", help="clip indices to run (default: all)")
     args = parser.parse_args()
     cache = ROOT / "bench" / "cache" / f"sfm-{args.width}x{args.height}"
     videos = []
     for i, shot in enumerate(CLIPS[:args.clips]):
+        if args.only and i not in args.only:
+            continue
         name = f"clip{i}-{shot.kind}"
         if not (cache / f"{name}.mp4").exists():
             started = time.perf_counter()
@@ -64,7 +67,10 @@ def main() -> int:
         for video, truth in videos:
             with tempfile.TemporaryDirectory() as tmp:
                 config = RunConfig(workdir=tmp, sources=[str(video)], workers=1,
-                                   stages={"sfm": {"preset": preset, "threads": args.threads}})
+                                   # min_registered 0: a partial model is still measured
+                                   # (its registered count is reported beside its ATE)
+                                   stages={"sfm": {"preset": preset, "threads": args.threads,
+                                                   "min_registered": 0.0}})
                 pipe = Pipeline(default_stages(), config)
                 pipe.run(until="caption-filter", progress=False, log=lambda *a: None)
                 cpu0, wall0 = cpu_seconds(), time.perf_counter()
@@ -73,9 +79,9 @@ def main() -> int:
                 for row in pipe.current_view("sfm").to_pylist():
                     entry = {"clip": f"{video.stem}:{row['start_s']:.1f}-{row['end_s']:.1f}",
                              "status": row["status"], "cpu_s": round(cpu, 1), "wall_s": round(wall, 1)}
-                    if row["status"] == "ok":
+                    if row["trajectory_path"]:  # ok, or dropped as suspect (still measured)
                         acc = accuracy_against(pq.read_table(row["trajectory_path"]), truth)
-                        entry.update(registered=row["registered"], reconstructed=row["reconstructed"],
+                        entry.update(reason=row["reason"], registered=row["registered"], reconstructed=row["reconstructed"],
                                      mapper=row["mapper"], ate_pct=round(acc["ate_pct"], 4),
                                      rot_err_deg=round(acc["rot_err_deg"], 3),
                                      suspect=json.loads(row["suspect_reasons"]),
@@ -100,7 +106,7 @@ def main() -> int:
         print(f"CPU-s paper {total('paper', 'cpu_s'):.0f} vs fast {total('fast', 'cpu_s'):.0f}: "
               f"{summary['cpu_ratio_paper_over_fast']}x (target 10x); worst ATE % paper "
               f"{summary['worst_ate_pct']['paper']}, fast {summary['worst_ate_pct']['fast']}")
-    out = ROOT / "bench" / "results" / "sfm.json"
+    out = ROOT / "bench" / "results" / ("sfm.json" if not args.only else f"sfm-only-{'-'.join(map(str, args.only))}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1))
     return 0

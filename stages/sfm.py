@@ -10,8 +10,10 @@ mapper with relaxed thresholds (``RELAXED``).
 Presets (``PRESETS``): ``paper`` is the paper's configuration; ``fast`` (default) is what
 measured as accurate for far less CPU (see README, bench/sfm.py). A reconstruction that
 registers every frame can still be wrong (seen: focal 40 % off, k1 ≈ 0.5, a bent path);
-``suspect_reasons`` flags the signs, and a suspect incremental result is cross-checked by
-the global mapper on the same matches.
+``suspect_reasons`` flags the signs, a suspect result is cross-checked by the other mapper
+on the same matches, and one still suspect is a ``dropped`` row that keeps its files for
+review. (Re-mapping with k1 held at 0 was tried as a third step: twice it gave a wrong path
+that no check flagged, so it is not done.)
 """
 from __future__ import annotations
 
@@ -194,22 +196,20 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                               verification_options=verification, device=pycolmap.Device.cpu)
     timings["match_cpu_s"] = time.process_time() - started - timings["extract_cpu_s"]
 
-    def incremental(relaxed: bool, out: Path, fix_distortion: bool = False):
+    def incremental(relaxed: bool, out: Path):
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = threads
         options.mapper.num_threads = threads
-        options.ba_refine_extra_params = not fix_distortion
         options.random_seed = options.mapper.random_seed = 0
         if relaxed:
             for key, value in RELAXED.items():
                 setattr(options.mapper, key, value)
         return pycolmap.incremental_mapping(db, image_dir, out, options=options)
 
-    def global_(out: Path, fix_distortion: bool = False):
+    def global_(out: Path):
         options = pycolmap.GlobalPipelineOptions()
         options.num_threads = threads
         options.mapper.num_threads = threads
-        options.mapper.bundle_adjustment.refine_extra_params = not fix_distortion
         options.random_seed = options.mapper.random_seed = 0
         options.mapper.ba_num_iterations = preset.global_ba_rounds
         options.mapper.skip_retriangulation = not preset.global_retriangulate
@@ -243,19 +243,6 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                     "disagreement_pct": pose_disagreement(result["poses"], check["poses"])}
                 if not suspect_reasons(check) and check["registered"] >= 0.9 * result["registered"]:
                     best, result["mapper"] = other, f"{other_name} (cross-check)"
-                    result.update(check)
-        if suspect_reasons(result) and any("distortion" in r for r in suspect_reasons(result)):
-            # Both mappers bought a wrong focal length with a large k1 (the known basin);
-            # with distortion held at 0 (most drone video is already undistorted) it goes.
-            fixed = dict(global_(work / "sparse-k0", fix_distortion=True) if preset.mapper == "global"
-                         else incremental(round_used == 2, work / "sparse-k0", fix_distortion=True))
-            if fixed:
-                candidate = max(fixed.values(), key=lambda r: r.num_reg_images())
-                check = summarise(candidate)
-                result["distortion_fixed"] = {"registered": check["registered"],
-                                              "suspect_reasons": suspect_reasons(check)}
-                if not suspect_reasons(check) and check["registered"] >= 0.9 * result["registered"]:
-                    best, result["mapper"] = candidate, f"{preset.mapper} (k1 fixed at 0)"
                     result.update(check)
         result["suspect_reasons"] = suspect_reasons(result)
         model_dir = work / "model"
@@ -360,7 +347,7 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset is code: editing one must re-run the clips it made.
-    code_version = "4-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+    code_version = "5-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
                                        "relaxed": RELAXED})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
@@ -372,8 +359,7 @@ class Sfm(Stage):
         "frame_gaps": pa.string(), "models": pa.int32(), "round": pa.int32(), "mapper": pa.string(),
         "points": pa.int32(), "reproj_error": pa.float64(), "track_length": pa.float64(),
         "focal_px": pa.float64(), "camera_model": pa.string(), "camera_params": pa.string(),
-        "suspect_reasons": pa.string(), "cross_check": pa.string(), "distortion_fixed": pa.string(),
-        "timings": pa.string(), "model_dir": pa.string(),
+        "suspect_reasons": pa.string(), "cross_check": pa.string(), "timings": pa.string(), "model_dir": pa.string(),
         "trajectory_path": pa.string(), "tum_path": pa.string(),
     }
 
@@ -433,7 +419,6 @@ class Sfm(Stage):
                     "camera_params": json.dumps(result["camera_params"]),
                     "suspect_reasons": json.dumps(result["suspect_reasons"]),
                     "cross_check": json.dumps(result.get("cross_check")),
-                    "distortion_fixed": json.dumps(result.get("distortion_fixed")),
                     "timings": json.dumps({k: round(v, 3) for k, v in timings.items()}),
                     "model_dir": str(model_dir), "trajectory_path": str(out_dir / "trajectory.parquet"),
                     "tum_path": str(out_dir / "trajectory.tum")}
