@@ -122,5 +122,5 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
                 print(f"  {stage.name:<15} {row['status']:<8} {what}  {why[:110]}")
         print_sfm_accuracy(pipe, workdir, site)
     print(f"\nInspect: .venv/bin/pipeline status --workdir {config.workdir}\n"
-          f"         .venv/bin/pipeline show caption-filter --json --workdir {config.workdir}")
+          f"         .venv/bin/pipeline show sfm --json --workdir {config.workdir}")
     return 0
