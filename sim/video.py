@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.paths import Shot, rotmat_to_qvec, shot_poses
+from sim.paths import Shot, shot_poses
+from stages.geometry import rotmat_to_qvec
 from sim.world import Camera, Renderer, Terrain
 
 
