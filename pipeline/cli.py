@@ -8,7 +8,14 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from pipeline.config import RunConfig, apply_overrides, field_docs, load_config, params_help
+from pipeline.config import (
+    RunConfig,
+    apply_overrides,
+    build_params,
+    field_docs,
+    load_config,
+    params_help,
+)
 from pipeline.lock import RunLock
 
 
@@ -81,6 +88,22 @@ def build_parser() -> argparse.ArgumentParser:
     unlock.add_argument("--workdir", default="work")
 
     sub.add_parser("params", help="every stage parameter with its default and meaning")
+
+    score = sub.add_parser("score-trajectory", help="score one camera path with the ukf-threshold rules; prints JSON")
+    score.add_argument("file", help="TUM text (t x y z qx qy qz qw, camera-to-world) or a COLMAP model folder")
+    score.add_argument("--fps", type=float, default=15.0,
+                       help="frame rate of a COLMAP model's images (TUM files carry their own times)")
+    score.add_argument("--workdir", help="use this workdir's calibrated threshold")
+    score.add_argument("--set", action="append", default=[], metavar="ukf-threshold.FIELD=VALUE",
+                       help="override a ukf-threshold parameter (e.g. ukf-threshold.threshold=0.3)")
+
+    calib = sub.add_parser("calibrate", help="choose the ukf-threshold threshold from labeled reconstructions")
+    _add_common(calib)
+    calib.add_argument("--labels", required=True, help="labels Parquet (the annotator's, see README)")
+    calib.add_argument("--out", help="folder for calibration.png and calibration-report.json "
+                                     "(default WORKDIR/calibration)")
+    calib.add_argument("--no-apply", action="store_true",
+                       help="report only; do not set the threshold for the next run")
 
     demo = sub.add_parser("demo", help="render demo drone videos, serve them on 127.0.0.1, run the pipeline")
     demo.add_argument("--workdir", default="work/demo")
@@ -189,7 +212,30 @@ def cmd_show(args) -> int:
     durations = [r["duration_s"] for r in rows if r["status"] == "ok" and r.get("duration_s")]
     if durations:
         print(f"  ok duration: total {sum(durations) / 3600:.3f} h, mean {sum(durations) / len(durations):.2f} s")
+    if args.stage == "normalize":
+        print_dataset_statistics(pipe)
     return 0
+
+
+def print_dataset_statistics(pipe) -> None:
+    from stages.dataset import stage_hours
+
+    print("hours down the pipeline (the paper's Table 3):")
+    for label, items, hours in stage_hours(pipe):
+        print(f"  {label:<18} {items:>8} items  {hours:10.4f} h")
+    stats_path = pipe.workdir / "dataset" / "stats.json"
+    if stats_path.exists():
+        stats = json.loads(stats_path.read_text())
+        print(f"dataset {pipe.workdir / 'dataset'}: {stats['trajectories']} trajectories from "
+              f"{stats['videos']} videos, {stats['hours']:.4f} h, {stats['frames']} frames, "
+              f"{stats['images']} images, {stats['fpv']} FPV")
+        for key in ("speed_per_frame", "angular_speed_deg_per_frame", "max_speed_ratio", "ukf_score", "duration_s"):
+            q = stats.get(key) or {}
+            if q:
+                print(f"  {key:<28} " + "  ".join(f"{k} {v:.3f}" for k, v in q.items()))
+        if "motion_mean" in stats:
+            print("  motion mean " + " ".join(f"{c}={m:+.4f}" for c, m in zip(stats["motion_columns"], stats["motion_mean"])))
+            print("  motion std  " + " ".join(f"{c}={m:.4f}" for c, m in zip(stats["motion_columns"], stats["motion_std"])))
 
 
 def _fmt(value):
@@ -220,8 +266,77 @@ def cmd_demo(args) -> int:
     return run_demo(Path(args.workdir), workers=args.workers, executor=args.executor)
 
 
+def cmd_score_trajectory(args) -> int:
+    import numpy as np
+
+    from stages.motion import read_colmap_model, read_tum, resample
+    from stages.ukf_threshold import UkfThresholdParams, evaluate_path
+
+    config = RunConfig(workdir=args.workdir or "work")
+    apply_overrides(config, args.set)
+    stray = set(config.stages) - {"ukf-threshold"}
+    if stray:
+        raise ValueError(f"--set here takes ukf-threshold.FIELD=VALUE, got stage(s) {sorted(stray)}")
+    params = _pipeline(config).params(_stage("ukf-threshold")) if args.workdir else \
+        build_params(UkfThresholdParams, config.stages.get("ukf-threshold", {}), "ukf-threshold")
+    path = Path(args.file)
+    if path.is_dir():
+        times, centers, quats = read_colmap_model(path, args.fps)
+    elif path.is_file():
+        times, centers, quats = read_tum(path)
+    else:
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    times, centers, quats = resample(times, centers, quats, 15.0)
+    result = evaluate_path(centers, quats, params)
+    result = {"file": str(path), "input_poses": int(len(np.asarray(times))), **result,
+              "threshold": params.threshold}
+    print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in result.items()}))
+    return 0
+
+
+def _stage(name: str):
+    return next(s for s in _stages() if s.name == name)
+
+
+def cmd_calibrate(args) -> int:
+    from manifests.store import atomic_write_bytes
+    from stages.calibration import calibrate
+
+    pipe = _pipeline(_config(args))
+    labels = Path(args.labels)
+    if not labels.is_file():
+        raise FileNotFoundError(f"{labels}: no labels file")
+    stage = pipe.by_name["ukf-threshold"]
+    current = pipe.params(stage).threshold
+    scores = {}
+    if (pipe.workdir / "manifests" / stage.name).exists():
+        view = pipe.current_view(stage.name)
+        scores = {r["input_id"]: r["ukf_score"] for r in
+                  view.select(["input_id", "ukf_score"]).to_pylist() if r["ukf_score"] is not None}
+    out = Path(args.out) if args.out else pipe.workdir / "calibration"
+    report = calibrate(labels, scores, out, current)
+    print(f"labels: {report['labeled']} reconstructions ({report['correct']} correct, "
+          f"{report['incorrect']} incorrect, {len(report['unscored'])} without a score)")
+    print(f"AUC {report['auc']:.3f}; threshold {report['threshold']:.4f} (was {current}): "
+          f"precision {report['precision']:.3f}, recall {report['recall']:.3f}, "
+          f"incorrect rejected {report['incorrect_rejected']:.3f}")
+    print(f"plot: {report['plot']}\nreport: {out / 'calibration-report.json'}")
+    if not args.no_apply:
+        pipe.workdir.mkdir(parents=True, exist_ok=True)
+        doc = {"stages": {stage.name: {"threshold": report["threshold"]}},
+               "labels": str(labels.resolve()), "auc": report["auc"]}
+        atomic_write_bytes(pipe.workdir / pipe.CALIBRATION, json.dumps(doc, indent=1).encode())
+        explicit = pipe.config.stages.get(stage.name, {}).get("threshold")
+        note = (f" (but your config/--set gives threshold={explicit}, which wins)"
+                if explicit is not None else "")
+        print(f"set {stage.name}.threshold = {report['threshold']:.4f} for the next run of "
+              f"{pipe.workdir}{note}: ukf-threshold and normalize re-run, nothing upstream")
+    return 0
+
+
 COMMANDS = {"run": cmd_run, "status": cmd_status, "show": cmd_show, "unlock": cmd_unlock,
-            "params": cmd_params, "demo": cmd_demo}
+            "params": cmd_params, "demo": cmd_demo, "score-trajectory": cmd_score_trajectory,
+            "calibrate": cmd_calibrate}
 
 if __name__ == "__main__":
     sys.exit(main())

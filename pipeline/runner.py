@@ -74,8 +74,17 @@ class Pipeline:
             self._stores[name] = ManifestStore(self.workdir / "manifests" / name, stage.columns)
         return self._stores[name]
 
+    CALIBRATION = "calibration.json"
+
+    def calibrated(self) -> dict[str, dict]:
+        """Stage params that `pipeline calibrate` chose for this workdir."""
+        path = self.workdir / self.CALIBRATION
+        return json.loads(path.read_text()).get("stages", {}) if path.exists() else {}
+
     def params(self, stage: Stage):
-        return build_params(stage.Params, self.config.stages.get(stage.name, {}), stage.name)
+        # calibration replaces defaults; an explicit config or --set value still wins
+        overrides = {**self.calibrated().get(stage.name, {}), **self.config.stages.get(stage.name, {})}
+        return build_params(stage.Params, overrides, stage.name)
 
     def keyer(self, stage: Stage) -> ItemKeyer:
         return ItemKeyer(stage.name, stage.code_version, params_dict(self.params(stage)),
@@ -188,6 +197,7 @@ class Pipeline:
                     if not run_it:
                         continue
                     view = views[stage.name]
+                    stage.finalize(view, plan.params, self.workdir, log=log)
                     summary.statuses.update(view["status"].to_pylist())
                     summary.reasons.update(r for r in view["reason"].to_pylist() if r)
                     summary.errors.update(

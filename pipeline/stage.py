@@ -84,6 +84,9 @@ class Stage:
     def process(self, row: dict, params: Any, ctx: Context) -> Result:
         raise NotImplementedError
 
+    def finalize(self, view: pa.Table, params: Any, workdir: Path, log=print) -> None:
+        """Called after the stage ran, with its current rows (e.g. to export a dataset)."""
+
     def library_versions(self) -> dict[str, str]:
         return {name: library_version(name) for name in self.libraries}
 

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 def default_stages():
     from stages.caption_filter import CaptionFilter
+    from stages.normalize import Normalize
     from stages.scrape import Scrape
     from stages.sfm import Sfm
     from stages.shot_split import ShotSplit
+    from stages.ukf_threshold import UkfThreshold
 
-    return [Scrape(), ShotSplit(), CaptionFilter(), Sfm()]
+    return [Scrape(), ShotSplit(), CaptionFilter(), Sfm(), UkfThreshold(), Normalize()]

@@ -44,3 +44,38 @@ def probe_video(path: str) -> VideoInfo:
         raise
     except (av.error.FFmpegError, StopIteration, UnicodeDecodeError) as exc:
         raise CorruptVideo(f"{path}: cannot be decoded ({type(exc).__name__}: {exc})") from None
+
+
+def frames_at(path: str, times: list[float]) -> list:
+    """BGR images of the frames shown at ``times`` (sorted, seconds): one seek to the
+    first, then one decode pass; each time takes the first frame within half a frame."""
+    import numpy as np  # noqa: F401  (to_ndarray needs it)
+
+    out = []
+    if not times:
+        return out
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            tb = float(stream.time_base)
+            rate = float(stream.average_rate or 30)
+            container.seek(int(times[0] / tb) + (stream.start_time or 0), stream=stream,
+                           backward=True, any_frame=False)
+            k, last = 0, None
+            for frame in container.decode(stream):
+                t = float(frame.pts * tb)
+                while k < len(times) and t >= times[k] - 0.5 / rate:
+                    out.append(frame.to_ndarray(format="bgr24"))
+                    k += 1
+                last = frame
+                if k >= len(times):
+                    break
+            while k < len(times) and last is not None:  # past the end: hold the last frame
+                out.append(last.to_ndarray(format="bgr24"))
+                k += 1
+    except av.error.FFmpegError as exc:
+        raise CorruptVideo(f"{path}: cannot be decoded ({exc})") from None
+    if len(out) < len(times):
+        raise CorruptVideo(f"{path}: no frame at {times[len(out)]:.3f} s")
+    return out

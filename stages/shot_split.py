@@ -19,7 +19,7 @@ import pyarrow as pa
 from pipeline.stage import Context, Result, Stage, fail, ok
 from stages.media import CorruptVideo
 
-CARRIED = ("video_id", "video_path", "video_sha256", "captions_path", "captions_sha256",
+CARRIED = ("video_id", "title", "video_path", "video_sha256", "captions_path", "captions_sha256",
            "captions_kind", "width", "height")
 
 
@@ -123,7 +123,7 @@ def clip_bounds(shots: Shots, min_clip_s: float, max_clip_s: float):
 class ShotSplit(Stage):
     name = "shot-split"
     upstream = "scrape"
-    code_version = "1"
+    code_version = "2"  # 2: carries the video title (normalize reads FPV from it)
     Params = ShotSplitParams
     libraries = ("scenedetect-headless", "av", "opencv-python-headless")
     columns = {
