@@ -139,6 +139,7 @@ def resample(times: np.ndarray, centers: np.ndarray, quats: np.ndarray, fps: flo
     a, b = max(zip(bounds[:-1], bounds[1:]), key=lambda ab: times[ab[1] - 1] - times[ab[0]])
     times, centers, quats = times[a:b], np.asarray(centers)[a:b], np.asarray(quats)[a:b]
     ticks = times[0] + np.arange(int(np.floor((times[-1] - times[0]) * fps + 1e-9)) + 1) / fps
+    ticks = np.minimum(ticks, times[-1])  # k/fps may overshoot the last time by an ulp
     c = np.stack([np.interp(ticks, times, centers[:, k]) for k in range(3)], 1)
     xyzw = Slerp(times, Rotation.from_quat(normalise(quats)[:, [1, 2, 3, 0]]))(ticks).as_quat()
     return ticks, c, sign_continuous(xyzw[:, [3, 0, 1, 2]])

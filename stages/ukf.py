@@ -39,13 +39,20 @@ Q_SLICE = slice(3, 7)
 
 
 # -- quaternion helpers on (..., 4) arrays, (w, x, y, z) --------------------------------
+# Hamilton product as one bilinear map: (a ⊗ b)_i = Σ_jk a_j b_k HAMILTON[j, k, i]
+HAMILTON = np.zeros((4, 4, 4))
+for _j, _k, _i, _sign in [(0, 0, 0, 1), (1, 1, 0, -1), (2, 2, 0, -1), (3, 3, 0, -1),
+                          (0, 1, 1, 1), (1, 0, 1, 1), (2, 3, 1, 1), (3, 2, 1, -1),
+                          (0, 2, 2, 1), (1, 3, 2, -1), (2, 0, 2, 1), (3, 1, 2, 1),
+                          (0, 3, 3, 1), (1, 2, 3, 1), (2, 1, 3, -1), (3, 0, 3, 1)]:
+    HAMILTON[_j, _k, _i] = _sign
+HAMILTON_16 = HAMILTON.reshape(16, 4)
+
+
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], -1)
+    a, b = np.broadcast_arrays(np.asarray(a, float), np.asarray(b, float))
+    outer = a[..., :, None] * b[..., None, :]
+    return outer.reshape(*outer.shape[:-2], 16) @ HAMILTON_16
 
 
 def qconj(q: np.ndarray) -> np.ndarray:
@@ -55,10 +62,9 @@ def qconj(q: np.ndarray) -> np.ndarray:
 def qexp(rotvec: np.ndarray) -> np.ndarray:
     """Axis-angle vector → unit quaternion."""
     angle = np.sqrt((rotvec * rotvec).sum(-1, keepdims=True))
-    half = 0.5 * angle
-    # sin(θ/2)/θ → 1/2 as θ → 0
-    k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
-    return np.concatenate([np.cos(half), k * rotvec], -1)
+    # sin(θ/2)/θ; at θ = 0 the vector part is 0 whatever the factor
+    k = np.sin(0.5 * angle) / np.maximum(angle, 1e-300)
+    return np.concatenate([np.cos(0.5 * angle), k * rotvec], -1)
 
 
 def qlog(q: np.ndarray) -> np.ndarray:
@@ -133,12 +139,26 @@ def state_mean(sigmas, Wm):
 
 def unscented_transform_many(sigmas, Wm, Wc, noise_cov=None, mean_fn=None, residual_fn=None):
     """filterpy's ``unscented_transform`` with the mean and residual done on whole arrays."""
-    x = mean_many(sigmas, Wm)
-    D = residual_many(sigmas, x)
+    x, P, _ = _transform(sigmas, Wm, Wc, noise_cov)
+    return x, P
+
+
+def _transform(sigmas, Wm, Wc, noise_cov=None):
+    """Mean, covariance and residuals of a sigma set. Quaternions are first aligned to the
+    first point's hemisphere; the mean then lies in it too, so residuals are differences
+    (the same numbers as ``mean_many`` then ``residual_many``)."""
+    q = sigmas[:, Q_SLICE]
+    dots = q @ q[0]
+    if dots.min() < 0:
+        sigmas = sigmas.copy()
+        sigmas[:, Q_SLICE] *= np.where(dots < 0, -1.0, 1.0)[:, None]
+    x = Wm @ sigmas
+    x[Q_SLICE] = normalise(x[Q_SLICE])
+    D = sigmas - x
     P = (D.T * Wc) @ D
     if noise_cov is not None:
         P = P + noise_cov
-    return x, P
+    return x, P, D
 
 
 def robust_sqrt(M: np.ndarray) -> np.ndarray:
@@ -230,17 +250,15 @@ def _filter_and_smooth_arrays(ukf: UnscentedKalmanFilter, zs: np.ndarray, Xs, Ps
     x, P = ukf.x.copy(), ukf.P.copy()
     for k in range(1, n):
         sigmas = points.sigma_points(x, P)
-        sigmas_f = fx_many(sigmas, 1.0)
-        xb, Pb = unscented_transform_many(sigmas_f, Wm, Wc, Q)
-        Pxb = (residual_many(sigmas, x).T * Wc) @ residual_many(sigmas_f, xb)
-        gains[k - 1] = _right_divide(Pxb, Pb)
+        xb, Pb, Db = _transform(fx_many(sigmas, 1.0), Wm, Wc, Q)
+        # sigma points are x ± U with |U| ≪ 1: their quaternions never leave x's hemisphere,
+        # so their residual is a plain difference
+        gains[k - 1] = _right_divide(((sigmas - x).T * Wc) @ Db, Pb)
         priors[k] = (xb, Pb)
         x, P = xb, Pb
         sigmas_f = points.sigma_points(x, P)  # filterpy redraws the prior's points
-        sigmas_h = sigmas_f[:, :DIM_Z]
-        zp, S = unscented_transform_many(sigmas_h, Wm, Wc, R)
-        Pxz = (residual_many(sigmas_f, x).T * Wc) @ residual_many(sigmas_h, zp)
-        K = _right_divide(Pxz, S)
+        zp, S, Dz = _transform(sigmas_f[:, :DIM_Z], Wm, Wc, R)
+        K = _right_divide(((sigmas_f - x).T * Wc) @ Dz, S)
         x = x + K @ residual(zs[k], zp)
         P = P - K @ S @ K.T
         x[Q_SLICE] = normalise(x[Q_SLICE])
