@@ -97,6 +97,17 @@ def build_parser() -> argparse.ArgumentParser:
     score.add_argument("--set", action="append", default=[], metavar="ukf-threshold.FIELD=VALUE",
                        help="override a ukf-threshold parameter (e.g. ukf-threshold.threshold=0.3)")
 
+    ann = sub.add_parser("annotate", help="web tool: label reconstructions (video beside its camera path)")
+    _add_common(ann)
+    ann.add_argument("--sample", type=int, default=200, help="reconstructions to queue (unlabeled ones)")
+    ann.add_argument("--strata", default="ukf_score", help="column to stratify the sample by")
+    ann.add_argument("--port", type=int, default=8765, help="port (0: any free one)")
+    ann.add_argument("--host", default="127.0.0.1",
+                     help="address to bind; anything but loopback requires the printed access token")
+    ann.add_argument("--annotator", default=None, help="your name, stored with each label (default: $USER)")
+    ann.add_argument("--labels", help="labels Parquet to append to (default WORKDIR/labels.parquet)")
+    ann.add_argument("--seed", type=int, default=0, help="sampling seed")
+
     calib = sub.add_parser("calibrate", help="choose the ukf-threshold threshold from labeled reconstructions")
     _add_common(calib)
     calib.add_argument("--labels", required=True, help="labels Parquet (the annotator's, see README)")
@@ -298,6 +309,21 @@ def _stage(name: str):
     return next(s for s in _stages() if s.name == name)
 
 
+def cmd_annotate(args) -> int:
+    import functools
+    import getpass
+
+    from annotator.server import build_session, serve
+
+    pipe = _pipeline(_config(args))
+    labels = Path(args.labels) if args.labels else pipe.workdir / "labels.parquet"
+    params = pipe.params(pipe.by_name["ukf-threshold"])
+    session = build_session(pipe.workdir, labels, args.annotator or getpass.getuser(), args.sample,
+                            args.strata, args.host, params, args.seed)
+    serve(session, args.host, args.port, log=functools.partial(print, flush=True))
+    return 0
+
+
 def cmd_calibrate(args) -> int:
     from manifests.store import atomic_write_bytes
     from stages.calibration import calibrate
@@ -308,11 +334,11 @@ def cmd_calibrate(args) -> int:
         raise FileNotFoundError(f"{labels}: no labels file")
     stage = pipe.by_name["ukf-threshold"]
     current = pipe.params(stage).threshold
-    scores = {}
-    if (pipe.workdir / "manifests" / stage.name).exists():
-        view = pipe.current_view(stage.name)
-        scores = {r["input_id"]: r["ukf_score"] for r in
-                  view.select(["input_id", "ukf_score"]).to_pylist() if r["ukf_score"] is not None}
+    # every scored reconstruction this workdir has seen (a score does not depend on the
+    # threshold), newest first wins
+    rows = pipe.store(stage.name).read().select(["input_id", "ukf_score", "finished_at"]).to_pylist()
+    scores = {r["input_id"]: r["ukf_score"] for r in sorted(rows, key=lambda r: r["finished_at"] or "")
+              if r["ukf_score"] is not None}
     out = Path(args.out) if args.out else pipe.workdir / "calibration"
     report = calibrate(labels, scores, out, current)
     print(f"labels: {report['labeled']} reconstructions ({report['correct']} correct, "
@@ -336,7 +362,7 @@ def cmd_calibrate(args) -> int:
 
 COMMANDS = {"run": cmd_run, "status": cmd_status, "show": cmd_show, "unlock": cmd_unlock,
             "params": cmd_params, "demo": cmd_demo, "score-trajectory": cmd_score_trajectory,
-            "calibrate": cmd_calibrate}
+            "calibrate": cmd_calibrate, "annotate": cmd_annotate}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -121,6 +121,18 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
                 why = row["reason"] or (f"{row['error_class']}: {row['error_message']}" if row["error_class"] else "")
                 print(f"  {stage.name:<15} {row['status']:<8} {what}  {why[:110]}")
         print_sfm_accuracy(pipe, workdir, site)
-    print(f"\nInspect: .venv/bin/pipeline status --workdir {config.workdir}\n"
-          f"         .venv/bin/pipeline show sfm --json --workdir {config.workdir}")
+        print("\nFinal manifest (ukf-threshold → normalize):")
+        for row in pipe.current_view("ukf-threshold").to_pylist():
+            score = f"{row['ukf_score']:.3f}" if row["ukf_score"] is not None else "-"
+            print(f"  {row['clip_id']}: UKF score {score} → {row['status']} {row['reason'] or ''}")
+        from pipeline.cli import print_dataset_statistics
+        print_dataset_statistics(pipe)
+    w = config.workdir
+    print(f"\nInspect: .venv/bin/pipeline status --workdir {w}\n"
+          f"         .venv/bin/pipeline show normalize --workdir {w}\n"
+          f"         .venv/bin/pipeline show sfm --json --workdir {w}\n"
+          f"Training reads {w}/dataset/ (README: Final manifest).\n"
+          f"Label:     .venv/bin/pipeline annotate --workdir {w}   (then open the printed URL; "
+          f"labels go to {w}/labels.parquet)\n"
+          f"Calibrate: .venv/bin/pipeline calibrate --labels {w}/labels.parquet --workdir {w}")
     return 0
