@@ -92,12 +92,19 @@ def test_label_three_clips_with_the_keyboard_in_chromium_then_reload(three_clips
             page.wait_for_selector("body[data-ready='1']", timeout=30_000)
             total = int(page.get_attribute("#progress", "data-total"))
             assert total >= 3
-            # play: the video advances inside the clip and the highlighted camera follows it
-            start = page.evaluate("document.getElementById('video').currentTime")
+            # the clip plays by itself, inside its time range, and the highlighted camera follows
+            video = "document.getElementById('video')"
+            page.wait_for_function(f"!{video}.paused && {video}.currentTime > 0.5", timeout=15_000)
             first_frame = page.get_attribute("body", "data-frame")
-            page.keyboard.press(" ")
-            page.wait_for_function("document.getElementById('video').currentTime > %f + 0.5" % start, timeout=15_000)
             page.wait_for_function(f"document.body.dataset.frame !== '{first_frame}'", timeout=5_000)
+            page.keyboard.press(" ")  # space pauses
+            page.wait_for_function(f"{video}.paused", timeout=5_000)
+            paused_at = page.evaluate(f"{video}.currentTime")
+            page.keyboard.press(" ")  # and plays again
+            page.wait_for_function(f"{video}.currentTime > {paused_at} + 0.3", timeout=10_000)
+            item = page.evaluate("fetch('/api/item/' + document.body.dataset.item).then(r => r.json())")
+            t = page.evaluate(f"{video}.currentTime")
+            assert item["start_s"] - 0.1 <= t <= item["end_s"] + 0.1  # only the clip's range
             page.keyboard.press(" ")
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "annotator.png"))  # video beside its path

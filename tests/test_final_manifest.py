@@ -122,9 +122,18 @@ def test_calibrate_picks_a_threshold_and_the_rerun_touches_only_the_filter(finis
     pipe, _ = finished
     [ukf] = pipe.current_view("ukf-threshold").to_pylist()
     rows = labeled_set(np.random.default_rng(3))
-    # the pipeline's own reconstruction, labeled without a score: looked up in the manifest
+    # the pipeline's own reconstruction of the rendered flight, labeled without a score
+    # (looked up in the manifest), and the same path with known corruptions
     rows.append({"reconstruction_id": ukf["input_id"], "label": "correct", "annotator": "test",
                  "labeled_at": "2026-12-13T10:01:00+00:00", "ukf_score": None})
+    from stages.ukf_threshold import load_segment, uniform_path
+    _, centers, quats = uniform_path(*load_segment(ukf["trajectory_path"]))
+    rng = np.random.default_rng(11)
+    for k, bad in enumerate([inject_jump(centers, rng, size=1.0), inject_jump(centers, rng, size=2.0, length=3),
+                             inject_noise(centers, rng, sigma=0.4)]):
+        rows.append({"reconstruction_id": f"{ukf['input_id']}+corrupt{k}", "label": "incorrect",
+                     "annotator": "test", "labeled_at": "2026-12-13T10:02:00+00:00",
+                     "ukf_score": evaluate_path(bad, quats, UkfThresholdParams())["score"]})
     labels = tmp_path / "labels.parquet"
     pq.write_table(pa.Table.from_pylist(rows), labels)
     out = cli("calibrate", "--labels", labels, "--workdir", pipe.workdir).stdout

@@ -163,7 +163,9 @@ async function show(index) {
   document.body.dataset.item = item.id;
   $("stats").textContent = describe(item);
   video.src = `/video/${encodeURIComponent(item.id)}#t=${item.start_s},${item.end_s}`;
-  video.addEventListener("loadedmetadata", () => { video.currentTime = item.start_s; }, { once: true });
+  // each clip starts playing on its own (muted): label with one key per clip
+  video.addEventListener("loadedmetadata", () => { video.currentTime = item.start_s; video.play().catch(() => {}); },
+                         { once: true });
   progress(); draw();
 }
 
