@@ -25,10 +25,11 @@ STATIC_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
 
 
-def reconstructions(workdir: Path, params=None) -> list[dict]:
+def reconstructions(workdir: Path, params=None, max_suspects: int | None = None, seed: int = 0) -> list[dict]:
     """Every reconstruction with a camera path: the ukf-threshold rows (newest per
     reconstruction, kept or dropped) and the sfm rows the suspect-reconstruction checks
-    dropped before the filter (scored here with the same rules), keyed by sfm row id."""
+    dropped before the filter (scored here with the same rules; at most ``max_suspects``
+    of them, drawn at random, since each costs a filter run), keyed by sfm row id."""
     from manifests.store import ManifestStore
     from stages.sfm import Sfm
     from stages.ukf_threshold import UkfThreshold, UkfThresholdParams, evaluate_path, load_segment, uniform_path
@@ -40,9 +41,11 @@ def reconstructions(workdir: Path, params=None) -> list[dict]:
     rows = {r["input_id"]: r for r in newest(ManifestStore(root / UkfThreshold.name, UkfThreshold.columns))
             if r["status"] in ("ok", "dropped") and r.get("trajectory_path")}
     params = params or UkfThresholdParams()
-    for r in newest(ManifestStore(root / Sfm.name, Sfm.columns)):
-        if r["status"] != "dropped" or r["row_id"] in rows or not r.get("trajectory_path"):
-            continue
+    suspects = [r for r in newest(ManifestStore(root / Sfm.name, Sfm.columns))
+                if r["status"] == "dropped" and r["row_id"] not in rows and r.get("trajectory_path")]
+    if max_suspects is not None and len(suspects) > max_suspects:
+        suspects = random.Random(seed).sample(suspects, max_suspects)
+    for r in suspects:
         try:
             table, a, b = load_segment(r["trajectory_path"])
             _, centers, quats = uniform_path(table, a, b)
@@ -200,7 +203,7 @@ def create_app(session: Session):
 def build_session(workdir: Path, labels_path: Path, annotator: str, sample: int, strata: str,
                   host: str, params=None, seed: int = 0) -> Session:
     labels = LabelStore(labels_path)
-    rows = reconstructions(workdir, params)
+    rows = reconstructions(workdir, params, max_suspects=4 * sample, seed=seed)
     threshold = params.threshold if params is not None else None
     if not rows:
         raise ValueError(f"{workdir}: no scored reconstructions (run the pipeline through ukf-threshold first)")

@@ -51,6 +51,8 @@ def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path | None:
                            "rows": sorted(rows["data_version"].to_pylist())})
     if (root / "VERSION").exists() and (root / "VERSION").read_text().strip() == version:
         return root
+    for stale in root.parent.glob(".*-dataset-*"):  # left by an export that was killed
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = root.with_name(f".tmp-dataset-{uuid.uuid4().hex[:8]}")
     (tmp / "frames").mkdir(parents=True)
     (tmp / "tum").mkdir()

@@ -12,13 +12,13 @@ the previous one (``q`` and ``−q`` are one rotation); and means and residuals 
 quaternion's sign with the reference before adding or subtracting (a weighted sum of
 ``q`` and ``−q`` would cancel).
 
-Sigma points and weights are filterpy's ``MerweScaledSigmaPoints`` (α=0.1, β=2, κ=10),
-the filter is filterpy's ``UnscentedKalmanFilter`` and the backward pass its RTS smoother.
-filterpy calls the model once per sigma point in Python (27 per step), which costs
-~70 ms for a 10-s path; ``FastUKF`` keeps filterpy's class, points and weights but hands
-it whole-array versions of the same functions (and an array RTS pass). Both give the
-same numbers (``tests/test_ukf.py`` checks it to 1e-9); ``engine="filterpy"`` runs the
-unmodified per-point path.
+Sigma points and weights are filterpy's ``MerweScaledSigmaPoints`` (α=0.1, β=2, κ=10).
+``engine="filterpy"`` runs filterpy's ``UnscentedKalmanFilter.predict/update`` and its
+``rts_smoother`` with the functions below; they call the model once per sigma point in
+Python (27 per step, ≈0.4 s for a 10-s path). ``engine="fast"`` (default) runs the same
+equations on whole sigma-point arrays, and its RTS pass reuses the forward pass's
+predictions (the smoother re-propagates exactly the points the forward predict did).
+Both give the same numbers (``tests/test_ukf.py``: to 1e-9; measured 1e-13).
 
 Score (``score_path``): the RTS-smoothed path is the filter's estimate of where the
 camera really was given smooth motion; the score is the largest distance, over frames,
@@ -135,12 +135,6 @@ def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def state_mean(sigmas, Wm):
     return mean_many(np.asarray(sigmas), np.asarray(Wm))
-
-
-def unscented_transform_many(sigmas, Wm, Wc, noise_cov=None, mean_fn=None, residual_fn=None):
-    """filterpy's ``unscented_transform`` with the mean and residual done on whole arrays."""
-    x, P, _ = _transform(sigmas, Wm, Wc, noise_cov)
-    return x, P
 
 
 def _transform(sigmas, Wm, Wc, noise_cov=None):
