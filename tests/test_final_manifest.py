@@ -154,3 +154,23 @@ def test_calibrate_picks_a_threshold_and_the_rerun_touches_only_the_filter(finis
     ran = {s.name: s.ran for s in again.run(**QUIET)}
     assert ran["ukf-threshold"] == 1
     assert ran["scrape"] == ran["shot-split"] == ran["caption-filter"] == ran["sfm"] == 0
+
+
+def test_bad_inputs_to_the_last_stages_are_failed_rows_naming_the_clip(finished, tmp_path):
+    from pipeline.stage import Task, run_item
+    from stages.normalize import Normalize, NormalizeParams
+    from stages.ukf_threshold import UkfThreshold
+
+    pipe, _ = finished
+    [ukf] = pipe.current_view("ukf-threshold").to_pylist()
+    gone = {**ukf, "video_path": str(tmp_path / "deleted.mp4")}
+    [row] = run_item(Task(Normalize(), NormalizeParams(), "k1", gone, str(tmp_path), max_attempts=1))
+    assert row["status"] == "failed" and row["error_class"] == "CorruptVideo"
+    assert ukf["clip_id"] in row["error_message"] and "deleted.mp4" in row["error_message"]
+    [sfm] = pipe.current_view("sfm").to_pylist()
+    broken = tmp_path / "trajectory.parquet"
+    broken.write_bytes(b"not parquet")
+    [row] = run_item(Task(UkfThreshold(), UkfThresholdParams(), "k2", {**sfm, "trajectory_path": str(broken)},
+                          str(tmp_path), max_attempts=1))
+    assert row["status"] == "failed" and sfm["clip_id"] in row["error_message"]
+    assert "trajectory.parquet" in row["error_message"]
