@@ -13,16 +13,22 @@ drop reason:
    (0.2 normalised units, i.e. a fifth of the mean per-frame displacement) away from an
    original camera centre at some frame.
 
-The score is computed whenever the path is long enough, also for rows that an earlier
-rule drops, so calibration and the annotator see every reconstruction's score.
+The score is computed whenever the path has three or more frames, also for rows that an
+earlier rule drops, so calibration and the annotator see every reconstruction's score. It
+does not depend on the threshold or the rule limits and is cached per reconstruction and
+noise model (``WORKDIR/cache/ukf-threshold/``): after `pipeline calibrate` the stage's
+items re-run, but the filter does not.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import pyarrow as pa
 
+from manifests.hashing import sha256_json
+from manifests.store import atomic_write_bytes
 from pipeline.stage import Context, Result, Stage, fail, ok
 from stages.motion import resample, speeds
 from stages.sfm import Sfm
@@ -56,35 +62,53 @@ class UkfThresholdParams:
                           self.angular_acceleration_noise)
 
 
-def evaluate_path(centers: np.ndarray, quats: np.ndarray, params: UkfThresholdParams) -> dict:
-    """Rules and score for one gap-free 15-fps path: verdict ``keep``/``drop`` and why."""
+def measure_path(centers: np.ndarray, quats: np.ndarray, noise: NoiseModel, engine: str = "fast") -> dict:
+    """Speeds and UKF score of one gap-free 15-fps path: what the rules look at. It does
+    not depend on the threshold, so the stage caches it (re-thresholding is cheap)."""
     centers = np.asarray(centers, float)
-    n = len(centers)
-    out = {"frames": n, "verdict": "keep", "rule": None, "reason": None, "score": None,
-           "scale": None, "mean_speed": None, "max_speed_ratio": None}
+    out = {"frames": len(centers), "static": False, "scale": None, "mean_speed": None,
+           "max_speed_ratio": None, "score": None, "worst_frame": None, "mean_distance": None,
+           "rotation_deviation_deg": None}
+    if len(centers) < 3:
+        return out
+    step = speeds(centers)
+    mean = float(step.mean())
+    if not np.isfinite(mean) or mean <= 1e-12 * max(1.0, float(np.abs(centers).max())):
+        out["static"] = True
+        return out
+    scored = score_path((centers - centers[0]) / mean, quats, noise, engine)
+    out.update(scale=1.0 / mean, mean_speed=mean, max_speed_ratio=float(step.max() / mean),
+               score=scored["score"], worst_frame=scored["worst_frame"],
+               mean_distance=scored["mean_distance"],
+               rotation_deviation_deg=scored["rotation_deviation_deg"])
+    return out
+
+
+def apply_rules(measured: dict, params: UkfThresholdParams) -> dict:
+    """The verdict (``keep`` / ``drop``) and, for a drop, the first rule that fails."""
+    out = {**measured, "verdict": "keep", "rule": None, "reason": None}
 
     def dropped(rule, reason):
         out.update(verdict="drop", rule=rule, reason=reason)
         return out
 
+    n = measured["frames"]
     if n < max(params.min_frames, 3):
         return dropped("too short", f"too short: {n} frames < {params.min_frames}")
-    step = speeds(centers)
-    mean = float(step.mean())
-    if not np.isfinite(mean) or mean <= 1e-12 * max(1.0, float(np.abs(centers).max())):
+    if measured["static"]:
         return dropped("static", "static: the camera centre does not move")
-    ratio = float(step.max() / mean)
-    out.update(scale=1.0 / mean, mean_speed=mean, max_speed_ratio=ratio)
-    scored = score_path((centers - centers[0]) / mean, quats, params.noise(), params.engine)
-    out.update(score=scored["score"], worst_frame=scored["worst_frame"],
-               mean_distance=scored["mean_distance"],
-               rotation_deviation_deg=scored["rotation_deviation_deg"])
+    ratio = measured["max_speed_ratio"]
     if ratio > params.max_speed_ratio:
         return dropped("speed burst", f"speed burst: max speed {ratio:.2f} × mean > {params.max_speed_ratio}")
-    if scored["score"] > params.threshold:
-        return dropped("ukf score", f"ukf score {scored['score']:.3f} > {params.threshold} "
-                                    f"(worst at frame {scored['worst_frame']})")
+    if measured["score"] > params.threshold:
+        return dropped("ukf score", f"ukf score {measured['score']:.3f} > {params.threshold} "
+                                    f"(worst at frame {measured['worst_frame']})")
     return out
+
+
+def evaluate_path(centers: np.ndarray, quats: np.ndarray, params: UkfThresholdParams) -> dict:
+    """Rules and score for one gap-free 15-fps path: verdict ``keep``/``drop`` and why."""
+    return apply_rules(measure_path(centers, quats, params.noise(), params.engine), params)
 
 
 def longest_registered_run(table: pa.Table) -> tuple[int, int]:
@@ -151,7 +175,7 @@ class UkfThreshold(Stage):
             return fail(type(exc).__name__, f"{row.get('clip_id')}: cannot read trajectory "
                                             f"{row.get('trajectory_path')}: {exc}")
         times, centers, quats = uniform_path(table, a, b)
-        result = evaluate_path(centers, quats, params)
+        result = apply_rules(self.measure_cached(row, centers, quats, params, ctx), params)
         payload = {**clip, "segment_start": a, "segment_frames": b - a,
                    "segment_duration_s": len(times) / 15.0,
                    "scale": result["scale"], "mean_speed": result["mean_speed"],
@@ -163,3 +187,20 @@ class UkfThreshold(Stage):
         if result["verdict"] == "drop":
             payload.update(status="dropped", reason=result["reason"])
         return ok([payload])
+
+    def measure_cached(self, row: dict, centers, quats, params: UkfThresholdParams, ctx: Context) -> dict:
+        """``measure_path``, memoised per (sfm row version, noise model, engine): a new
+        threshold or rule limit re-runs the items but not the filter."""
+        key = sha256_json({"stage": self.name, "code_version": self.code_version,
+                           "input": row.get("data_version"), "noise": asdict(params.noise()),
+                           "engine": params.engine})
+        path = ctx.workdir / "cache" / self.name / key[:2] / f"{key}.json"
+        if path.exists():
+            try:
+                return json.loads(path.read_text())
+            except ValueError:
+                pass  # unreadable: measure again
+        measured = measure_path(centers, quats, params.noise(), params.engine)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, json.dumps(measured).encode(), durable=False)
+        return measured

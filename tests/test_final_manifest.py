@@ -151,8 +151,12 @@ def test_calibrate_picks_a_threshold_and_the_rerun_touches_only_the_filter(finis
     # the next run: the new threshold, ukf-threshold re-runs, nothing upstream does
     again = Pipeline(default_stages(), pipe.config)
     assert again.params(again.by_name["ukf-threshold"]).threshold == pytest.approx(report["threshold"])
+    cache = sorted((pipe.workdir / "cache" / "ukf-threshold").rglob("*.json"))
     ran = {s.name: s.ran for s in again.run(**QUIET)}
     assert ran["ukf-threshold"] == 1
+    assert sorted((pipe.workdir / "cache" / "ukf-threshold").rglob("*.json")) == cache and len(cache) == 1
+    [rerun] = again.current_view("ukf-threshold").to_pylist()  # the filter's result, from its cache
+    assert rerun["ukf_score"] == ukf["ukf_score"] and rerun["row_id"] != ukf["row_id"]
     assert ran["scrape"] == ran["shot-split"] == ran["caption-filter"] == ran["sfm"] == 0
 
 
