@@ -201,8 +201,11 @@ def create_app(session: Session):
 
 
 def build_session(workdir: Path, labels_path: Path, annotator: str, sample: int, strata: str,
-                  host: str, params=None, seed: int = 0) -> Session:
+                  host: str, params=None, seed: int | None = None) -> Session:
     labels = LabelStore(labels_path)
+    if seed is None:
+        import zlib
+        seed = zlib.crc32(annotator.encode())
     rows = reconstructions(workdir, params, max_suspects=4 * sample, seed=seed)
     threshold = params.threshold if params is not None else None
     if not rows:

@@ -106,7 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="address to bind; anything but loopback requires the printed access token")
     ann.add_argument("--annotator", default=None, help="your name, stored with each label (default: $USER)")
     ann.add_argument("--labels", help="labels Parquet to append to (default WORKDIR/labels.parquet)")
-    ann.add_argument("--seed", type=int, default=0, help="sampling seed")
+    ann.add_argument("--seed", type=int, default=None,
+                     help="sampling seed (default: from the annotator's name, so two annotators "
+                          "working at once get different clips first)")
 
     calib = sub.add_parser("calibrate", help="choose the ukf-threshold threshold from labeled reconstructions")
     _add_common(calib)
