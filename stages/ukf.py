@@ -16,8 +16,10 @@ Sigma points and weights are filterpy's ``MerweScaledSigmaPoints`` (α=0.1, β=2
 ``engine="filterpy"`` runs filterpy's ``UnscentedKalmanFilter.predict/update`` and its
 ``rts_smoother`` with the functions below; they call the model once per sigma point in
 Python (27 per step, ≈0.4 s for a 10-s path). ``engine="fast"`` (default) runs the same
-equations on whole sigma-point arrays, and its RTS pass reuses the forward pass's
-predictions (the smoother re-propagates exactly the points the forward predict did).
+equations on whole sigma-point arrays; its update uses the closed form that the
+unscented transform reduces to for a linear measurement (see the loop), and its RTS
+pass reuses the forward pass's predictions (the smoother re-propagates exactly the
+points the forward predict did).
 Both give the same numbers (``tests/test_ukf.py``: to 1e-9; measured 1e-13).
 
 Score (``score_path``): the RTS-smoothed path is the filter's estimate of where the
@@ -250,9 +252,13 @@ def _filter_and_smooth_arrays(ukf: UnscentedKalmanFilter, zs: np.ndarray, Xs, Ps
         gains[k - 1] = _right_divide(((sigmas - x).T * Wc) @ Db, Pb)
         priors[k] = (xb, Pb)
         x, P = xb, Pb
-        sigmas_f = points.sigma_points(x, P)  # filterpy redraws the prior's points
-        zp, S, Dz = _transform(sigmas_f[:, :DIM_Z], Wm, Wc, R)
-        K = _right_divide(((sigmas_f - x).T * Wc) @ Dz, S)
+        # filterpy's update redraws sigma points x ± U of the prior and passes them through
+        # h, which selects (position, quaternion). The set is symmetric about x and the
+        # weights sum to 1, so that unscented transform is exactly the linear one:
+        # zp = x[:7], S = P[:7, :7] + R, Pxz = P[:, :7] (filterpy's numbers, to rounding).
+        zp = x[:DIM_Z]
+        S = P[:DIM_Z, :DIM_Z] + R
+        K = _right_divide(P[:, :DIM_Z], S)
         x = x + K @ residual(zs[k], zp)
         P = P - K @ S @ K.T
         x[Q_SLICE] = normalise(x[Q_SLICE])

@@ -55,7 +55,7 @@ class UkfThresholdParams:
     """UKF process noise: change of angular velocity per frame (radians)."""
     engine: str = "fast"
     """``fast`` (filterpy's UKF equations on whole sigma-point arrays) or ``filterpy`` (its
-    per-point loop, ~20× slower, same numbers)."""
+    per-point loop, ~25× slower, same numbers)."""
 
     def noise(self) -> NoiseModel:
         return NoiseModel(self.position_noise, self.rotation_noise, self.acceleration_noise,
