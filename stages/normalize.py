@@ -31,6 +31,7 @@ from stages.motion import motions, relative_to_first
 from stages.ukf_threshold import UkfThreshold, load_segment, uniform_path
 
 FPS = 15
+MOTION = ("vx", "vy", "vz", "wx", "wy", "wz")
 
 FRAME_SCHEMA = pa.schema([
     ("trajectory_id", pa.string()), ("frame", pa.int32()), ("t", pa.float64()),
@@ -127,19 +128,16 @@ class Normalize(Stage):
         trajectory_id = row["row_id"]
         rows = []
         for i in range(n):
-            has_motion = i < n - 1
             sha, rel = stored.get(i, (None, None))
+            # the last frame has no motion to a next one
+            motion = dict(zip(MOTION, np.r_[v[i], w[i]].tolist())) if i < n - 1 else dict.fromkeys(MOTION)
             rows.append({
                 "trajectory_id": trajectory_id, "frame": i, "t": i / FPS,
                 "video_time_s": float(video_times[i]),
                 "x": positions[i, 0], "y": positions[i, 1], "z": positions[i, 2],
                 "qw": rel_q[i, 0], "qx": rel_q[i, 1], "qy": rel_q[i, 2], "qz": rel_q[i, 3],
-                **{k: (float(val) if has_motion else None) for k, val in
-                   zip(("vx", "vy", "vz"), v[i] if has_motion else (0, 0, 0))},
-                **{k: (float(val) if has_motion else None) for k, val in
-                   zip(("wx", "wy", "wz"), w[i] if has_motion else (0, 0, 0))},
-                "interpolated": bool(interpolated[i]),
-                "image_index": image_frames.index(i) if i in stored else None,
+                **motion, "interpolated": bool(interpolated[i]),
+                "image_index": i // per_image if i in stored else None,
                 "image_sha256": sha, "image_path": rel})
         out_dir = ctx.media_dir(self.name) / trajectory_id
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -22,9 +22,15 @@ def test_round_trip_poses_motions_poses_on_a_real_trajectory():
     back_p, back_q = integrate(positions[0], rel[0], v, w)
     np.testing.assert_allclose(back_p, positions, atol=1e-9)
     np.testing.assert_allclose(np.abs((back_q * rel).sum(1)), 1.0, atol=1e-9)
-    # forward flight: the local velocity is mostly along the camera's forward axis
-    # (the IMU frame here: x forward), and local motion is independent of the world frame
-    assert np.linalg.norm(v, axis=1).mean() > 0
+    # local motion does not depend on where the world frame is: rotate and move it
+    from scipy.spatial.transform import Rotation
+    R = Rotation.from_euler("zyx", [70, 20, -35], degrees=True)
+    moved_c = R.apply(c) + np.array([3.0, -8.0, 1.5])
+    moved_q = np.array([(R * Rotation.from_quat(x[[1, 2, 3, 0]])).as_quat()[[3, 0, 1, 2]] for x in q])
+    v2, w2 = motions(*relative_to_first(moved_c, moved_q))
+    np.testing.assert_allclose(v2, v, atol=1e-9)
+    np.testing.assert_allclose(w2, w, atol=1e-9)
+    assert np.linalg.norm(v, axis=1).mean() > 0.1  # a real flight, not a still camera
 
 
 def test_horizontal_flip_equals_the_path_of_the_mirrored_scene():
