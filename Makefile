@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean chromium
+.PHONY: demo test test-fast bench clean chromium
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,10 @@ demo: $(STAMP)
 
 test: $(STAMP) chromium
 	$(BIN)/python -m pytest -q
+
+# the same without the slow tier (kill -9 at random moments): for quick iterations
+test-fast: $(STAMP) chromium
+	$(BIN)/python -m pytest -q -m "not slow"
 
 # The annotator's browser test drives Debian's Chromium (Playwright with executablePath;
 # Playwright's own browser download cannot work offline). Installed when apt-get can;

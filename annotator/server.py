@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from annotator.labels import LabelStore
 
@@ -25,31 +24,40 @@ STATIC_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
 
 
-def reconstructions(workdir: Path, params=None, max_suspects: int | None = None, seed: int = 0) -> list[dict]:
-    """Every reconstruction with a camera path: the ukf-threshold rows (newest per
-    reconstruction, kept or dropped) and the sfm rows the suspect-reconstruction checks
-    dropped before the filter (scored here with the same rules; at most ``max_suspects``
-    of them, drawn at random, since each costs a filter run), keyed by sfm row id."""
-    from manifests.store import ManifestStore
-    from stages.sfm import Sfm
-    from stages.ukf_threshold import UkfThreshold, UkfThresholdParams, evaluate_path, load_segment, uniform_path
+def reconstructions(workdir: Path, score_params=None, rule_params=None,
+                    max_suspects: int | None = None, seed: int = 0) -> list[dict]:
+    """Every reconstruction with a camera path, keyed by sfm row id: the scored ones
+    (ukf-score rows, newest per reconstruction, with the ukf-threshold verdict) and the
+    sfm rows the suspect-reconstruction checks dropped before the filter (scored here with
+    the same rules; at most ``max_suspects`` of them, drawn at random, since each costs a
+    filter run)."""
+    from manifests.store import read
+    from poses import FPS
+    from poses.io import read_trajectory_table
+    from poses.path import grid_segment
+    from quality.rules import evaluate_path
 
-    def newest(store):
-        return sorted(store.read().to_pylist(), key=lambda r: r["finished_at"] or "")
+    def newest(stage):
+        return sorted(read(workdir, stage).to_pylist(), key=lambda r: r["finished_at"] or "")
 
-    root = Path(workdir) / "manifests"
-    rows = {r["input_id"]: r for r in newest(ManifestStore(root / UkfThreshold.name, UkfThreshold.columns))
-            if r["status"] in ("ok", "dropped") and r.get("trajectory_path")}
-    params = params or UkfThresholdParams()
-    suspects = [r for r in newest(ManifestStore(root / Sfm.name, Sfm.columns))
-                if r["status"] == "dropped" and r["row_id"] not in rows and r.get("trajectory_path")]
+    sfm = {r["row_id"]: r for r in newest("sfm") if r.get("trajectory_path")}
+    verdicts = {r["input_id"]: r for r in newest("ukf-threshold")}
+    rows = {}
+    for r in newest("ukf-score"):
+        base = sfm.get(r["input_id"])
+        if r["status"] != "ok" or base is None:
+            continue
+        verdict = verdicts.get(r["row_id"], {})
+        rows[r["input_id"]] = {**base, **{k: v for k, v in r.items() if v is not None},
+                               "input_id": r["input_id"], "status": verdict.get("status", "ok"),
+                               "reason": verdict.get("reason")}
+    suspects = [r for r in sfm.values() if r["status"] == "dropped" and r["row_id"] not in rows]
     if max_suspects is not None and len(suspects) > max_suspects:
         suspects = random.Random(seed).sample(suspects, max_suspects)
     for r in suspects:
         try:
-            table, a, b = load_segment(r["trajectory_path"])
-            _, centers, quats = uniform_path(table, a, b)
-            score = evaluate_path(centers, quats, params)["score"]
+            _, _, centers, quats, _ = grid_segment(read_trajectory_table(r["trajectory_path"]), FPS)
+            score = evaluate_path(centers, quats, score_params, rule_params)["score"]
         except (OSError, ValueError):
             continue
         rows[r["row_id"]] = {**r, "input_id": r["row_id"], "ukf_score": score}
@@ -83,18 +91,19 @@ def sample_queue(rows: list[dict], labeled: set[str], n: int, strata: str = "ukf
 
 def camera_path(row: dict) -> dict:
     """Camera centres, forward and up axes per 15-fps frame (null where unregistered)."""
-    from stages.geometry import qvec_to_rotmat
+    from poses.io import read_trajectory_table
+    from poses.quaternion import to_matrix
 
-    table = pq.read_table(row["trajectory_path"]).to_pylist()
+    table = read_trajectory_table(row["trajectory_path"])
     frames = []
-    for r in table:
-        if r["qw"] is None:
-            frames.append({"t": r["t"], "c": None})
+    for k, t in enumerate(table["t"]):
+        if not table["has_pose"][k]:
+            frames.append({"t": float(t), "c": None})
             continue
-        R_c2w = qvec_to_rotmat([r["qw"], r["qx"], r["qy"], r["qz"]]).T
-        frames.append({"t": round(r["t"], 4), "c": [round(r["cx"], 5), round(r["cy"], 5), round(r["cz"], 5)],
+        R_c2w = to_matrix(table["quats"][k])
+        frames.append({"t": round(float(t), 4), "c": np.round(table["centers"][k], 5).tolist(),
                        "f": np.round(R_c2w[:, 2], 5).tolist(), "u": np.round(-R_c2w[:, 1], 5).tolist(),
-                       "interpolated": bool(r["interpolated"])})
+                       "interpolated": bool(table["interpolated"][k])})
     return {"frames": frames}
 
 
@@ -133,28 +142,30 @@ class Session:
                 "labels_file": str(self.labels.path)}
 
 
-def create_app(session: Session):
+def create_app(session: Session, host: str = "127.0.0.1"):
+    """The Starlette app for one session, bound (or to be bound) at ``host``.
+
+    Loopback is not a security boundary against the browser itself (DNS rebinding,
+    cross-site POSTs), so ``annotator.security`` wraps every route: the ``Host`` must be
+    one the server is bound under, each POST must be same-origin JSON carrying this
+    app's CSRF token (embedded in the page, so only the page can send it), bodies are
+    capped at 1 MB, and every answer forbids framing and foreign scripts. Beyond loopback
+    the printed access token (``session.token``) is needed as well. The CSRF token is in
+    ``app.state.csrf_token``.
+    """
     from starlette.applications import Starlette
-    from starlette.middleware import Middleware
-    from starlette.middleware.base import BaseHTTPMiddleware
     from starlette.requests import Request
     from starlette.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, Response
     from starlette.routing import Route
 
-    class TokenCheck(BaseHTTPMiddleware):
-        async def dispatch(self, request: Request, call_next):
-            if session.token is None:
-                return await call_next(request)
-            given = (request.query_params.get("token") or request.headers.get("x-annotator-token")
-                     or request.cookies.get("annotator_token"))
-            if not given or not secrets.compare_digest(given, session.token):
-                return PlainTextResponse("forbidden: this annotator needs its access token", 403)
-            response = await call_next(request)
-            response.set_cookie("annotator_token", session.token, httponly=True, samesite="strict")
-            return response
+    from annotator import security
+
+    csrf_token = security.new_token()
 
     async def index(request: Request):
-        return HTMLResponse((STATIC / "index.html").read_text())
+        # no-store: a cached page would carry a past session's token
+        html = (STATIC / "index.html").read_text().replace(security.CSRF_PLACEHOLDER, csrf_token)
+        return HTMLResponse(html, headers={"cache-control": "no-store"})
 
     async def static(request: Request):
         name = request.path_params["name"]
@@ -179,13 +190,15 @@ def create_app(session: Session):
         return FileResponse(row["video_path"], media_type="video/mp4")
 
     async def label(request: Request):
-        body = await request.json()
-        rid = body.get("id")
+        body = security.parse_json_object(await request.body(), ("id", "label"))
+        if isinstance(body, str):  # malformed: 400, never a 500 from deep in the store
+            return JSONResponse({"error": body}, 400)
+        rid = body["id"]
         row = session.by_id.get(rid)
         if row is None:
             return JSONResponse({"error": "no such reconstruction in this queue"}, 404)
         try:
-            saved = session.labels.append(rid, body.get("label"), session.annotator,
+            saved = session.labels.append(rid, body["label"], session.annotator,
                                           clip_id=row.get("clip_id"), ukf_score=row.get("ukf_score"))
         except ValueError as exc:
             return JSONResponse({"error": str(exc)}, 400)
@@ -197,21 +210,23 @@ def create_app(session: Session):
     routes = [Route("/", index), Route("/favicon.ico", no_icon), Route("/static/{name}", static), Route("/api/queue", queue),
               Route("/api/item/{rid}", item), Route("/video/{rid}", video),
               Route("/api/label", label, methods=["POST"])]
-    return Starlette(routes=routes, middleware=[Middleware(TokenCheck)])
+    app = Starlette(routes=routes, middleware=security.middleware(host, session.token, csrf_token))
+    app.state.csrf_token = csrf_token
+    return app
 
 
 def build_session(workdir: Path, labels_path: Path, annotator: str, sample: int, strata: str,
-                  host: str, params=None, seed: int | None = None) -> Session:
+                  host: str, score_params=None, rule_params=None, seed: int | None = None) -> Session:
     labels = LabelStore(labels_path)
     if seed is None:
         import zlib
         seed = zlib.crc32(annotator.encode())
-    rows = reconstructions(workdir, params, max_suspects=4 * sample, seed=seed)
-    threshold = params.threshold if params is not None else None
+    rows = reconstructions(workdir, score_params, rule_params, max_suspects=4 * sample, seed=seed)
+    threshold = rule_params.threshold if rule_params is not None else None
     if not rows:
         raise ValueError(f"{workdir}: no scored reconstructions (run the pipeline through ukf-threshold first)")
     if rows and strata not in rows[0]:
-        raise ValueError(f"--strata {strata!r} is not a ukf-threshold column")
+        raise ValueError(f"--strata {strata!r} is not a column of the scored reconstructions")
     queue = sample_queue(rows, labels.labeled_ids(), sample, strata, seed=seed)
     token = None if host in LOOPBACK else secrets.token_urlsafe(18)
     return Session(Path(workdir), labels, annotator, queue, threshold, token)
@@ -222,7 +237,7 @@ def serve(session: Session, host: str, port: int, log=print) -> None:
 
     import uvicorn
 
-    app = create_app(session)
+    app = create_app(session, host)  # the Host check follows the bound address
     # bind first, so port 0 gives a real port to print before serving
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -234,5 +249,6 @@ def serve(session: Session, host: str, port: int, log=print) -> None:
     log(f"annotator: {len(session.queue)} reconstructions to label as {session.annotator!r}; "
         f"labels → {session.labels.path}")
     log(f"open {url}")
-    config = uvicorn.Config(app, log_level="warning")
+    # no proxy sits in front of the annotator: X-Forwarded-* from loopback is not to be trusted
+    config = uvicorn.Config(app, log_level="warning", proxy_headers=False)
     uvicorn.Server(config).run(sockets=[sock])

@@ -1,4 +1,10 @@
-"""``pipeline``: run, inspect and unlock a DroneMotion pipeline workdir."""
+"""``pipeline``: run, inspect and unlock a DroneMotion pipeline workdir.
+
+Exit status: 0 when the command did its work (a run whose items failed included: the
+failures are rows, see ``status``); 1 with ``run --strict`` when any item this run ran
+failed; 2 for bad input (config, params, sources, paths) before anything ran; 3 when the
+workdir is locked by another run.
+"""
 from __future__ import annotations
 
 import argparse
@@ -8,6 +14,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from app.report import print_dataset_statistics
 from pipeline.config import (
     RunConfig,
     apply_overrides,
@@ -16,7 +23,8 @@ from pipeline.config import (
     load_config,
     params_help,
 )
-from pipeline.lock import RunLock
+from pipeline.lock import LockedError, RunLock, unlock
+from poses import FPS
 
 
 def _stages():
@@ -74,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--executor", choices=["local", "dask"], help=docs["executor"])
     run.add_argument("--scheduler", metavar="ADDR", help=docs["scheduler"])
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    run.add_argument("--strict", action="store_true",
+                     help="exit with status 1 when any item this run ran failed")
 
     status = sub.add_parser("status", help="per stage: done / cached / to do / dropped / failed, and why")
     _add_common(status)
@@ -84,18 +94,20 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--json", action="store_true", help="one JSON object per manifest row")
     show.add_argument("--status", choices=["ok", "dropped", "failed"], help="only rows with this status")
 
-    unlock = sub.add_parser("unlock", help="remove the run lock of a dead run")
-    unlock.add_argument("--workdir", default="work")
+    unlock_ = sub.add_parser("unlock", help="remove the run lock of a dead run")
+    unlock_.add_argument("--workdir", default="work")
+    unlock_.add_argument("--force", action="store_true",
+                         help="also remove a lock held from another host (make sure that run is dead)")
 
     sub.add_parser("params", help="every stage parameter with its default and meaning")
 
     score = sub.add_parser("score-trajectory", help="score one camera path with the ukf-threshold rules; prints JSON")
     score.add_argument("file", help="TUM text (t x y z qx qy qz qw, camera-to-world) or a COLMAP model folder")
-    score.add_argument("--fps", type=float, default=15.0,
+    score.add_argument("--fps", type=float, default=float(FPS),
                        help="frame rate of a COLMAP model's images (TUM files carry their own times)")
     score.add_argument("--workdir", help="use this workdir's calibrated threshold")
-    score.add_argument("--set", action="append", default=[], metavar="ukf-threshold.FIELD=VALUE",
-                       help="override a ukf-threshold parameter (e.g. ukf-threshold.threshold=0.3)")
+    score.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
+                       help="override a ukf-score or ukf-threshold parameter (e.g. ukf-threshold.threshold=0.3)")
 
     ann = sub.add_parser("annotate", help="web tool: label reconstructions (video beside its camera path)")
     _add_common(ann)
@@ -129,15 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
+    except LockedError as exc:
+        print(f"pipeline {args.command}: {exc}", file=sys.stderr)
+        return 3
     except (ValueError, FileNotFoundError) as exc:
         print(f"pipeline {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except Exception as exc:  # noqa: BLE001 - LockedError and friends: a clear line, no trace
-        from pipeline.lock import LockedError
-        if isinstance(exc, LockedError):
-            print(f"pipeline {args.command}: {exc}", file=sys.stderr)
-            return 3
-        raise
 
 
 def cmd_run(args) -> int:
@@ -159,7 +168,7 @@ def cmd_run(args) -> int:
             print(f"  {s.name} failed {n}: {error[:200]}")
     if failed:
         print(f"{failed} failed row(s); fix the cause and run again with --retry-failed")
-    return 0
+    return 1 if args.strict and any(s.failed_now for s in summaries) else 0
 
 
 def print_plan(pipe, until, retry_failed) -> None:
@@ -171,6 +180,8 @@ def print_plan(pipe, until, retry_failed) -> None:
 
 
 def cmd_status(args) -> int:
+    from manifests.dataset import export_state
+
     pipe = _pipeline(_config(args))
     holder = RunLock(pipe.workdir).holder()
     if holder:
@@ -189,6 +200,8 @@ def cmd_status(args) -> int:
                                                     view["error_message"].to_pylist()) if c)
         for error, n in errors.most_common(5):
             print(f"    failed {n}: {error[:200]}")
+        if plan.stage.name == "normalize" and plan.cached and (problem := export_state(pipe.workdir)):
+            print(f"    export: {problem}")
     return 0
 
 
@@ -230,39 +243,16 @@ def cmd_show(args) -> int:
     return 0
 
 
-def print_dataset_statistics(pipe) -> None:
-    from stages.dataset import stage_hours
-
-    print("hours down the pipeline (the paper's Table 3):")
-    for label, items, hours in stage_hours(pipe):
-        print(f"  {label:<18} {items:>8} items  {hours:10.4f} h")
-    stats_path = pipe.workdir / "dataset" / "stats.json"
-    if stats_path.exists():
-        stats = json.loads(stats_path.read_text())
-        print(f"dataset {pipe.workdir / 'dataset'}: {stats['trajectories']} trajectories from "
-              f"{stats['videos']} videos, {stats['hours']:.4f} h, {stats['frames']} frames, "
-              f"{stats['images']} images, {stats['fpv']} FPV")
-        for key in ("speed_per_frame", "angular_speed_deg_per_frame", "max_speed_ratio", "ukf_score", "duration_s"):
-            q = stats.get(key) or {}
-            if q:
-                print(f"  {key:<28} " + "  ".join(f"{k} {v:.3f}" for k, v in q.items()))
-        if "motion_mean" in stats:
-            print("  motion mean " + " ".join(f"{c}={m:+.4f}" for c, m in zip(stats["motion_columns"], stats["motion_mean"])))
-            print("  motion std  " + " ".join(f"{c}={m:.4f}" for c, m in zip(stats["motion_columns"], stats["motion_std"])))
-
-
 def _fmt(value):
     return f"{value:.3f}" if isinstance(value, float) else value
 
 
 def cmd_unlock(args) -> int:
-    lock = RunLock(Path(args.workdir))
-    holder = lock.holder()
+    holder = unlock(Path(args.workdir), force=args.force)
     if holder is None:
         print(f"{args.workdir}: not locked")
-        return 0
-    lock.path.unlink(missing_ok=True)
-    print(f"{args.workdir}: removed lock of pid {holder.get('pid')} on {holder.get('host')}")
+    else:
+        print(f"{args.workdir}: removed lock of pid {holder.get('pid')} on {holder.get('host')}")
     return 0
 
 
@@ -275,34 +265,44 @@ def cmd_params(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from sim.demo import run_demo
+    from app.demo import run_demo
     return run_demo(Path(args.workdir), workers=args.workers, executor=args.executor)
 
 
 def cmd_score_trajectory(args) -> int:
-    import numpy as np
-
-    from stages.motion import read_colmap_model, read_tum, resample
-    from stages.ukf_threshold import UkfThresholdParams, evaluate_path
+    from poses import FPS
+    from poses.io import read_colmap_model, read_tum
+    from poses.path import resample
+    from quality.rules import evaluate_path
 
     config = RunConfig(workdir=args.workdir or "work")
     apply_overrides(config, args.set)
-    stray = set(config.stages) - {"ukf-threshold"}
+    stray = set(config.stages) - {"ukf-score", "ukf-threshold"}
     if stray:
-        raise ValueError(f"--set here takes ukf-threshold.FIELD=VALUE, got stage(s) {sorted(stray)}")
-    params = _pipeline(config).params(_stage("ukf-threshold")) if args.workdir else \
-        build_params(UkfThresholdParams, config.stages.get("ukf-threshold", {}), "ukf-threshold")
-    path = Path(args.file)
-    if path.is_dir():
-        times, centers, quats = read_colmap_model(path, args.fps)
-    elif path.is_file():
-        times, centers, quats = read_tum(path)
+        raise ValueError(f"--set here takes ukf-score.FIELD=VALUE or ukf-threshold.FIELD=VALUE, "
+                         f"got stage(s) {sorted(stray)}")
+    if args.workdir:
+        pipe = _pipeline(config)
+        score_params, rule_params = (pipe.params(pipe.by_name[n]) for n in ("ukf-score", "ukf-threshold"))
     else:
-        raise FileNotFoundError(f"{path}: no such file or folder")
-    times, centers, quats = resample(times, centers, quats, 15.0)
-    result = evaluate_path(centers, quats, params)
-    result = {"file": str(path), "input_poses": int(len(np.asarray(times))), **result,
-              "threshold": params.threshold}
+        stages = {s.name: s for s in _stages()}
+        score_params, rule_params = (build_params(stages[n].Params, config.stages.get(n, {}), n, origin="--set")
+                                     for n in ("ukf-score", "ukf-threshold"))
+    path = Path(args.file)
+    try:
+        if path.is_dir():
+            times, centers, quats = read_colmap_model(path, args.fps)
+        elif path.is_file():
+            times, centers, quats = read_tum(path)
+        else:
+            raise FileNotFoundError(f"{path}: no such file or folder")
+        times, centers, quats = resample(times, centers, quats, FPS)
+        result = evaluate_path(centers, quats, score_params, rule_params)
+    except ValueError as exc:
+        message = str(exc)
+        raise ValueError(message if message.startswith(str(path)) else f"{path}: {message}") from None
+    result = {"file": str(path), "input_poses": int(len(times)), **result,
+              "threshold": rule_params.threshold}
     print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in result.items()}))
     return 0
 
@@ -319,16 +319,16 @@ def cmd_annotate(args) -> int:
 
     pipe = _pipeline(_config(args))
     labels = Path(args.labels) if args.labels else pipe.workdir / "labels.parquet"
-    params = pipe.params(pipe.by_name["ukf-threshold"])
     session = build_session(pipe.workdir, labels, args.annotator or getpass.getuser(), args.sample,
-                            args.strata, args.host, params, args.seed)
+                            args.strata, args.host, pipe.params(pipe.by_name["ukf-score"]),
+                            pipe.params(pipe.by_name["ukf-threshold"]), args.seed)
     serve(session, args.host, args.port, log=functools.partial(print, flush=True))
     return 0
 
 
 def cmd_calibrate(args) -> int:
     from manifests.store import atomic_write_bytes
-    from stages.calibration import calibrate
+    from quality.calibration import calibrate
 
     pipe = _pipeline(_config(args))
     labels = Path(args.labels)
@@ -337,8 +337,8 @@ def cmd_calibrate(args) -> int:
     stage = pipe.by_name["ukf-threshold"]
     current = pipe.params(stage).threshold
     # every scored reconstruction this workdir has seen (a score does not depend on the
-    # threshold), newest first wins
-    rows = pipe.store(stage.name).read().select(["input_id", "ukf_score", "finished_at"]).to_pylist()
+    # threshold), newest first wins; ukf-score's input is the sfm row, the labels' id
+    rows = pipe.store("ukf-score").read().select(["input_id", "ukf_score", "finished_at"]).to_pylist()
     scores = {r["input_id"]: r["ukf_score"] for r in sorted(rows, key=lambda r: r["finished_at"] or "")
               if r["ukf_score"] is not None}
     out = Path(args.out) if args.out else pipe.workdir / "calibration"

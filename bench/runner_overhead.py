@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.config import RunConfig  # noqa: E402
 from pipeline.runner import Pipeline  # noqa: E402
-from pipeline.stage import Task, run_item  # noqa: E402
+from pipeline.worker import Task, run_item  # noqa: E402
 from pipeline.testing import EchoSource  # noqa: E402
 
 

@@ -27,7 +27,7 @@ from pipeline.runner import Pipeline  # noqa: E402
 from sim.paths import Shot  # noqa: E402
 from sim.video import DemoVideo, render_video  # noqa: E402
 from stages import default_stages  # noqa: E402
-from stages.sfm import accuracy_against  # noqa: E402
+from sim.video import accuracy_against  # noqa: E402
 
 CLIPS = [Shot("flyover", 9.9, "meadow", origin=(-150, -100), heading_deg=30),
          Shot("orbit", 9.9, "coast", origin=(-60, 140), heading_deg=90),
@@ -80,7 +80,7 @@ def main() -> int:
                     entry = {"clip": f"{video.stem}:{row['start_s']:.1f}-{row['end_s']:.1f}",
                              "status": row["status"], "cpu_s": round(cpu, 1), "wall_s": round(wall, 1)}
                     if row["trajectory_path"]:  # ok, or dropped as suspect (still measured)
-                        acc = accuracy_against(pq.read_table(row["trajectory_path"]), truth)
+                        acc = accuracy_against(row["trajectory_path"], truth)
                         entry.update(reason=row["reason"], registered=row["registered"], reconstructed=row["reconstructed"],
                                      mapper=row["mapper"], ate_pct=round(acc["ate_pct"], 4),
                                      rot_err_deg=round(acc["rot_err_deg"], 3),

@@ -23,11 +23,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from sim.corrupt import real_windows  # noqa: E402
-from stages.ukf_threshold import UkfThresholdParams, evaluate_path  # noqa: E402
+from quality.rules import ScoreParams, evaluate_path  # noqa: E402
 
 
 def throughput(windows, engine: str, repeat: int = 1) -> tuple[float, list[float]]:
-    params = UkfThresholdParams(engine=engine)
+    params = ScoreParams(engine=engine)
     evaluate_path(windows[0][1], windows[0][2], params)  # warm caches and imports
     scores = []
     started = time.process_time()

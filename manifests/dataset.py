@@ -7,11 +7,14 @@
     images/ab/<sha256>.jpg      3-fps image frames, content-addressed (hard links)
     tum/<trajectory_id>.txt     normalised paths as TUM text (evo reads them)
     stats.json                  counts, hours, motion mean/std, speed distribution
-    VERSION                     hash of what it was built from
+    items.json                  the normalize item keys and row versions it was built from
+    VERSION                     hash of items.json
 
 Both Parquet layouts load with ``datasets.load_dataset("parquet", data_files=...)``.
-The export is rebuilt only when its inputs change, into a temporary folder that replaces
-the old one by rename: a reader never sees half an export.
+The export is rebuilt from exactly the current rows whenever they change. ``dataset`` is
+a symlink to ``.datasets/<VERSION>/``: a new export is built beside the old one and the
+link is swapped by one rename, so at every instant ``dataset`` is the old export or the
+new one, whole (a kill anywhere leaves one of them).
 """
 from __future__ import annotations
 
@@ -29,9 +32,20 @@ import pyarrow.parquet as pq
 from manifests.hashing import sha256_json
 from manifests.store import atomic_write_bytes
 
-EXPORT_VERSION = "1"
+EXPORT_VERSION = "2"
 TRAJECTORIES_PER_PART = 1000
 MOTION_COLUMNS = ("vx", "vy", "vz", "wx", "wy", "wz")
+
+FRAME_SCHEMA = pa.schema([
+    ("trajectory_id", pa.string()), ("frame", pa.int32()), ("t", pa.float64()),
+    ("video_time_s", pa.float64()),
+    ("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64()),
+    ("qw", pa.float64()), ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()),
+    *[(c, pa.float64()) for c in MOTION_COLUMNS],
+    ("interpolated", pa.bool_()), ("image_index", pa.int32()), ("image_sha256", pa.string()),
+    ("image_path", pa.string()),
+])
+"""One row per 15-fps frame of a trajectory (README "Final manifest")."""
 
 TRAJECTORY_COLUMNS = [
     "trajectory_id", "clip_id", "video_id", "start_time_s", "trajectory_duration_s",
@@ -44,16 +58,19 @@ def ok_rows(view: pa.Table) -> pa.Table:
     return view.filter(pc.equal(view["status"], "ok")).sort_by("trajectory_id")
 
 
-def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path | None:
+def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path:
+    """Build ``WORKDIR/dataset`` from the ok rows of the normalize view (if they changed)."""
     rows = ok_rows(view)
-    root = Path(workdir) / "dataset"
-    version = sha256_json({"export": EXPORT_VERSION,
-                           "rows": sorted(rows["data_version"].to_pylist())})
-    if (root / "VERSION").exists() and (root / "VERSION").read_text().strip() == version:
-        return root
-    for stale in root.parent.glob(".*-dataset-*"):  # left by an export that was killed
+    workdir = Path(workdir)
+    link, store = workdir / "dataset", workdir / ".datasets"
+    items = sorted(zip(rows["item_key"].to_pylist(), rows["data_version"].to_pylist()))
+    version = sha256_json({"export": EXPORT_VERSION, "items": items})[:32]
+    if link.is_symlink() and (link / "VERSION").is_file() and (link / "VERSION").read_text().strip() == version:
+        return link
+    store.mkdir(exist_ok=True)
+    for stale in store.glob(".tmp-*"):  # left by an export that was killed
         shutil.rmtree(stale, ignore_errors=True)
-    tmp = root.with_name(f".tmp-dataset-{uuid.uuid4().hex[:8]}")
+    tmp = store / f".tmp-{uuid.uuid4().hex[:8]}"
     (tmp / "frames").mkdir(parents=True)
     (tmp / "tum").mkdir()
     records = rows.to_pylist()
@@ -66,7 +83,7 @@ def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path | None:
             frame_tables.append(table)
     for r in records:
         shutil.copyfile(r["normalized_tum_path"], tmp / "tum" / f"{r['trajectory_id']}.txt")
-    media = Path(workdir) / "media"
+    media = workdir / "media"
     for table in frame_tables:
         for rel in set(p for p in table["image_path"].to_pylist() if p):
             target = tmp / rel
@@ -79,14 +96,32 @@ def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path | None:
                    tmp / "trajectories.parquet")
     stats = dataset_statistics(rows, frame_tables)
     atomic_write_bytes(tmp / "stats.json", json.dumps(stats, indent=1).encode())
+    atomic_write_bytes(tmp / "items.json", json.dumps({"normalize_items": items}).encode())
     atomic_write_bytes(tmp / "VERSION", (version + "\n").encode())
-    old = root.with_name(f".old-dataset-{uuid.uuid4().hex[:8]}")
-    if root.exists():
-        os.replace(root, old)
-    os.replace(tmp, root)
-    shutil.rmtree(old, ignore_errors=True)
-    log(f"dataset: {len(records)} trajectories, {stats['hours']:.3f} h → {root}")
-    return root
+    final = store / version
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    if link.exists() and not link.is_symlink():  # a folder from before exports were linked
+        os.replace(link, store / f"legacy-{uuid.uuid4().hex[:8]}")
+    new_link = workdir / f".dataset-link-{uuid.uuid4().hex[:8]}"
+    os.symlink(Path(".datasets") / version, new_link)
+    os.replace(new_link, link)  # the one step that switches readers to the new export
+    for old in store.iterdir():
+        if old.name != version:
+            shutil.rmtree(old, ignore_errors=True)
+    log(f"dataset: {len(records)} trajectories, {stats['hours']:.3f} h → {link}")
+    return link
+
+
+def export_state(workdir: Path) -> str | None:
+    """None when ``WORKDIR/dataset`` is a complete export, else what is wrong with it."""
+    link = Path(workdir) / "dataset"
+    if not link.exists():
+        return "no dataset export (WORKDIR/dataset is missing: run normalize again)"
+    if not (link / "VERSION").is_file() or not (link / "trajectories.parquet").is_file():
+        return f"{link} is incomplete (no VERSION or trajectories.parquet): run normalize again"
+    return None
 
 
 def _quantiles(values) -> dict:
@@ -119,28 +154,3 @@ def dataset_statistics(rows: pa.Table, frame_tables: list[pa.Table]) -> dict:
     stats["max_speed_ratio"] = _quantiles(rows["max_speed_ratio"].to_pylist()) if rows.num_rows else {}
     stats["ukf_score"] = _quantiles(rows["ukf_score"].to_pylist()) if rows.num_rows else {}
     return json.loads(json.dumps(stats, default=float))
-
-
-def stage_hours(pipe) -> list[tuple[str, int, float]]:
-    """The paper's Table 3 for this workdir: (stage, items, hours) down the pipeline."""
-    out = []
-
-    def hours(table, column="duration_s"):
-        return float(sum(v for v in table[column].to_pylist() if v)) / 3600
-
-    def status(table, value):
-        return table.filter(pc.equal(table["status"], value))
-
-    scrape = pipe.current_view("scrape")
-    landscape = status(scrape, "ok")
-    portrait = scrape.filter(pc.match_substring(pc.fill_null(scrape["reason"], ""), "portrait"))
-    out.append(("raw videos", landscape.num_rows + portrait.num_rows,
-                hours(landscape) + hours(portrait)))
-    out.append(("w/o portrait", landscape.num_rows, hours(landscape)))
-    for name, label, column in (("caption-filter", "clips w/o dialog", "duration_s"),
-                                ("sfm", "reconstructed", "duration_s"),
-                                ("normalize", "after filtering", "trajectory_duration_s")):
-        if name in pipe.by_name:
-            ok_ = status(pipe.current_view(name), "ok")
-            out.append((label, ok_.num_rows, hours(ok_, column)))
-    return out

@@ -2,11 +2,13 @@
 
 A stage's manifest is a folder of parts. A part is written in two atomic steps (Luigi's
 ``atomic_file``: temp file, fsync, ``os.replace``): first ``part-SEQ-ID.parquet``, then its
-commit marker ``part-SEQ-ID.commit``. Readers only trust parts that have a marker, so a
+commit marker ``_part-SEQ-ID.commit`` (the ``_`` prefix makes Parquet readers such as
+``pd.read_parquet(folder)`` skip it). Readers only trust parts that have a marker, so a
 half-written part is never visible; an orphan is removed the next time a run opens the
 store. Every row carries the ``item_key`` of the work that produced it. When an item is
 re-run (``--retry-failed``) its new rows land in a later part, and readers keep, for each
-item, only the rows of its latest part: no lost and no duplicated rows.
+item, only the rows of its latest part: no lost and no duplicated rows. ``read`` gives
+exactly those rows for any workdir and stage, without knowing the stage's columns.
 """
 from __future__ import annotations
 
@@ -23,6 +25,36 @@ import pyarrow.parquet as pq
 from manifests.schema import arrow_schema
 
 _PART = re.compile(r"^part-(\d{8})-([0-9a-f]{8})\.parquet$")
+
+
+def _marker(part: Path) -> Path:
+    return part.with_name(f"_{part.stem}.commit")
+
+
+def _committed(part: Path) -> bool:
+    # part-….commit (no underscore) is the marker name of workdirs written before
+    return _marker(part).exists() or part.with_suffix(".commit").exists()
+
+
+def conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
+    """A part in the given schema: missing columns null, extra ones dropped (a part
+    written by an older version of the stage stays readable)."""
+    columns = [table[f.name].cast(f.type) if f.name in table.column_names
+               else pa.nulls(table.num_rows, f.type) for f in schema]
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+def read(workdir: str | Path, stage: str) -> pa.Table:
+    """Every item's latest committed rows of one stage's manifest (all params ever run).
+    ``pipeline show STAGE --json`` gives the rows of the current params only."""
+    root = Path(workdir) / "manifests" / stage
+    parts = sorted(p for p in root.iterdir() if _PART.match(p.name) and _committed(p)) \
+        if root.exists() else []
+    if not parts:
+        return pa.table({})
+    tables = [pq.read_table(p) for p in parts]
+    schema = pa.unify_schemas([t.schema for t in tables], promote_options="permissive")
+    return ManifestStore.latest([conform(t, schema) for t in tables], schema)
 
 
 def fsync_dir(path: Path) -> None:
@@ -64,7 +96,7 @@ class ManifestStore:
             return removed
         for path in self.root.iterdir():
             orphan = path.name.startswith(".tmp-") or (
-                path.suffix == ".parquet" and not path.with_suffix(".commit").exists())
+                path.suffix == ".parquet" and not _committed(path))
             if orphan:
                 path.unlink(missing_ok=True)
                 removed.append(path.name)
@@ -86,7 +118,7 @@ class ManifestStore:
         atomic_write_bytes(part, sink.getvalue().to_pybytes())
         items = len({r["item_key"] for r in rows})
         marker = {"rows": len(rows), "items": items, "bytes": part.stat().st_size}
-        atomic_write_bytes(self.root / f"{name}.commit", json.dumps(marker).encode())
+        atomic_write_bytes(_marker(part), json.dumps(marker).encode())
         self._cache = None
         return part
 
@@ -94,8 +126,7 @@ class ManifestStore:
     def committed_parts(self) -> list[Path]:
         if not self.root.exists():
             return []
-        parts = [p for p in self.root.iterdir()
-                 if _PART.match(p.name) and p.with_suffix(".commit").exists()]
+        parts = [p for p in self.root.iterdir() if _PART.match(p.name) and _committed(p)]
         return sorted(parts)
 
     def read(self) -> pa.Table:
@@ -104,16 +135,20 @@ class ManifestStore:
         signature = tuple((p.name, p.stat().st_size) for p in parts)
         if self._cache and self._cache[0] == signature:
             return self._cache[1]
+        table = self.latest([conform(pq.read_table(p), self.schema) for p in parts], self.schema)
+        self._cache = (signature, table)
+        return table
+
+    @staticmethod
+    def latest(tables: list[pa.Table], schema: pa.Schema) -> pa.Table:
+        """Concatenate parts (oldest first), keeping each item's rows of its latest part."""
         kept, seen = [], pa.array([], pa.string())
-        for path in reversed(parts):  # newest first: a later part supersedes an item
-            table = pq.read_table(path, schema=self.schema)
+        for table in reversed(tables):  # newest first: a later part supersedes an item
             if len(seen):
                 table = table.filter(pc.invert(pc.is_in(table["item_key"], value_set=seen)))
             kept.append(table)
             seen = pa.concat_arrays([seen, pc.unique(table["item_key"])])
-        table = pa.concat_tables(kept[::-1]) if kept else self.schema.empty_table()
-        self._cache = (signature, table)
-        return table
+        return pa.concat_tables(kept[::-1]) if kept else schema.empty_table()
 
     def view(self, item_keys) -> pa.Table:
         """Rows of exactly these items (the current run's), in a stable order."""

@@ -1,7 +1,8 @@
 """Where per-item work runs. Both executors yield each item's finished rows as they come.
 
-``local``: loky worker processes (joblib's engine). At most ``2 × workers`` tasks are in
-flight, so when a worker dies (segfault, OOM kill) the suspects are known: they are run
+``local``: loky worker processes (joblib's engine). Each worker watches the run's pid
+and exits when the run is gone (``watch_parent``): a ``kill -9`` of the run leaves no
+worker taking queued items. At most ``2 × workers`` tasks are in flight, so when a worker dies (segfault, OOM kill) the suspects are known: they are run
 again one at a time in a fresh pool, and the one that kills its worker alone becomes a
 ``failed: crashed`` row. Everything else carries on.
 
@@ -12,6 +13,7 @@ dask's ``retries`` stays 0; a task that kills its worker too often comes back as
 """
 from __future__ import annotations
 
+import os
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, wait
 from typing import Callable, Iterable, Iterator
@@ -19,7 +21,7 @@ from typing import Callable, Iterable, Iterator
 from joblib.externals.loky import get_reusable_executor
 from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
 
-from pipeline.stage import Task, crashed_rows, run_item
+from pipeline.worker import Task, crashed_rows, run_item, watch_parent
 
 Outcome = list[dict]
 
@@ -27,8 +29,9 @@ Outcome = list[dict]
 class LocalExecutor:
     name = "local"
 
-    def __init__(self, workers: int = 1):
+    def __init__(self, workers: int = 1, window: int = 2):
         self.workers = max(1, int(workers))
+        self.window = max(1, int(window))
 
     def map(self, tasks: Iterable[Task], fn: Callable[[Task], Outcome] = run_item) -> Iterator[Outcome]:
         if self.workers == 1:
@@ -37,13 +40,18 @@ class LocalExecutor:
             return
         yield from self._map_pool(iter(tasks), fn, self.workers)
 
+    @staticmethod
+    def _pool(workers: int):
+        return get_reusable_executor(max_workers=workers, reuse=True, initializer=watch_parent,
+                                     initargs=(os.getpid(),))
+
     def _map_pool(self, tasks: Iterator[Task], fn, workers: int) -> Iterator[Outcome]:
-        executor = get_reusable_executor(max_workers=workers, reuse=True)
+        executor = self._pool(workers)
         in_flight: dict = {}
         suspects: deque[Task] = deque()
 
         def refill():
-            while len(in_flight) < 2 * workers:
+            while len(in_flight) < self.window * workers:
                 task = next(tasks, None)
                 if task is None:
                     return
@@ -65,39 +73,39 @@ class LocalExecutor:
                 in_flight.clear()
                 yield from self._isolate(list(suspects), fn)
                 suspects.clear()
-                executor = get_reusable_executor(max_workers=workers, reuse=True)
+                executor = self._pool(workers)
             refill()
 
-    @staticmethod
-    def _isolate(suspects: Iterable[Task], fn) -> Iterator[Outcome]:
+    def _isolate(self, suspects: Iterable[Task], fn) -> Iterator[Outcome]:
         for task in suspects:
-            executor = get_reusable_executor(max_workers=1, reuse=True)
+            executor = self._pool(1)
             try:
                 yield executor.submit(fn, task).result()
             except (TerminatedWorkerError, BrokenProcessPool) as exc:
                 yield crashed_rows(task, f"worker process died running this item: {exc}"[:500])
 
     def close(self) -> None:
-        pass
+        pass  # the pool is reused by the next run in this process; its workers die with it
 
 
 class DaskExecutor:
     name = "dask"
 
-    def __init__(self, scheduler: str | None = None, workers: int = 2):
+    def __init__(self, scheduler: str | None = None, workers: int = 2, window: int = 4,
+                 resources: dict[str, float] | None = None):
         from distributed import Client, LocalCluster
 
         self._cluster = None
         if scheduler:
             self.client = Client(scheduler)
         else:
-            # Each worker gets one slot of every named resource (e.g. one SfM task at a time).
+            # Each worker offers what the stages ask for, once (e.g. one SfM task at a time).
             self._cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
                                          processes=True, host="127.0.0.1",
                                          dashboard_address="127.0.0.1:0",
-                                         resources={"sfm": 1})
+                                         resources=dict(resources or {}) or None)
             self.client = Client(self._cluster)
-        self.window = 4 * max(1, workers)
+        self.window = max(1, int(window)) * max(1, workers)
         self._warned: set[str] = set()
 
     def _resources_for(self, wanted: dict[str, float]) -> dict[str, float] | None:
@@ -150,9 +158,11 @@ class DaskExecutor:
             self._cluster.close()
 
 
-def make_executor(kind: str, workers: int, scheduler: str | None = None):
+def make_executor(kind: str, workers: int, scheduler: str | None = None, window: int = 2,
+                  resources: dict[str, float] | None = None):
+    """``resources``: what one task of any stage may hold (a LocalCluster offers each once)."""
     if kind == "local":
-        return LocalExecutor(workers)
+        return LocalExecutor(workers, window)
     if kind == "dask":
-        return DaskExecutor(scheduler=scheduler, workers=workers)
+        return DaskExecutor(scheduler=scheduler, workers=workers, window=window, resources=resources)
     raise ValueError(f"unknown executor {kind!r} (choose local or dask)")

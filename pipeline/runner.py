@@ -1,31 +1,39 @@
 """The DAG runner: plan which items each stage must (re)compute, run them, commit parts.
 
-An item is one input row of a stage. Its key hashes the stage name, code version, params,
-key library versions and the input row's ``data_version``. The runner walks the stages in
-order: an item whose key is already in the stage's manifest is cached; the rest run on the
-executor and their rows are committed in parts as they finish. The stage's current view
-is the rows of the current keys, which become the next stage's inputs.
+An item is one input row of a stage. Its key hashes the stage name, code version, the
+params that shape its output (execution-only ones excluded), key library versions and
+the input row's ``data_version``. ``walk`` is the one loop over the stages: inputs (the
+upstream's ok rows), the plan (an item whose key is in the stage's manifest is cached),
+optionally running the rest, then the stage's current view (the rows of the current
+keys), which feeds the next stage. ``plan``, ``current_view`` and ``run`` are that loop
+with and without running.
 """
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from manifests.hashing import ItemKeyer
-from manifests.store import ManifestStore
-from pipeline.config import RunConfig, build_params
+from manifests.store import ManifestStore, atomic_write_bytes
+from pipeline.config import RunConfig, build_params, key_params, validate_config
 from pipeline.executors import make_executor
 from pipeline.lock import RunLock
 from pipeline.sources import expand_sources, source_table
-from pipeline.stage import Stage, Task, params_dict
+from pipeline.stage import Stage
+from pipeline.worker import Task
+
+SOURCE_COLUMNS = {"source": pa.string()}
+"""What the first stage's input rows hold besides the base columns."""
+
 
 @dataclass
 class StagePlan:
@@ -37,6 +45,8 @@ class StagePlan:
     cached: int = 0
     todo: list[int] = field(default_factory=list)
     retry: int = 0
+    view: pa.Table | None = None
+    """The stage's rows for these keys, once walked."""
 
 
 @dataclass
@@ -47,51 +57,81 @@ class StageSummary:
     statuses: Counter = field(default_factory=Counter)
     reasons: Counter = field(default_factory=Counter)
     errors: Counter = field(default_factory=Counter)
+    failed_now: int = 0
+    """Failed rows among the items this run ran (``--strict``)."""
     seconds: float = 0.0
 
     def line(self) -> str:
         s = self.statuses
-        text = (f"{self.name:<16} items: {self.ran} run, {self.cached} cached | rows: "
+        return (f"{self.name:<16} items: {self.ran} run, {self.cached} cached | rows: "
                 f"{s['ok']} ok, {s['dropped']} dropped, {s['failed']} failed | {self.seconds:.1f}s")
-        return text
 
 
 class Pipeline:
-    def __init__(self, stages: list[Stage], config: RunConfig):
+    CALIBRATION = "calibration.json"
+    LAST_RUN = "last-run.json"
+
+    def __init__(self, stages: list[Stage], config: RunConfig, origin: str = "config"):
         self.stages = list(stages)
         self.by_name = {s.name: s for s in self.stages}
-        for stage in self.stages:
-            if stage.upstream is not None and stage.upstream not in self.by_name:
-                raise ValueError(f"stage {stage.name}: unknown upstream {stage.upstream!r}")
         self.config = config
         self.workdir = Path(config.workdir).resolve()
+        self.columns: dict[str, dict[str, pa.DataType]] = {}
+        self.unversioned: dict[str, frozenset[str]] = {}
+        for stage in self.stages:
+            self._resolve_columns(stage)
+        validate_config(config, list(self.by_name), origin)
+        self._params = {s.name: self._build_params(s) for s in self.stages}
         self._stores: dict[str, ManifestStore] = {}
+
+    def _resolve_columns(self, stage: Stage) -> None:
+        if stage.name in self.columns:
+            return
+        up_columns, up_unversioned = SOURCE_COLUMNS, frozenset()
+        if stage.upstream is not None:
+            upstream = self.by_name.get(stage.upstream)
+            if upstream is None:
+                raise ValueError(f"stage {stage.name}: unknown upstream {stage.upstream!r}")
+            self._resolve_columns(upstream)
+            up_columns, up_unversioned = self.columns[upstream.name], self.unversioned[upstream.name]
+        missing = [c for c in stage.carry if c not in up_columns]
+        if missing:
+            raise ValueError(f"stage {stage.name}: carries {missing}, which {stage.upstream or 'the sources'} "
+                             f"does not have")
+        self.columns[stage.name] = {**{c: up_columns[c] for c in stage.carry}, **stage.columns}
+        self.unversioned[stage.name] = frozenset(stage.unversioned) | (frozenset(stage.carry) & up_unversioned)
 
     # -- pieces --------------------------------------------------------------------------
     def store(self, name: str) -> ManifestStore:
         if name not in self._stores:
-            stage = self.by_name[name]
-            self._stores[name] = ManifestStore(self.workdir / "manifests" / name, stage.columns)
+            self._stores[name] = ManifestStore(self.workdir / "manifests" / name, self.columns[name])
         return self._stores[name]
-
-    CALIBRATION = "calibration.json"
 
     def calibrated(self) -> dict[str, dict]:
         """Stage params that `pipeline calibrate` chose for this workdir."""
         path = self.workdir / self.CALIBRATION
         return json.loads(path.read_text()).get("stages", {}) if path.exists() else {}
 
-    def params(self, stage: Stage):
+    def _build_params(self, stage: Stage):
         # calibration replaces defaults; an explicit config or --set value still wins
-        overrides = {**self.calibrated().get(stage.name, {}), **self.config.stages.get(stage.name, {})}
-        return build_params(stage.Params, overrides, stage.name)
+        calibrated = self.calibrated().get(stage.name, {})
+        explicit = self.config.stages.get(stage.name, {})
+        build_params(stage.Params, calibrated, stage.name, origin=str(self.workdir / self.CALIBRATION))
+        origins = {**{k: str(self.workdir / self.CALIBRATION) for k in calibrated},
+                   **self.config.param_origins(stage.name)}
+        return build_params(stage.Params, {**calibrated, **explicit}, stage.name, origin=origins)
+
+    def params(self, stage: Stage):
+        return self._params[stage.name]
 
     def keyer(self, stage: Stage) -> ItemKeyer:
-        return ItemKeyer(stage.name, stage.code_version, params_dict(self.params(stage)),
+        return ItemKeyer(stage.name, stage.code_version, key_params(self.params(stage)),
                          stage.library_versions())
 
     def chain(self, until: str | None = None) -> list[Stage]:
         """Stages in dependency order, up to and including ``until``."""
+        if until and until not in self.by_name:
+            raise ValueError(f"unknown stage {until!r}; stages: {list(self.by_name)}")
         order, seen = [], set()
 
         def visit(stage: Stage):
@@ -102,10 +142,7 @@ class Pipeline:
             seen.add(stage.name)
             order.append(stage)
 
-        targets = [self.by_name[until]] if until else self.stages
-        if until and until not in self.by_name:
-            raise ValueError(f"unknown stage {until!r}; stages: {list(self.by_name)}")
-        for stage in targets:
+        for stage in ([self.by_name[until]] if until else self.stages):
             visit(stage)
         return order
 
@@ -136,32 +173,32 @@ class Pipeline:
     def view(self, stage: Stage, keys: list[str]) -> pa.Table:
         return self.store(stage.name).view(keys)
 
-    # -- status without running ----------------------------------------------------------
-    def plan(self, until: str | None = None, retry_failed: bool = False) -> list[StagePlan]:
+    # -- the one loop ----------------------------------------------------------------------
+    def walk(self, until: str | None = None, retry_failed: bool = False,
+             visit: Callable[[StagePlan, pa.Table], None] | None = None) -> list[StagePlan]:
+        """Plan every stage of the chain; ``visit(plan, inputs)`` may run its items before
+        its view is read."""
         plans, views, waiting = [], {}, False
         for stage in self.chain(until):
             inputs = self.inputs(stage, views)
             plan = self.plan_stage(stage, inputs, retry_failed)
             plan.waiting = waiting
-            waiting = waiting or bool(plan.todo)
-            views[stage.name] = self.view(stage, plan.keys)
+            if visit is not None:
+                visit(plan, inputs)
+            plan.view = views[stage.name] = self.view(stage, plan.keys)
+            waiting = waiting or (bool(plan.todo) and visit is None)
             plans.append(plan)
         return plans
 
+    def plan(self, until: str | None = None, retry_failed: bool = False) -> list[StagePlan]:
+        return self.walk(until, retry_failed)
+
     def current_view(self, name: str) -> pa.Table:
         """The rows of ``name`` for the current config (its items that have run)."""
-        views: dict[str, pa.Table] = {}
-        for stage in self.chain(name):
-            plan = self.plan_stage(stage, self.inputs(stage, views), retry_failed=False)
-            views[stage.name] = self.view(stage, plan.keys)
-        return views[name]
-
-    # -- what the last run ran ------------------------------------------------------------
-    LAST_RUN = "last-run.json"
+        return self.walk(name)[-1].view
 
     def remember(self) -> None:
         """Record sources and params so `status`/`show` without them describe this run."""
-        from manifests.store import atomic_write_bytes
         self.workdir.mkdir(parents=True, exist_ok=True)
         doc = {"sources": self.config.sources, "stages": self.config.stages}
         atomic_write_bytes(self.workdir / self.LAST_RUN, json.dumps(doc, indent=1).encode())
@@ -169,53 +206,64 @@ class Pipeline:
     # -- running -------------------------------------------------------------------------
     def run(self, until: str | None = None, only: str | None = None, retry_failed: bool = False,
             progress: bool = True, log=print) -> list[StageSummary]:
-        chain = self.chain(only or until)
+        summaries: list[StageSummary] = []
+        executor = None
+
+        def visit(plan: StagePlan, inputs: pa.Table) -> None:
+            nonlocal executor
+            stage = plan.stage
+            if only is not None and stage.name != only:
+                return
+            summary = StageSummary(stage.name, cached=plan.cached)
+            started = time.perf_counter()
+            if plan.todo:
+                if executor is None:
+                    resources = {k: v for s in self.stages for k, v in s.resources.items()}
+                    executor = make_executor(self.config.executor, self.config.workers,
+                                             self.config.scheduler, self.config.window, resources)
+                summary.ran, summary.failed_now = self._execute(plan, inputs, executor, progress)
+            summary.seconds = time.perf_counter() - started
+            view = self.view(stage, plan.keys)
+            stage.finalize(view, plan.params, self.workdir, log=log)
+            summary.statuses.update(view["status"].to_pylist())
+            summary.reasons.update(r for r in view["reason"].to_pylist() if r)
+            summary.errors.update(f"{c}: {m}" for c, m in zip(view["error_class"].to_pylist(),
+                                                              view["error_message"].to_pylist()) if c)
+            summaries.append(summary)
+            log(summary.line())
+
         with RunLock(self.workdir) as lock:
             if lock.taken_over:
                 log(f"note: took over a stale lock of pid {lock.taken_over.get('pid')} "
                     f"on {lock.taken_over.get('host')}")
-            for stage in chain:
+            for stage in self.chain(only or until):
                 removed = self.store(stage.name).recover()
                 if removed:
                     log(f"{stage.name}: removed {len(removed)} uncommitted part file(s) of a killed run")
-            executor = None
-            summaries, views = [], {}
+            self._clear_leftovers()
             try:
-                for stage in chain:
-                    inputs = self.inputs(stage, views)
-                    plan = self.plan_stage(stage, inputs, retry_failed)
-                    run_it = only is None or stage.name == only
-                    summary = StageSummary(stage.name, cached=plan.cached)
-                    started = time.perf_counter()
-                    if run_it and plan.todo:
-                        if executor is None:
-                            executor = make_executor(self.config.executor, self.config.workers,
-                                                     self.config.scheduler)
-                        summary.ran = self._execute(stage, plan, inputs, executor, progress)
-                    summary.seconds = time.perf_counter() - started
-                    views[stage.name] = self.view(stage, plan.keys)
-                    if not run_it:
-                        continue
-                    view = views[stage.name]
-                    stage.finalize(view, plan.params, self.workdir, log=log)
-                    summary.statuses.update(view["status"].to_pylist())
-                    summary.reasons.update(r for r in view["reason"].to_pylist() if r)
-                    summary.errors.update(
-                        f"{c}: {m}" for c, m in zip(view["error_class"].to_pylist(),
-                                                    view["error_message"].to_pylist()) if c)
-                    summaries.append(summary)
-                    log(summary.line())
+                self.walk(only or until, retry_failed, visit)
             finally:
                 if executor is not None:
                     executor.close()
         return summaries
 
-    def _execute(self, stage: Stage, plan: StagePlan, inputs: pa.Table, executor, progress: bool) -> int:
+    def _clear_leftovers(self) -> None:
+        """Scratch and staged folders belong to items in flight; under the lock there are
+        none, so what is left is a killed run's (its workers died with it)."""
+        shutil.rmtree(self.workdir / "scratch", ignore_errors=True)
+        for staging in (self.workdir / "media").glob("*/.staging"):
+            shutil.rmtree(staging, ignore_errors=True)
+
+    def _execute(self, plan: StagePlan, inputs: pa.Table, executor, progress: bool) -> tuple[int, int]:
+        stage = plan.stage
         store = self.store(stage.name)
         todo_rows = inputs.take(pa.array(plan.todo, pa.int64())).to_pylist()
+        columns = tuple(self.columns[stage.name])
         tasks = (Task(stage=stage, params=plan.params, item_key=plan.keys[i], input_row=row,
-                      workdir=str(self.workdir), max_attempts=self.config.max_attempts,
-                      backoff_s=self.config.retry_backoff_s)
+                      workdir=str(self.workdir), columns=columns,
+                      unversioned=self.unversioned[stage.name],
+                      max_attempts=self.config.max_attempts, backoff_s=self.config.retry_backoff_s)
                  for i, row in zip(plan.todo, todo_rows))
         bar = None
         if progress:
@@ -223,19 +271,20 @@ class Pipeline:
             bar = tqdm(total=len(plan.todo), desc=stage.name, unit="item", file=sys.stderr,
                        leave=False, disable=None)
         buffer: list[dict] = []
-        buffered_items = 0
+        buffered_items = count = failed = 0
         last_flush = time.monotonic()
-        count = 0
         for rows in executor.map(tasks):
             buffer.extend(rows)
+            failed += sum(r["status"] == "failed" for r in rows)
             buffered_items += 1
             count += 1
             if bar is not None:
                 bar.update(1)
-            if buffered_items >= self.config.part_items or time.monotonic() - last_flush > 30:
+            if (buffered_items >= self.config.part_items
+                    or time.monotonic() - last_flush > self.config.flush_interval_s):
                 store.append(buffer)
                 buffer, buffered_items, last_flush = [], 0, time.monotonic()
         store.append(buffer)
         if bar is not None:
             bar.close()
-        return count
+        return count, failed

@@ -5,52 +5,81 @@ the configured sources), a params dataclass whose field docstrings become the CL
 a ``code_version`` to bump when its output would change, the libraries whose versions
 enter its item keys, its typed output columns, and ``process``: one input row in, a
 ``Result`` out. Errors are values (video2dataset style): ``process`` returns ``fail(...)``
-for what it foresees, and ``run_item`` turns anything it did not foresee into a failed
-row too, so one bad item never takes a batch down.
+for what it foresees, and the worker turns anything it did not foresee into a failed row
+too, so one bad item never takes a batch down.
+
+What a stage passes on: its own ``columns``, plus the upstream columns it names in
+``carry`` (copied from the input row by the worker, so a stage never copies its
+upstream's column dict). ``unversioned`` columns (paths, timings) are stored but left
+out of the row's ``data_version``: recomputing the same content elsewhere or more slowly
+must not re-run everything downstream. A row that points at a file also stores the
+file's content hash in a versioned column.
+
+Files: an item writes only into ``ctx.staging_dir()``; when it succeeds the worker
+renames that folder to ``ctx.output_dir``, a folder named by the item key (two items
+never share it, and a reader never sees half of it). Rows record paths under
+``ctx.output_dir``. ``ctx.scratch_dir()`` is per item and attempt and deleted afterwards.
 """
 from __future__ import annotations
 
-import dataclasses
 import os
-import socket
-import time
-import traceback
+import uuid
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 from typing import Any, ClassVar
 
 import pyarrow as pa
 
-from manifests.hashing import sha256_json, sha256_text
+STATUSES = ("ok", "dropped", "failed")
+
+
+@dataclass
+class Row:
+    """One output row: its payload and its status (the one place a status is set)."""
+
+    payload: dict
+    status: str = "ok"
+    reason: str | None = None
+    error_class: str | None = None
+    error_message: str | None = None
 
 
 @dataclass
 class Result:
-    """What ``Stage.process`` returns for one item."""
+    """What ``Stage.process`` returns for one item: rows, or a failure of the whole item."""
 
-    status: str  # "ok" | "dropped" | "failed"
-    rows: list[dict] = field(default_factory=list)
-    """Payload rows. A row may carry its own ``status='dropped'`` and ``reason`` (e.g. one
-    clip too short among the clips of a video)."""
-    reason: str | None = None
+    rows: list[Row] = field(default_factory=list)
     error_class: str | None = None
     error_message: str | None = None
     transient: bool = False
     """A transient failure (rate limit, network blip) is retried with backoff."""
 
+    @property
+    def failed(self) -> bool:
+        return self.error_class is not None
 
-def ok(rows: list[dict]) -> Result:
-    return Result("ok", rows=list(rows))
+
+def ok(payloads: list[dict | Row]) -> Result:
+    return Result(rows=[p if isinstance(p, Row) else Row(dict(p)) for p in payloads])
 
 
-def drop(reason: str, row: dict | None = None) -> Result:
-    return Result("dropped", rows=[row] if row else [], reason=reason)
+def drop(reason: str, payload: dict | None = None) -> Result:
+    return Result(rows=[Row(dict(payload or {}), "dropped", reason)])
 
 
 def fail(error_class: str, message: str, transient: bool = False) -> Result:
-    return Result("failed", error_class=error_class, error_message=message, transient=transient)
+    return Result(error_class=error_class, error_message=message, transient=transient)
+
+
+def dropped(payload: dict, reason: str) -> Row:
+    """A dropped row among the rows of an item (e.g. one clip too short)."""
+    return Row(dict(payload), "dropped", reason)
+
+
+def failed(payload: dict, error_class: str, message: str) -> Row:
+    """A failed row among the rows of an item (e.g. one video of a playlist)."""
+    return Row(dict(payload), "failed", None, error_class, message)
 
 
 @dataclass
@@ -58,12 +87,37 @@ class Context:
     """What a stage may touch besides its input row."""
 
     workdir: Path
+    stage: str = "stage"
+    item_key: str = "0" * 64
     attempt: int = 1
+    _run: str = field(default_factory=lambda: uuid.uuid4().hex[:8])
 
-    def media_dir(self, stage: str) -> Path:
-        path = self.workdir / "media" / stage
+    @property
+    def output_dir(self) -> Path:
+        """Where this item's files live once it succeeded (named by the item key)."""
+        return self.workdir / "media" / self.stage / self.item_key[:2] / self.item_key
+
+    def staging_dir(self) -> Path:
+        """Write the item's files here; the worker renames it to ``output_dir``."""
+        path = self.workdir / "media" / self.stage / ".staging" / self._attempt_name()
         path.mkdir(parents=True, exist_ok=True)
         return path
+
+    def scratch_dir(self) -> Path:
+        """Temporary files of this attempt (deleted when the item ends)."""
+        path = self.workdir / "scratch" / self.stage / self._attempt_name()
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def shared_dir(self, name: str) -> Path:
+        """A content-addressed store shared by items (files named by their hash)."""
+        path = self.workdir / "media" / name
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def _attempt_name(self) -> str:
+        # key + attempt + pid + nonce: a straggler of a killed run never shares a folder
+        return f"{self.item_key[:32]}-a{self.attempt}-{os.getpid()}-{self._run}"
 
 
 @dataclass
@@ -78,6 +132,10 @@ class Stage:
     Params: ClassVar[type] = NoParams
     libraries: ClassVar[tuple[str, ...]] = ()
     columns: ClassVar[dict[str, pa.DataType]] = {}
+    carry: ClassVar[tuple[str, ...]] = ()
+    """Upstream columns copied into every output row."""
+    unversioned: ClassVar[frozenset[str]] = frozenset()
+    """Own columns left out of ``data_version`` (paths, timings)."""
     resources: ClassVar[dict[str, float]] = {}
     """Dask worker resources one task of this stage holds (e.g. ``{"sfm": 1}``)."""
 
@@ -96,88 +154,3 @@ def library_version(name: str) -> str:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
         return "absent"
-
-
-@dataclass
-class Task:
-    """One unit of work shipped to an executor: picklable, self-contained."""
-
-    stage: Stage
-    params: Any
-    item_key: str
-    input_row: dict
-    workdir: str
-    max_attempts: int = 3
-    backoff_s: float = 2.0
-
-
-def row_id(item_key: str, index: int) -> str:
-    return sha256_text(f"{item_key}:{index}")[:32]
-
-
-def finish_rows(task: Task, result: Result, attempt: int, elapsed: float) -> list[dict]:
-    """Attach the base columns; a result with no rows still leaves one status row."""
-    host = f"{socket.gethostname()}:{os.getpid()}"
-    now = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    # A result without rows still leaves one status row, carrying whatever of the input
-    # fits this stage's columns (source, video_id, clip_id…) so the failure names its item.
-    rows = result.rows or [{k: v for k, v in task.input_row.items() if k in task.stage.columns}]
-    out = []
-    for index, payload in enumerate(rows):
-        payload = dict(payload)
-        status = payload.pop("status", None) or result.status
-        reason = payload.pop("reason", None) or (result.reason if status == "dropped" else None)
-        error_class = payload.pop("error_class", None) or (
-            result.error_class if status == "failed" else None)
-        error_message = payload.pop("error_message", None) or (
-            result.error_message if status == "failed" else None)
-        out.append({
-            **payload,
-            "item_key": task.item_key,
-            "row_index": index,
-            "row_id": row_id(task.item_key, index),
-            "input_id": task.input_row.get("row_id"),
-            "data_version": sha256_json({"stage": task.stage.name, **payload}),
-            "status": status,
-            "reason": reason,
-            "error_class": error_class,
-            "error_message": error_message,
-            "attempt": attempt,
-            "host": host,
-            "elapsed_s": round(elapsed, 4),
-            "finished_at": now,
-        })
-    return out
-
-
-def run_item(task: Task) -> list[dict]:
-    """Run one item to a list of finished rows. Never raises."""
-    started = time.perf_counter()
-    ctx = Context(workdir=Path(task.workdir))
-    result = fail("NotRun", "no attempt made")
-    for attempt in range(1, task.max_attempts + 1):
-        ctx.attempt = attempt
-        try:
-            result = task.stage.process(task.input_row, task.params, ctx)
-            if not isinstance(result, Result):
-                result = fail("StageContractError",
-                              f"{task.stage.name}.process returned {type(result).__name__}")
-        except Exception as exc:  # noqa: BLE001 - errors are values here
-            tb = traceback.extract_tb(exc.__traceback__)
-            where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
-            result = fail(type(exc).__name__, f"{exc}{where}")
-        if not (result.status == "failed" and result.transient):
-            break
-        if attempt < task.max_attempts:
-            time.sleep(task.backoff_s * 2 ** (attempt - 1))
-    return finish_rows(task, result, attempt, time.perf_counter() - started)
-
-
-def crashed_rows(task: Task, message: str) -> list[dict]:
-    """The rows for an item whose worker process died under it (segfault, OOM kill)."""
-    return finish_rows(task, fail("crashed", message), task.max_attempts, 0.0)
-
-
-def params_dict(params: Any) -> dict:
-    return dataclasses.asdict(params) if dataclasses.is_dataclass(params) else dict(params)
-

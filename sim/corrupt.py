@@ -39,7 +39,7 @@ def inject_noise(positions: np.ndarray, rng: np.random.Generator, sigma: float =
 def windows(times: np.ndarray, centers: np.ndarray, quats: np.ndarray, seconds: float = 10.0,
             fps: float = 15.0) -> list[tuple[np.ndarray, np.ndarray]]:
     """Consecutive, non-overlapping windows of a long path, resampled to ``fps``."""
-    from stages.motion import resample
+    from poses.path import resample
 
     ticks, c, q = resample(times, centers, quats, fps)
     n = int(round(seconds * fps))
@@ -50,7 +50,7 @@ def real_windows(folder, seconds: float = 10.0) -> list[tuple[str, np.ndarray, n
     """(name, centers, quats) windows of every TUM trajectory under ``folder``."""
     from pathlib import Path
 
-    from stages.motion import read_tum
+    from poses.io import read_tum
 
     out = []
     for path in sorted(Path(folder).rglob("*.txt")):

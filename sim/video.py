@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from poses.quaternion import from_matrix
 from sim.paths import Shot, shot_poses
-from stages.geometry import rotmat_to_qvec
 from sim.world import Camera, Renderer, Terrain
 
 
@@ -69,7 +69,7 @@ def render_video(spec: DemoVideo, out_dir: Path, truth_dir: Path) -> dict:
                     container.mux(packet)
                 R = R_cw.T  # world→camera, COLMAP convention
                 frames.append({"frame": index, "t": index / spec.fps, "shot": shot_index,
-                               "qvec": rotmat_to_qvec(R).round(9).tolist(),
+                               "qvec": from_matrix(R).round(9).tolist(),
                                "tvec": (-R @ center).round(6).tolist(),
                                "center": center.round(6).tolist()})
                 index += 1
@@ -105,3 +105,19 @@ def render_frames_noise(path: Path, n: int = 8) -> None:
     """A file named .mp4 that is no video at all (random bytes): the corrupt-download case."""
     rng = np.random.default_rng(0)
     path.write_bytes(b"\x00\x00\x00\x18ftypmp42" + rng.bytes(4096 * n))
+
+
+def accuracy_against(trajectory_path: str | Path, truth: dict) -> dict:
+    """ATE and rotation error of an sfm trajectory table against rendered ground truth
+    (frames matched by video frame index)."""
+    from poses.align import trajectory_error
+    from poses.io import read_trajectory_table
+    from poses.quaternion import camera_from_colmap, to_matrix
+
+    table = read_trajectory_table(trajectory_path)
+    frames = {f["frame"]: f for f in truth["frames"]}
+    keep = [k for k in range(len(table["t"])) if table["has_pose"][k] and int(table["video_frame"][k]) in frames]
+    gt = [frames[int(table["video_frame"][k])] for k in keep]
+    gt_centers, gt_q = camera_from_colmap([g["qvec"] for g in gt], [g["tvec"] for g in gt])
+    return trajectory_error(table["centers"][keep], to_matrix(table["quats"][keep]),
+                            np.array([g["center"] for g in gt]), to_matrix(gt_q))

@@ -1,6 +1,7 @@
 """normalize: an accepted path → the training sample (SPEC §1 conventions).
 
-Per trajectory (the longest gap-free run that ukf-threshold kept):
+Per trajectory (the segment ukf-score wrote: the longest gap-free run on an exact 15-fps
+grid, which ukf-threshold kept):
 
 - poses relative to the first frame (``t' = R0ᵀ (C − C0)``, ``q' = q0⁻¹ ⊗ q``), scaled
   so the mean camera speed is 1 unit per 15-fps frame (``scale`` in the row);
@@ -10,9 +11,9 @@ Per trajectory (the longest gap-free run that ukf-threshold kept):
   resized to ``image_width × image_height`` and stored once per content hash under
   ``media/images/ab/<sha256>.jpg``.
 
-Per-frame rows go to ``media/normalize/<row_id>/frames.parquet`` (+ a TUM file of the
+Per-frame rows go to ``frames.parquet`` in the item's key folder (+ a TUM file of the
 normalised path). After the stage runs, ``finalize`` exports the dataset (see
-``stages.dataset``): the final manifest that training reads.
+``manifests.dataset``): the final manifest that training reads.
 """
 from __future__ import annotations
 
@@ -23,37 +24,26 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from manifests.hashing import sha256_bytes
+from manifests.dataset import FRAME_SCHEMA, MOTION_COLUMNS, export_dataset
+from manifests.hashing import sha256_bytes, sha256_file
 from manifests.store import atomic_write_bytes
+from pipeline.config import bounded
 from pipeline.stage import Context, Result, Stage, fail, ok
-from stages.media import CorruptVideo, frames_at
-from stages.motion import motions, relative_to_first
-from stages.ukf_threshold import UkfThreshold, load_segment, uniform_path
-
-FPS = 15
-MOTION = ("vx", "vy", "vz", "wx", "wy", "wz")
-
-FRAME_SCHEMA = pa.schema([
-    ("trajectory_id", pa.string()), ("frame", pa.int32()), ("t", pa.float64()),
-    ("video_time_s", pa.float64()),
-    ("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64()),
-    ("qw", pa.float64()), ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()),
-    ("vx", pa.float64()), ("vy", pa.float64()), ("vz", pa.float64()),
-    ("wx", pa.float64()), ("wy", pa.float64()), ("wz", pa.float64()),
-    ("interpolated", pa.bool_()), ("image_index", pa.int32()), ("image_sha256", pa.string()),
-    ("image_path", pa.string()),
-])
+from poses import FPS
+from poses.io import read_path_table, write_tum
+from poses.path import motions, relative_to_first
+from poses.video import CorruptVideo, frames_at
 
 
 @dataclass
 class NormalizeParams:
-    image_fps: int = 3
-    """Image frames per second (15 / image_fps motions per image)."""
-    image_width: int = 294
+    image_fps: int = bounded(3, ge=1, le=FPS)
+    """Image frames per second; must divide 15 (15 / image_fps motions per image)."""
+    image_width: int = bounded(294, ge=8)
     """Stored image width in pixels (the authors' release: 168 × 294)."""
-    image_height: int = 168
+    image_height: int = bounded(168, ge=8)
     """Stored image height in pixels."""
-    jpeg_quality: int = 95
+    jpeg_quality: int = bounded(95, ge=1, le=100)
     """JPEG quality of the stored images."""
 
 
@@ -92,70 +82,65 @@ def normalized_path(centers: np.ndarray, quats: np.ndarray, scale: float):
 class Normalize(Stage):
     name = "normalize"
     upstream = "ukf-threshold"
-    code_version = "2"  # 2: paths resampled to an exact 15-fps grid
+    code_version = "3"
     Params = NormalizeParams
     libraries = ("opencv-python-headless", "av")
+    carry = ("video_id", "clip_id", "width", "height", "preset", "registered_fraction",
+             "reproj_error", "focal_px", "scale", "max_speed_ratio", "ukf_score")
     columns = {
-        **UkfThreshold.columns,
         "trajectory_id": pa.string(), "num_frames": pa.int32(), "num_images": pa.int32(),
         "trajectory_duration_s": pa.float64(), "start_time_s": pa.float64(), "fpv": pa.bool_(),
-        "frames_path": pa.string(), "normalized_tum_path": pa.string(),
+        "frames_path": pa.string(), "frames_sha256": pa.string(), "normalized_tum_path": pa.string(),
     }
+    unversioned = frozenset({"frames_path", "normalized_tum_path"})
 
     def process(self, row: dict, params: NormalizeParams, ctx: Context) -> Result:
         if FPS % params.image_fps:
             return fail("ValueError", f"image_fps must divide {FPS}, got {params.image_fps}")
         per_image = FPS // params.image_fps
-        carried = {k: row.get(k) for k in UkfThreshold.columns}
-        table, a, b = load_segment(row["trajectory_path"])
-        if (a, b) != (row["segment_start"], row["segment_start"] + row["segment_frames"]):
-            return fail("StaleTrajectory", f"{row['clip_id']}: {row['trajectory_path']} changed "
-                                           f"since ukf-threshold scored it")
-        video_times, centers, quats = uniform_path(table, a, b)
+        try:
+            video_times, centers, quats, interpolated = read_path_table(row["segment_path"])
+        except (OSError, KeyError) as exc:
+            return fail(type(exc).__name__, f"{row['clip_id']}: cannot read {row['segment_path']}: {exc}")
         positions, rel_q, v, w = normalized_path(centers, quats, row["scale"])
-        source_times = table["t"].to_numpy()[a:b]
-        nearest = np.clip(np.searchsorted(source_times, video_times - 1e-9), 0, b - a - 1)
-        interpolated = np.asarray(table["interpolated"].to_pylist()[a:b], bool)[nearest]
         n = len(video_times)
         image_frames = list(range(0, n, per_image))
         try:
             images = frames_at(row["video_path"], [float(video_times[i]) for i in image_frames])
         except CorruptVideo as exc:
             return fail("CorruptVideo", f"{row['clip_id']}: {exc}")
-        media_root = ctx.workdir / "media"
-        stored = {i: store_image(img, media_root, params.image_width, params.image_height,
+        image_store = ctx.shared_dir("images").parent
+        stored = {i: store_image(img, image_store, params.image_width, params.image_height,
                                  params.jpeg_quality) for i, img in zip(image_frames, images)}
-        trajectory_id = row["row_id"]
-        rows = []
-        for i in range(n):
-            sha, rel = stored.get(i, (None, None))
-            # the last frame has no motion to a next one
-            motion = dict(zip(MOTION, np.r_[v[i], w[i]].tolist())) if i < n - 1 else dict.fromkeys(MOTION)
-            rows.append({
-                "trajectory_id": trajectory_id, "frame": i, "t": i / FPS,
-                "video_time_s": float(video_times[i]),
-                "x": positions[i, 0], "y": positions[i, 1], "z": positions[i, 2],
-                "qw": rel_q[i, 0], "qx": rel_q[i, 1], "qy": rel_q[i, 2], "qz": rel_q[i, 3],
-                **motion, "interpolated": bool(interpolated[i]),
-                "image_index": i // per_image if i in stored else None,
-                "image_sha256": sha, "image_path": rel})
-        out_dir = ctx.media_dir(self.name) / trajectory_id
-        out_dir.mkdir(parents=True, exist_ok=True)
-        frames_path = out_dir / "frames.parquet"
-        sink = pa.BufferOutputStream()
+        trajectory_id = ctx.item_key[:32]
+        motion = np.full((n, len(MOTION_COLUMNS)), np.nan)
+        motion[:-1] = np.c_[v, w]  # the last frame has no motion to a next one
+        image_index = np.full(n, -1)
+        image_index[image_frames] = np.arange(len(image_frames))
+        columns = {
+            "trajectory_id": pa.array([trajectory_id] * n), "frame": pa.array(np.arange(n), pa.int32()),
+            "t": np.arange(n) / FPS, "video_time_s": np.asarray(video_times, float),
+            **{c: positions[:, k] for k, c in enumerate("xyz")},
+            **{c: rel_q[:, k] for k, c in enumerate(("qw", "qx", "qy", "qz"))},
+            **{c: pa.array(motion[:, k], pa.float64(), mask=np.isnan(motion[:, k]))
+               for k, c in enumerate(MOTION_COLUMNS)},
+            "interpolated": np.asarray(interpolated, bool),
+            "image_index": pa.array(image_index, pa.int32(), mask=image_index < 0),
+            "image_sha256": pa.array([stored[i][0] if i in stored else None for i in range(n)], pa.string()),
+            "image_path": pa.array([stored[i][1] if i in stored else None for i in range(n)], pa.string()),
+        }
+        frames = pa.Table.from_pydict(columns, schema=FRAME_SCHEMA)
+        staging, out_dir = ctx.staging_dir(), ctx.output_dir
         import pyarrow.parquet as pq
-        pq.write_table(pa.Table.from_pylist(rows, schema=FRAME_SCHEMA), sink)
-        atomic_write_bytes(frames_path, sink.getvalue().to_pybytes())
-        tum = ["# t x y z qx qy qz qw  (normalised: first frame at the origin, mean speed 1/frame)"]
-        tum += [f"{r['t']:.6f} {r['x']:.6f} {r['y']:.6f} {r['z']:.6f} {r['qx']:.8f} {r['qy']:.8f} "
-                f"{r['qz']:.8f} {r['qw']:.8f}" for r in rows]
-        tum_path = out_dir / "normalized.tum"
-        atomic_write_bytes(tum_path, ("\n".join(tum) + "\n").encode())
-        return ok([{**carried, "trajectory_id": trajectory_id, "num_frames": n,
+        pq.write_table(frames, staging / "frames.parquet")
+        write_tum(staging / "normalized.tum", frames["t"].to_numpy(), positions, rel_q,
+                  "normalised: first frame at the origin, mean speed 1/frame")
+        return ok([{"trajectory_id": trajectory_id, "num_frames": n,
                     "num_images": len(image_frames), "trajectory_duration_s": n / FPS,
                     "start_time_s": float(video_times[0]), "fpv": fpv_flag(row.get("title")),
-                    "frames_path": str(frames_path), "normalized_tum_path": str(tum_path)}])
+                    "frames_path": str(out_dir / "frames.parquet"),
+                    "frames_sha256": sha256_file(staging / "frames.parquet"),
+                    "normalized_tum_path": str(out_dir / "normalized.tum")}])
 
     def finalize(self, view: pa.Table, params: NormalizeParams, workdir: Path, log=print) -> None:
-        from stages.dataset import export_dataset
         export_dataset(view, workdir, log=log)

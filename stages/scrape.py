@@ -9,17 +9,21 @@ permanent ``failed`` rows. Downloads resume from their ``.part`` file after a ki
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import re
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow as pa
 
 from manifests.hashing import sha256_file
-from pipeline.sources import VIDEO_SUFFIXES
-from pipeline.stage import Context, Result, Stage, drop, fail, ok
-from stages.media import CorruptVideo, probe_video
+from pipeline.sources import looks_local
+from pipeline.config import execution_only
+from pipeline.stage import Context, Result, Row, Stage, drop, dropped, fail, failed, ok
+from poses.video import CorruptVideo, probe_video
 
 BLACKLIST = ["weapon", "soldier", "attack", "strike", "military", "surveillance", "horror",
              "war", "army", "combat", "missile", "bomb", "gun", "kamikaze", "explosive"]
@@ -46,15 +50,15 @@ class ScrapeParams:
     description or tags."""
     caption_langs: list[str] = field(default_factory=lambda: ["en", "en-orig", "en-US", "en-GB"])
     """Caption languages fetched, uploaded and auto-generated alike, first found wins."""
-    sleep_interval_s: float = 0.0
+    sleep_interval_s: float = execution_only(0.0)
     """Minimum sleep before each download (yt-dlp ``--sleep-interval``); raise it for YouTube."""
-    max_sleep_interval_s: float = 0.0
+    max_sleep_interval_s: float = execution_only(0.0)
     """Upper bound of the random sleep before each download (``--max-sleep-interval``)."""
-    sleep_requests_s: float = 0.0
+    sleep_requests_s: float = execution_only(0.0)
     """Sleep between metadata requests (``--sleep-requests``)."""
-    rate_limit: str | None = None
+    rate_limit: str | None = execution_only(None)
     """Download speed cap, e.g. ``"4M"`` (``--limit-rate``)."""
-    socket_timeout_s: float = 30.0
+    socket_timeout_s: float = execution_only(30.0)
     """Network timeout of one request; a timeout is a transient failure."""
 
 
@@ -80,6 +84,23 @@ def safe_id(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("._")[:120] or "video"
 
 
+def local_video_id(path: Path) -> str:
+    """``local-<slug>-<10 hex>`` for a local video file.
+
+    The stem alone is not unique (``x/clip.mp4`` and ``y/clip.mp4``; ``café`` and ``cafè``
+    once accents are stripped), and clip ids, stats and anything keyed by ``video_id`` would
+    merge such videos. The hash is of the resolved absolute path, so the id is the same on
+    every run and for every spelling of the same file, and differs between files. The slug is
+    only for people reading ids: accents are transliterated (NFKD, combining marks dropped)
+    rather than deleted, and it is cut so the whole id stays within ``safe_id``'s 120 chars.
+    """
+    resolved = path.resolve()
+    digest = hashlib.sha256(os.fsencode(resolved)).hexdigest()[:10]
+    ascii_stem = unicodedata.normalize("NFKD", path.stem).encode("ascii", "ignore").decode()
+    slug = safe_id(ascii_stem)[:100]
+    return f"local-{slug}-{digest}"
+
+
 class _Collect:
     """yt-dlp logger that keeps errors for the row instead of printing them."""
 
@@ -98,8 +119,9 @@ class _Collect:
 class Scrape(Stage):
     name = "scrape"
     upstream = None
-    code_version = "1"
+    code_version = "2"
     Params = ScrapeParams
+    unversioned = frozenset({"video_path", "captions_path", "info_path"})
     columns = {
         "source": pa.string(), "video_id": pa.string(), "url": pa.string(),
         "extractor": pa.string(), "title": pa.string(), "description": pa.string(),
@@ -113,17 +135,17 @@ class Scrape(Stage):
     def process(self, row: dict, params: ScrapeParams, ctx: Context) -> Result:
         source = row["source"]
         path = Path(source)
-        if path.suffix.lower() in VIDEO_SUFFIXES or path.exists():
+        if looks_local(source) or path.exists():
             return self._local(source, path, params)
         return self._remote(source, params, ctx)
 
     # -- local files ---------------------------------------------------------------------
     def _local(self, source: str, path: Path, params: ScrapeParams) -> Result:
         if not path.is_file():
-            return fail("FileNotFoundError", f"{source}: no such file")
+            return fail("FileNotFoundError", f"{source}: no such file or folder")
         captions = next((path.with_name(path.stem + s) for s in CAPTION_SUFFIXES
                          if path.with_name(path.stem + s).is_file()), None)
-        meta = {"source": source, "video_id": safe_id(f"local-{path.stem}"), "url": None,
+        meta = {"source": source, "video_id": local_video_id(path), "url": None,
                 "extractor": "local", "title": path.stem, "description": None, "tags": "[]",
                 "uploader": None, "info_path": None}
         return self._finish(meta, path, captions, "sidecar" if captions else None, "en", params)
@@ -131,7 +153,8 @@ class Scrape(Stage):
     # -- yt-dlp --------------------------------------------------------------------------
     def _ydl_options(self, params: ScrapeParams, ctx: Context, logger: _Collect) -> dict:
         h = params.max_height
-        media = ctx.media_dir(self.name)
+        # downloads are shared by identity (extractor + video id): yt-dlp resumes .part files
+        media = ctx.shared_dir(self.name)
         options = {
             # Video-only or progressive mp4: no merging, hence no ffmpeg binary needed.
             "format": (f"bv*[height<=?{h}][ext=mp4][vcodec^=avc1]/bv*[height<=?{h}][ext=mp4]/"
@@ -170,16 +193,18 @@ class Scrape(Stage):
                 return drop(f"{source}: no videos found", {"source": source})
             rows, transient_errors = [], []
             for entry in entries:
-                row = self._video(ydl, entry, source, params, logger)
-                if row.pop("_transient", False):
+                row, transient = self._video(ydl, entry, source, params, logger)
+                if transient:
                     transient_errors.append(row)
                 rows.append(row)
         if transient_errors and len(transient_errors) == len(rows):
             first = transient_errors[0]
-            return fail(first["error_class"], first["error_message"], transient=True)
+            return fail(first.error_class, first.error_message, transient=True)
         return ok(rows)
 
-    def _video(self, ydl, entry: dict, source: str, params: ScrapeParams, logger: _Collect) -> dict:
+    def _video(self, ydl, entry: dict, source: str, params: ScrapeParams,
+               logger: _Collect) -> tuple[Row, bool]:
+        """One entry of a search or playlist → its row, and whether its failure is transient."""
         import yt_dlp
 
         url = entry.get("webpage_url") or entry.get("url")
@@ -192,21 +217,19 @@ class Scrape(Stage):
             hit = blacklist_hit(params.blacklist, meta["title"], meta["description"] or "",
                                 " ".join(json.loads(meta["tags"])))
             if hit:
-                return {**base, **meta, "status": "dropped", "reason": f"blacklisted word: {hit}"}
+                return dropped({**base, **meta}, f"blacklisted word: {hit}"), False
             w, h = entry.get("width"), entry.get("height")
             if w and h and w / h <= 1:
-                return {**base, **meta, "status": "dropped", "reason": f"portrait video ({w}x{h})"}
+                return dropped({**base, **meta}, f"portrait video ({w}x{h})"), False
             info = ydl.process_ie_result(entry, download=True)
         except yt_dlp.utils.DownloadError as exc:
             message = logger.errors[-1] if logger.errors else str(exc)
             error_class, transient = classify_download_error(message)
-            return {**base, "status": "failed", "error_class": error_class,
-                    "error_message": f"{url}: {message}", "_transient": transient}
+            return failed(base, error_class, f"{url}: {message}"), transient
         downloads = info.get("requested_downloads") or [{}]
         video_path = downloads[0].get("filepath") or info.get("filepath")
         if not video_path or not Path(video_path).is_file():
-            return {**base, **meta, "status": "failed", "error_class": "DownloadError",
-                    "error_message": f"{url}: yt-dlp reported no downloaded file"}
+            return failed({**base, **meta}, "DownloadError", f"{url}: yt-dlp reported no downloaded file"), False
         captions, lang, kind = None, None, None
         requested = info.get("requested_subtitles") or {}
         for want in params.caption_langs:
@@ -216,11 +239,10 @@ class Scrape(Stage):
                 break
         meta["info_path"] = str(Path(video_path).with_name("video.info.json"))
         result = self._finish(meta, Path(video_path), captions, kind, lang, params)
-        row = result.rows[0] if result.rows else {}
-        if result.status == "failed":
-            return {**base, **meta, "status": "failed", "error_class": result.error_class,
-                    "error_message": f"{url}: {result.error_message}"}
-        return {**base, **row}
+        if result.failed:
+            return failed({**base, **meta}, result.error_class, f"{url}: {result.error_message}"), False
+        row = result.rows[0]
+        return Row({**base, **row.payload}, row.status, row.reason), False
 
     @staticmethod
     def _meta(entry: dict, source: str) -> dict:
@@ -244,8 +266,7 @@ class Scrape(Stage):
                "captions_lang": lang if captions else None, "captions_kind": kind,
                "captions_sha256": sha256_file(captions) if captions else None}
         if probe.width / probe.height <= 1:
-            return ok([{**row, "status": "dropped",
-                        "reason": f"portrait video ({probe.width}x{probe.height})"}])
+            return ok([dropped(row, f"portrait video ({probe.width}x{probe.height})")])
         return ok([row])
 
 

@@ -12,8 +12,11 @@ measured as accurate for far less CPU (see README, bench/sfm.py). A reconstructi
 registers every frame can still be wrong (seen: focal 40 % off, k1 ≈ 0.5, a bent path);
 ``suspect_reasons`` flags the signs, a suspect result is cross-checked by the other mapper
 on the same matches, and one still suspect is a ``dropped`` row that keeps its files for
-review. (Re-mapping with k1 held at 0 was tried as a third step: twice it gave a wrong path
-that no check flagged, so it is not done.)
+review.
+
+Files per clip (under the item's key folder): ``model/`` (COLMAP), ``trajectory.parquet``
+(``poses.io.trajectory_schema``: one row per 15-fps frame, gaps explicit) and
+``trajectory.tum``. Scratch frames and the database live in a per-attempt scratch folder.
 """
 from __future__ import annotations
 
@@ -29,11 +32,16 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from manifests.hashing import sha256_json
-from pipeline.stage import Context, Result, Stage, fail, ok
-from stages.caption_filter import CaptionFilter
-from stages.geometry import interpolate_poses, qvec_to_rotmat, rotmat_to_qvec, trajectory_error
-from stages.media import CorruptVideo
+from manifests.hashing import sha256_file, sha256_json
+from pipeline.config import bounded, execution_only
+from pipeline.stage import Context, Result, Stage, dropped, fail, ok
+from pipeline.worker import die_with_parent
+from poses import FPS
+from poses.align import trajectory_error
+from poses.io import trajectory_schema, write_tum
+from poses.path import interpolate
+from poses.quaternion import camera_from_colmap, colmap_from_camera, to_matrix
+from poses.video import CorruptVideo, iter_frames_at
 
 
 @dataclass(frozen=True)
@@ -84,74 +92,58 @@ RELAXED = {"init_min_num_inliers": 50,   # [100]
            "init_max_forward_motion": 0.99}  # [0.95]
 
 
+# Signs of a wrong reconstruction that registered every frame (README "SfM presets").
+MAX_ABS_K1 = 0.15
+"""Radial distortion beyond this: drone lenses are rectified or nearly so."""
+FOCAL_RANGE = (0.3, 3.0)
+"""Focal length, as a multiple of the larger image side, outside this range."""
+MAX_REPROJ_ERROR_PX = 2.0
+"""Mean reprojection error above this (pixels)."""
+MIN_TRACK_LENGTH = 2.5
+"""Mean observations per 3-D point below this."""
+CROSS_CHECK_MIN_REGISTERED = 0.9
+"""The other mapper's result replaces a suspect one only if it registers this share of its frames."""
+
+
 @dataclass
 class SfmParams:
     preset: str = "fast"
     """``fast`` (default) or ``paper`` (exactly the paper's COLMAP settings)."""
-    fps: float = 15.0
+    fps: float = bounded(float(FPS), gt=0)
     """Frame rate at which the clip is sampled (the paper: 15 fps)."""
-    threads: int = 1
+    threads: int = execution_only(1, ge=1)
     """COLMAP threads per clip. COLMAP's default (all cores) oversubscribes under a pool:
     set workers × threads ≈ cores."""
-    timeout_s: float = 1800.0
+    timeout_s: float = execution_only(1800.0, gt=0)
     """Wall-time limit per clip; past it the clip is a ``failed: timeout`` row."""
-    keep_scratch: bool = False
-    """Keep the extracted frames and COLMAP database of successful clips."""
-    min_registered: float = 0.5
+    keep_scratch: bool = execution_only(False)
+    """Keep the extracted frames and COLMAP database (in the item's output folder)."""
+    min_registered: float = bounded(0.5, ge=0, le=1)
     """A model registering fewer of the clip's frames than this is a failure."""
-
-
-TRAJECTORY_SCHEMA = pa.schema([
-    ("frame", pa.int32()), ("t", pa.float64()), ("video_frame", pa.int64()),
-    ("registered", pa.bool_()), ("interpolated", pa.bool_()),
-    ("qw", pa.float64()), ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()),
-    ("tx", pa.float64()), ("ty", pa.float64()), ("tz", pa.float64()),
-    ("cx", pa.float64()), ("cy", pa.float64()), ("cz", pa.float64()),
-])
 
 
 # -- frames ------------------------------------------------------------------------------
 def extract_frames(video: str, start_s: float, end_s: float, fps: float, out_dir: Path,
                    max_height: int, step: int = 1) -> list[dict]:
-    """Decode [start_s, end_s) once, keep the frame nearest each 1/fps tick, write every
-    ``step``-th as JPEG. Returns one record per tick (written or not)."""
-    import av
+    """The frame nearest each 1/fps tick of [start_s, end_s), from one decode pass; every
+    ``step``-th (and the last) written as JPEG. One record per tick (written or not)."""
     import cv2
 
     out_dir.mkdir(parents=True, exist_ok=True)
     ticks = np.arange(start_s, end_s - 1e-6, 1.0 / fps)
-    records, k = [], 0
-    try:
-        with av.open(video) as container:
-            stream = container.streams.video[0]
-            stream.thread_type = "AUTO"
-            tb = float(stream.time_base)
-            first_pts = stream.start_time or 0
-            container.seek(int(start_s / tb) + first_pts, stream=stream, backward=True, any_frame=False)
-            rate = float(stream.average_rate or 30)
-            for frame in container.decode(stream):
-                t = float(frame.pts * tb)
-                if t < ticks[0] - 0.5 / rate:
-                    continue
-                while k < len(ticks) and t >= ticks[k] - 0.5 / rate:
-                    name = f"{k:05d}.jpg"
-                    if k % step == 0 or k == len(ticks) - 1:
-                        image = frame.to_ndarray(format="bgr24")
-                        if image.shape[0] > max_height:
-                            scale = max_height / image.shape[0]
-                            image = cv2.resize(image, (round(image.shape[1] * scale), max_height),
-                                               interpolation=cv2.INTER_AREA)
-                        cv2.imwrite(str(out_dir / name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-                        written = True
-                    else:
-                        written = False
-                    records.append({"frame": k, "t": t, "video_frame": int(round(t * rate)),
-                                    "name": name, "written": written})
-                    k += 1
-                if k >= len(ticks):
-                    break
-    except av.error.FFmpegError as exc:
-        raise CorruptVideo(f"{video}: cannot be decoded ({exc})") from None
+    records = []
+    for k, t, frame, rate in iter_frames_at(video, ticks, hold_last=False):
+        name = f"{k:05d}.jpg"
+        written = k % step == 0 or k == len(ticks) - 1
+        if written:
+            image = frame.to_ndarray(format="bgr24")
+            if image.shape[0] > max_height:
+                scale = max_height / image.shape[0]
+                image = cv2.resize(image, (round(image.shape[1] * scale), max_height),
+                                   interpolation=cv2.INTER_AREA)
+            cv2.imwrite(str(out_dir / name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        records.append({"frame": k, "t": t, "video_frame": int(round(t * rate)), "name": name,
+                        "written": written})
     return records
 
 
@@ -241,7 +233,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                     "mapper": other_name, "registered": check["registered"],
                     "suspect_reasons": suspect_reasons(check),
                     "disagreement_pct": pose_disagreement(result["poses"], check["poses"])}
-                if not suspect_reasons(check) and check["registered"] >= 0.9 * result["registered"]:
+                if (not suspect_reasons(check)
+                        and check["registered"] >= CROSS_CHECK_MIN_REGISTERED * result["registered"]):
                     best, result["mapper"] = other, f"{other_name} (cross-check)"
                     result.update(check)
         result["suspect_reasons"] = suspect_reasons(result)
@@ -282,9 +275,9 @@ def pose_disagreement(a: dict, b: dict) -> float | None:
         return None
 
     def centers_rots(poses):
-        Rs = [qvec_to_rotmat(poses[n]["qvec"]) for n in common]
-        return (np.array([-R.T @ np.array(poses[n]["tvec"]) for R, n in zip(Rs, common)]),
-                [R.T for R in Rs])
+        centers, q_c2w = camera_from_colmap([poses[n]["qvec"] for n in common],
+                                            [poses[n]["tvec"] for n in common])
+        return centers, to_matrix(q_c2w)
 
     (ca, ra), (cb, rb) = centers_rots(a), centers_rots(b)
     return round(trajectory_error(ca, ra, cb, rb)["ate_pct"], 4)
@@ -294,26 +287,17 @@ def suspect_reasons(summary: dict) -> list[str]:
     reasons = []
     if summary.get("camera_model") in ("SIMPLE_RADIAL", "RADIAL") and len(summary["camera_params"]) > 3:
         k1 = summary["camera_params"][3]
-        if abs(k1) > 0.15:
-            reasons.append(f"radial distortion k1={k1:.2f} beyond ±0.15")
+        if abs(k1) > MAX_ABS_K1:
+            reasons.append(f"radial distortion k1={k1:.2f} beyond ±{MAX_ABS_K1}")
     ratio = summary["focal_px"] / max(summary["width"], summary["height"])
-    if not 0.3 <= ratio <= 3.0:
-        reasons.append(f"focal {ratio:.2f}× image size outside [0.3, 3]")
-    if summary["reproj_error"] > 2.0:
-        reasons.append(f"mean reprojection error {summary['reproj_error']:.2f} px > 2")
-    if summary["track_length"] < 2.5:
-        reasons.append(f"mean track length {summary['track_length']:.1f} < 2.5")
+    low, high = FOCAL_RANGE
+    if not low <= ratio <= high:
+        reasons.append(f"focal {ratio:.2f}× image size outside [{low}, {high}]")
+    if summary["reproj_error"] > MAX_REPROJ_ERROR_PX:
+        reasons.append(f"mean reprojection error {summary['reproj_error']:.2f} px > {MAX_REPROJ_ERROR_PX}")
+    if summary["track_length"] < MIN_TRACK_LENGTH:
+        reasons.append(f"mean track length {summary['track_length']:.1f} < {MIN_TRACK_LENGTH}")
     return reasons
-
-
-def _die_with_parent() -> None:
-    """Linux: the COLMAP child gets SIGKILL when its parent dies (kill -9 of a run), so no
-    orphan keeps writing into a scratch folder that the resumed run reuses."""
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, 9)  # PR_SET_PDEATHSIG, SIGKILL
-    except OSError:
-        pass
 
 
 def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int = 1,
@@ -333,7 +317,7 @@ def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int
     try:
         proc = subprocess.run([sys.executable, "-m", "stages.sfm", str(spec)], env=env,
                               capture_output=True, text=True, timeout=timeout_s,
-                              preexec_fn=_die_with_parent)
+                              preexec_fn=die_with_parent)
     except subprocess.TimeoutExpired:
         raise TimeoutError(f"COLMAP did not finish within {timeout_s:g} s") from None
     if proc.returncode != 0 or not out.exists():
@@ -347,32 +331,33 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset is code: editing one must re-run the clips it made.
-    code_version = "5-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+    code_version = "6-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
                                        "relaxed": RELAXED})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
+    carry = ("video_id", "title", "video_path", "video_sha256", "width", "height", "clip_id",
+             "start_s", "end_s", "duration_s")
     columns = {
-        **CaptionFilter.columns,
         "preset": pa.string(), "pycolmap_version": pa.string(), "frames": pa.int32(),
         "reconstructed": pa.int32(), "registered": pa.int32(), "registered_fraction": pa.float64(),
         "frame_gaps": pa.string(), "models": pa.int32(), "round": pa.int32(), "mapper": pa.string(),
         "points": pa.int32(), "reproj_error": pa.float64(), "track_length": pa.float64(),
         "focal_px": pa.float64(), "camera_model": pa.string(), "camera_params": pa.string(),
-        "suspect_reasons": pa.string(), "cross_check": pa.string(), "timings": pa.string(), "model_dir": pa.string(),
-        "trajectory_path": pa.string(), "tum_path": pa.string(),
+        "suspect_reasons": pa.string(), "cross_check": pa.string(), "timings": pa.string(),
+        "model_dir": pa.string(), "trajectory_path": pa.string(), "trajectory_sha256": pa.string(),
+        "tum_path": pa.string(),
     }
+    unversioned = frozenset({"timings", "model_dir", "trajectory_path", "tum_path"})
 
     def process(self, row: dict, params: SfmParams, ctx: Context) -> Result:
+        import pyarrow.parquet as pq
         import pycolmap
 
         if params.preset not in PRESETS:
             return fail("ValueError", f"unknown sfm preset {params.preset!r}; choose {sorted(PRESETS)}")
         preset = PRESETS[params.preset]
-        key = row["row_id"]
-        scratch = ctx.workdir / "scratch" / "sfm" / key
-        out_dir = ctx.media_dir(self.name) / key
-        shutil.rmtree(scratch, ignore_errors=True)
+        scratch = ctx.staging_dir() / "scratch" if params.keep_scratch else ctx.scratch_dir()
         started = time.perf_counter()
         ticks = len(np.arange(row["start_s"], row["end_s"] - 1e-6, 1.0 / params.fps))
         step = preset.step_for(ticks)
@@ -392,39 +377,39 @@ class Sfm(Stage):
             return fail("timeout", f"{row['clip_id']}: {exc}")
         except RuntimeError as exc:
             return fail("ColmapError", f"{row['clip_id']}: {exc}")
-        clip = {k: row.get(k) for k in CaptionFilter.columns}
         registered = len(result.get("poses", {}))
         if not result["models"] or registered / len(names) < params.min_registered:
+            what = "no model" if not result["models"] else f"only {registered} of {len(names)} frames registered"
             return fail("NoReconstruction",
-                        f"{row['clip_id']}: {'no model' if not result['models'] else f'only {registered} of {len(names)} frames registered'} "
-                        f"after {result['round']} round(s) ({result['mapper']})")
+                        f"{row['clip_id']}: {what} after {result['round']} round(s) ({result['mapper']})")
         table, gaps = trajectory_table(records, result["poses"], step)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        import pyarrow.parquet as pq
-        pq.write_table(table, out_dir / "trajectory.parquet")
-        write_tum(table, out_dir / "trajectory.tum")
-        model_dir = out_dir / "model"
-        shutil.rmtree(model_dir, ignore_errors=True)
-        shutil.move(result["model_dir"], model_dir)
-        if not params.keep_scratch:
-            shutil.rmtree(scratch, ignore_errors=True)
+        staging, out_dir = ctx.staging_dir(), ctx.output_dir
+        pq.write_table(table, staging / "trajectory.parquet")
+        has_pose = np.asarray(table["qw"].is_valid())
+        arrays = {c: table[c].to_numpy(zero_copy_only=False)[has_pose] for c in ("t", "qw", "qx", "qy", "qz", "cx", "cy", "cz")}
+        q_c2w = np.stack([arrays["qw"], -arrays["qx"], -arrays["qy"], -arrays["qz"]], 1)
+        write_tum(staging / "trajectory.tum", arrays["t"], np.stack([arrays[c] for c in ("cx", "cy", "cz")], 1),
+                  q_c2w, "camera→world; from COLMAP world→camera")
+        shutil.move(result["model_dir"], staging / "model")
         timings = {**result["timings"], "decode_s": decode_s}
-        payload = {**clip, "preset": preset.name, "pycolmap_version": pycolmap.__version__,
-                    "frames": len(records), "reconstructed": len(names), "registered": registered,
-                    "registered_fraction": round(registered / len(names), 4),
-                    "frame_gaps": json.dumps(gaps), "models": result["models"],
-                    "round": result["round"], "mapper": result["mapper"], "points": result["points"],
-                    "reproj_error": result["reproj_error"], "track_length": result["track_length"],
-                    "focal_px": result["focal_px"], "camera_model": result["camera_model"],
-                    "camera_params": json.dumps(result["camera_params"]),
-                    "suspect_reasons": json.dumps(result["suspect_reasons"]),
-                    "cross_check": json.dumps(result.get("cross_check")),
-                    "timings": json.dumps({k: round(v, 3) for k, v in timings.items()}),
-                    "model_dir": str(model_dir), "trajectory_path": str(out_dir / "trajectory.parquet"),
-                    "tum_path": str(out_dir / "trajectory.tum")}
+        payload = {"preset": preset.name, "pycolmap_version": pycolmap.__version__,
+                   "frames": len(records), "reconstructed": len(names), "registered": registered,
+                   "registered_fraction": round(registered / len(names), 4),
+                   "frame_gaps": json.dumps(gaps), "models": result["models"],
+                   "round": result["round"], "mapper": result["mapper"], "points": result["points"],
+                   "reproj_error": result["reproj_error"], "track_length": result["track_length"],
+                   "focal_px": result["focal_px"], "camera_model": result["camera_model"],
+                   "camera_params": json.dumps(result["camera_params"]),
+                   "suspect_reasons": json.dumps(result["suspect_reasons"]),
+                   "cross_check": json.dumps(result.get("cross_check")),
+                   "timings": json.dumps({k: round(v, 3) for k, v in timings.items()}),
+                   "model_dir": str(out_dir / "model"),
+                   "trajectory_path": str(out_dir / "trajectory.parquet"),
+                   "trajectory_sha256": sha256_file(staging / "trajectory.parquet"),
+                   "tum_path": str(out_dir / "trajectory.tum")}
         if result["suspect_reasons"]:
             # kept for review (annotator, calibration), but not passed on as a good path
-            payload.update(status="dropped", reason="suspect reconstruction: " + "; ".join(result["suspect_reasons"]))
+            return ok([dropped(payload, "suspect reconstruction: " + "; ".join(result["suspect_reasons"]))])
         return ok([payload])
 
 
@@ -433,8 +418,8 @@ def trajectory_table(records: list[dict], poses: dict, step: int) -> tuple[pa.Ta
     between registered neighbours at most ``step`` apart; anything else is a gap."""
     known = [(r, poses[r["name"]]) for r in records if r["written"] and r["name"] in poses]
     t_known = np.array([r["t"] for r, _ in known])
-    R_c2w = np.array([qvec_to_rotmat(p["qvec"]).T for _, p in known])
-    centers = np.array([-qvec_to_rotmat(p["qvec"]).T @ np.array(p["tvec"]) for _, p in known])
+    centers, q_c2w = camera_from_colmap(np.array([p["qvec"] for _, p in known]),
+                                        np.array([p["tvec"] for _, p in known]))
     index_known = np.array([r["frame"] for r, _ in known])
     rows, gaps, gap_start = [], [], None
     for r in records:
@@ -443,16 +428,16 @@ def trajectory_table(records: list[dict], poses: dict, step: int) -> tuple[pa.Ta
         inside = 0 < pos < len(index_known) and index_known[pos] - index_known[pos - 1] <= step
         if exact or inside:
             if exact:
-                c, Rcw = centers[pos], R_c2w[pos]
+                c, q = centers[pos], q_c2w[pos]
             else:
-                c, Rcw = (a[0] for a in interpolate_poses(t_known[pos - 1:pos + 1], centers[pos - 1:pos + 1],
-                                                           R_c2w[pos - 1:pos + 1], [r["t"]]))
-            q = rotmat_to_qvec(Rcw.T)
-            tvec = -Rcw.T @ c
+                c, q = (a[0] for a in interpolate(t_known[pos - 1:pos + 1], centers[pos - 1:pos + 1],
+                                                  q_c2w[pos - 1:pos + 1], [r["t"]]))
+            q_w2c, tvec = colmap_from_camera(c, q)
+            q_w2c = q_w2c if q_w2c[0] >= 0 else -q_w2c
             rows.append({"frame": r["frame"], "t": r["t"], "video_frame": r["video_frame"],
                          "registered": bool(exact), "interpolated": not exact,
-                         "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3], "tx": tvec[0], "ty": tvec[1],
-                         "tz": tvec[2], "cx": c[0], "cy": c[1], "cz": c[2]})
+                         "qw": q_w2c[0], "qx": q_w2c[1], "qy": q_w2c[2], "qz": q_w2c[3],
+                         "tx": tvec[0], "ty": tvec[1], "tz": tvec[2], "cx": c[0], "cy": c[1], "cz": c[2]})
             if gap_start is not None:
                 gaps.append([gap_start, r["frame"]])
                 gap_start = None
@@ -462,34 +447,7 @@ def trajectory_table(records: list[dict], poses: dict, step: int) -> tuple[pa.Ta
             gap_start = r["frame"] if gap_start is None else gap_start
     if gap_start is not None:
         gaps.append([gap_start, records[-1]["frame"] + 1])
-    return pa.Table.from_pylist(rows, schema=TRAJECTORY_SCHEMA), gaps
-
-
-def write_tum(table: pa.Table, path: Path) -> None:
-    """TUM format (``t x y z qx qy qz qw``, camera pose in the world), as ``evo`` reads it."""
-    lines = ["# t x y z qx qy qz qw  (camera-to-world; from COLMAP world-to-camera)"]
-    for r in table.to_pylist():
-        if r["qw"] is None:
-            continue
-        qc = rotmat_to_qvec(qvec_to_rotmat([r["qw"], r["qx"], r["qy"], r["qz"]]).T)
-        lines.append(f"{r['t']:.6f} {r['cx']:.6f} {r['cy']:.6f} {r['cz']:.6f} "
-                     f"{qc[1]:.8f} {qc[2]:.8f} {qc[3]:.8f} {qc[0]:.8f}")
-    path.write_text("\n".join(lines) + "\n")
-
-
-def accuracy_against(table: pa.Table, truth: dict) -> dict:
-    """ATE / rotation error of a trajectory table against demo ground truth (by video frame)."""
-    frames = {f["frame"]: f for f in truth["frames"]}
-    est_c, est_R, gt_c, gt_R = [], [], [], []
-    for r in table.to_pylist():
-        if r["qw"] is None or r["video_frame"] not in frames:
-            continue
-        g = frames[r["video_frame"]]
-        est_c.append([r["cx"], r["cy"], r["cz"]])
-        est_R.append(qvec_to_rotmat([r["qw"], r["qx"], r["qy"], r["qz"]]).T)
-        gt_c.append(g["center"])
-        gt_R.append(qvec_to_rotmat(g["qvec"]).T)
-    return trajectory_error(np.array(est_c), est_R, np.array(gt_c), gt_R)
+    return pa.Table.from_pylist(rows, schema=trajectory_schema()), gaps
 
 
 def _child_main(spec_path: str) -> int:

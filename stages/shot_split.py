@@ -16,24 +16,22 @@ from fractions import Fraction
 import numpy as np
 import pyarrow as pa
 
-from pipeline.stage import Context, Result, Stage, fail, ok
-from stages.media import CorruptVideo
-
-CARRIED = ("video_id", "title", "video_path", "video_sha256", "captions_path", "captions_sha256",
-           "captions_kind", "width", "height")
+from pipeline.config import bounded, execution_only
+from pipeline.stage import Context, Result, Stage, dropped, fail, ok
+from poses.video import CorruptVideo
 
 
 @dataclass
 class ShotSplitParams:
-    threshold: float = 27.0
+    threshold: float = bounded(27.0, gt=0)
     """ContentDetector threshold on the weighted HSV frame difference (PySceneDetect default)."""
-    min_scene_len: int = 15
+    min_scene_len: int = bounded(15, ge=1)
     """Frames a shot must last before another cut is accepted (PySceneDetect default)."""
-    min_clip_s: float = 1.0
+    min_clip_s: float = bounded(1.0, ge=0)
     """Shots shorter than this are dropped (the paper: < 1 s)."""
-    max_clip_s: float = 10.0
+    max_clip_s: float = bounded(10.0, gt=0)
     """Shots longer than this are split into equal parts no longer than this (paper: 10 s)."""
-    decode_threads: int = 0
+    decode_threads: int = execution_only(0)
     """Decoder threads per video (0: FFmpeg's choice)."""
 
 
@@ -101,21 +99,38 @@ def _detect_shots(path: str, threshold: float, min_scene_len: int, decode_thread
 
 
 def clip_bounds(shots: Shots, min_clip_s: float, max_clip_s: float):
-    """Yield (scene_index, part_index, start_frame, end_frame, start_s, end_s, keep)."""
+    """Yield (scene_index, part_index, start_frame, end_frame, start_s, end_s, keep).
+
+    A shot of at most ``max_clip_s`` is one clip: a 10-s shot is the model's whole context
+    and the paper splits only longer ones. A longer shot is cut into
+    ``ceil(duration / max_clip_s)`` near-equal parts, more if snapping the cuts to frames
+    would leave a part over ``max_clip_s``.
+    """
     pts = shots.pts_s
     starts = [0] + [int(np.searchsorted(pts, c - 1e-6)) for c in shots.cuts_s]
     bounds = sorted(set(starts)) + [len(pts)]
     time_at = lambda i: float(pts[i]) if i < len(pts) else shots.end_s  # noqa: E731
+    # Durations are differences of timestamps rounded to the stream's time base (1 ms in
+    # Matroska/WebM), and a shot ending the video ends at an end time extrapolated from
+    # the last frame interval, so an exactly max_clip_s shot can measure a tick longer.
+    # A tenth of a frame absorbs that and is far below any real extra frame.
+    tol = 0.1 / shots.fps
     for scene, (a, b) in enumerate(zip(bounds, bounds[1:])):
         start_s, end_s = time_at(a), time_at(b)
         duration = end_s - start_s
         if duration < min_clip_s:
             yield scene, 0, a, b, start_s, end_s, False
             continue
-        frame_s = 1.0 / shots.fps
-        parts = max(1, math.ceil(duration / max(max_clip_s - frame_s, frame_s)))
-        edges = [a] + [int(np.searchsorted(pts, start_s + k * duration / parts - 1e-6))
-                       for k in range(1, parts)] + [b]
+        parts = max(1, math.ceil((duration - tol) / max_clip_s))
+        while True:
+            edges = [a] + [int(np.searchsorted(pts, start_s + k * duration / parts - 1e-6))
+                           for k in range(1, parts)] + [b]
+            longest = max(time_at(q) - time_at(p) for p, q in zip(edges, edges[1:]))
+            # A cut snaps forward to the next frame, so a part can run up to a frame past
+            # duration / parts; one more part brings it back under max_clip_s.
+            if longest <= max_clip_s + tol or parts >= b - a:
+                break
+            parts += 1
         for part, (pa_, pb) in enumerate(zip(edges, edges[1:])):
             yield scene, part, pa_, pb, time_at(pa_), time_at(pb), True
 
@@ -123,12 +138,12 @@ def clip_bounds(shots: Shots, min_clip_s: float, max_clip_s: float):
 class ShotSplit(Stage):
     name = "shot-split"
     upstream = "scrape"
-    code_version = "2"  # 2: carries the video title (normalize reads FPV from it)
+    code_version = "3"
     Params = ShotSplitParams
     libraries = ("scenedetect-headless", "av", "opencv-python-headless")
+    carry = ("video_id", "title", "video_path", "video_sha256", "captions_path", "captions_sha256",
+             "captions_kind", "width", "height")
     columns = {
-        **{k: pa.string() for k in CARRIED if k not in ("width", "height")},
-        "width": pa.int32(), "height": pa.int32(),
         "clip_id": pa.string(), "scene_index": pa.int32(), "part_index": pa.int32(),
         "start_s": pa.float64(), "end_s": pa.float64(), "duration_s": pa.float64(),
         "start_frame": pa.int64(), "end_frame": pa.int64(), "fps": pa.float64(),
@@ -140,15 +155,12 @@ class ShotSplit(Stage):
             shots = detect_shots(path, params.threshold, params.min_scene_len, params.decode_threads)
         except CorruptVideo as exc:
             return fail("CorruptVideo", f"{row['video_id']}: {exc}")
-        carried = {k: row.get(k) for k in CARRIED}
         rows = []
         for scene, part, a, b, start_s, end_s, keep in clip_bounds(shots, params.min_clip_s, params.max_clip_s):
-            clip = {**carried, "clip_id": f"{row['video_id']}/s{scene:04d}p{part:02d}",
+            clip = {"clip_id": f"{row['video_id']}/s{scene:04d}p{part:02d}",
                     "scene_index": scene, "part_index": part, "start_s": round(start_s, 6),
                     "end_s": round(end_s, 6), "duration_s": round(end_s - start_s, 6),
                     "start_frame": a, "end_frame": b, "fps": round(shots.fps, 6)}
-            if not keep:
-                clip.update(status="dropped",
-                            reason=f"shorter than {params.min_clip_s:g} s ({end_s - start_s:.2f} s)")
-            rows.append(clip)
+            rows.append(clip if keep else dropped(
+                clip, f"shorter than {params.min_clip_s:g} s ({end_s - start_s:.2f} s)"))
         return ok(rows)

@@ -49,7 +49,7 @@ class Server:
     """``pipeline annotate`` in a subprocess; the URL is read from what it prints."""
 
     def __init__(self, workdir, *args):
-        self.proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "annotate", "--workdir", str(workdir),
+        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "annotate", "--workdir", str(workdir),
                                       "--port", "0", "--annotator", "tester", *map(str, args)],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines = []
@@ -85,7 +85,7 @@ def test_label_three_clips_with_the_keyboard_in_chromium_then_reload(three_clips
             browser = p.chromium.launch(executable_path=CHROMIUM, args=[
                 "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                 "--disable-sync", "--no-first-run", "--autoplay-policy=no-user-gesture-required"])
-            page = browser.new_page(viewport={"width": 1400, "height": 760})
+            page = browser.new_page(viewport={"width": 1400, "height": 760}, bypass_csp=True)  # wait_for_function evaluates its string in the page
             errors = []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(server.url)
@@ -129,7 +129,7 @@ def test_label_three_clips_with_the_keyboard_in_chromium_then_reload(three_clips
     assert sorted((r["reconstruction_id"], r["label"]) for r in table) == sorted(done)
     assert all(r["annotator"] == "tester" and r["ukf_score"] is not None for r in table)
     # calibrate reads the file as is (three labels, both classes)
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "calibrate", "--labels", str(labels),
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "--labels", str(labels),
                            "--workdir", str(three_clips), "--no-apply", "--out", str(tmp_path / "cal")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

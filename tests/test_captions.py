@@ -1,6 +1,6 @@
 import pytest
 
-from stages.captions import CaptionParseError, CueKind, classify_cue, parse_captions
+from stages.caption_filter import CaptionParseError, CueKind, classify_cue, parse_captions
 from tests.conftest import shared
 
 

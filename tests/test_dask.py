@@ -45,7 +45,9 @@ def test_a_task_that_kills_its_dask_worker_becomes_a_crashed_row(tmp_path):
 def test_sfm_runs_on_dask_workers_holding_one_sfm_slot_each(tmp_path, flight):
     from pipeline.executors import DaskExecutor
 
-    executor = DaskExecutor(workers=2)
+    wanted = {k: v for stage in default_stages() for k, v in stage.resources.items()}
+    assert wanted == {"sfm": 1}  # the LocalCluster offers what the stages declare
+    executor = DaskExecutor(workers=2, resources=wanted)
     try:
         offered = [w["resources"] for w in executor.client.scheduler_info()["workers"].values()]
         assert offered == [{"sfm": 1}, {"sfm": 1}]

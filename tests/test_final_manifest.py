@@ -13,16 +13,17 @@ from pipeline.config import RunConfig
 from pipeline.runner import Pipeline
 from sim.corrupt import inject_jump, inject_noise, real_windows
 from stages import default_stages
-from stages.geometry import qvec_to_rotmat, rotmat_to_qvec
-from stages.motion import relative_to_first
-from stages.ukf_threshold import UkfThresholdParams, evaluate_path
+from poses.quaternion import from_matrix as rotmat_to_qvec
+from poses.quaternion import to_matrix as qvec_to_rotmat
+from poses.path import relative_to_first
+from quality.rules import ScoreParams, evaluate_path
 from tests.conftest import shared
 
 QUIET = {"progress": False, "log": lambda *a: None}
 
 
 def cli(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)],
+    proc = subprocess.run([sys.executable, "-m", "app.cli", *map(str, args)],
                           capture_output=True, text=True, timeout=300)
     if check:
         assert proc.returncode == 0, proc.stderr
@@ -105,7 +106,7 @@ def test_score_trajectory_on_its_tum_file_and_colmap_model(finished):
 
 def labeled_set(rng):
     """Real windows labeled correct, the same with known corruptions labeled incorrect."""
-    params = UkfThresholdParams()
+    params = ScoreParams()
     rows = []
     for name, centers, quats in real_windows(shared("trajectories"))[::2]:
         if np.linalg.norm(np.diff(centers, axis=0), axis=1).mean() * 15 < 0.25:
@@ -121,19 +122,20 @@ def labeled_set(rng):
 def test_calibrate_picks_a_threshold_and_the_rerun_touches_only_the_filter(finished, tmp_path):
     pipe, _ = finished
     [ukf] = pipe.current_view("ukf-threshold").to_pylist()
+    [sfm] = pipe.current_view("sfm").to_pylist()  # labels name the reconstruction: its sfm row
     rows = labeled_set(np.random.default_rng(3))
     # the pipeline's own reconstruction of the rendered flight, labeled without a score
     # (looked up in the manifest), and the same path with known corruptions
-    rows.append({"reconstruction_id": ukf["input_id"], "label": "correct", "annotator": "test",
+    rows.append({"reconstruction_id": sfm["row_id"], "label": "correct", "annotator": "test",
                  "labeled_at": "2026-12-13T10:01:00+00:00", "ukf_score": None})
-    from stages.ukf_threshold import load_segment, uniform_path
-    _, centers, quats = uniform_path(*load_segment(ukf["trajectory_path"]))
+    from poses.io import read_path_table
+    _, centers, quats, _ = read_path_table(ukf["segment_path"])
     rng = np.random.default_rng(11)
     for k, bad in enumerate([inject_jump(centers, rng, size=1.0), inject_jump(centers, rng, size=2.0, length=3),
                              inject_noise(centers, rng, sigma=0.4)]):
-        rows.append({"reconstruction_id": f"{ukf['input_id']}+corrupt{k}", "label": "incorrect",
+        rows.append({"reconstruction_id": f"{sfm['row_id']}+corrupt{k}", "label": "incorrect",
                      "annotator": "test", "labeled_at": "2026-12-13T10:02:00+00:00",
-                     "ukf_score": evaluate_path(bad, quats, UkfThresholdParams())["score"]})
+                     "ukf_score": evaluate_path(bad, quats)["score"]})
     labels = tmp_path / "labels.parquet"
     pq.write_table(pa.Table.from_pylist(rows), labels)
     out = cli("calibrate", "--labels", labels, "--workdir", pipe.workdir).stdout
@@ -148,22 +150,23 @@ def test_calibrate_picks_a_threshold_and_the_rerun_touches_only_the_filter(finis
     artifacts = Path(__file__).parent / "artifacts"
     artifacts.mkdir(exist_ok=True)
     (artifacts / "calibration.png").write_bytes(png.read_bytes())  # for a person to look at
-    # the next run: the new threshold, ukf-threshold re-runs, nothing upstream does
+    # the next run: the new threshold; only the rules (ukf-threshold) re-run: not the
+    # filter (ukf-score), and not normalize, whose input row did not change (still kept)
     again = Pipeline(default_stages(), pipe.config)
     assert again.params(again.by_name["ukf-threshold"]).threshold == pytest.approx(report["threshold"])
-    cache = sorted((pipe.workdir / "cache" / "ukf-threshold").rglob("*.json"))
     ran = {s.name: s.ran for s in again.run(**QUIET)}
     assert ran["ukf-threshold"] == 1
-    assert sorted((pipe.workdir / "cache" / "ukf-threshold").rglob("*.json")) == cache and len(cache) == 1
-    [rerun] = again.current_view("ukf-threshold").to_pylist()  # the filter's result, from its cache
+    [rerun] = again.current_view("ukf-threshold").to_pylist()
     assert rerun["ukf_score"] == ukf["ukf_score"] and rerun["row_id"] != ukf["row_id"]
     assert ran["scrape"] == ran["shot-split"] == ran["caption-filter"] == ran["sfm"] == 0
+    assert ran["ukf-score"] == 0 and ran["normalize"] == 0
 
 
 def test_bad_inputs_to_the_last_stages_are_failed_rows_naming_the_clip(finished, tmp_path):
-    from pipeline.stage import Task, run_item
+    from pipeline.worker import Task, run_item
+    from quality.rules import ScoreParams
     from stages.normalize import Normalize, NormalizeParams
-    from stages.ukf_threshold import UkfThreshold
+    from stages.ukf_score import UkfScore
 
     pipe, _ = finished
     [ukf] = pipe.current_view("ukf-threshold").to_pylist()
@@ -174,7 +177,7 @@ def test_bad_inputs_to_the_last_stages_are_failed_rows_naming_the_clip(finished,
     [sfm] = pipe.current_view("sfm").to_pylist()
     broken = tmp_path / "trajectory.parquet"
     broken.write_bytes(b"not parquet")
-    [row] = run_item(Task(UkfThreshold(), UkfThresholdParams(), "k2", {**sfm, "trajectory_path": str(broken)},
+    [row] = run_item(Task(UkfScore(), ScoreParams(), "k2", {**sfm, "trajectory_path": str(broken)},
                           str(tmp_path), max_attempts=1))
     assert row["status"] == "failed" and sfm["clip_id"] in row["error_message"]
     assert "trajectory.parquet" in row["error_message"]

@@ -1,7 +1,10 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from stages.geometry import interpolate_poses, qvec_to_rotmat, rotmat_to_qvec, trajectory_error, umeyama
+from poses.align import trajectory_error, umeyama
+from poses.path import interpolate
+from poses.quaternion import from_matrix as rotmat_to_qvec
+from poses.quaternion import to_matrix as qvec_to_rotmat
 
 
 def _path(n=50):
@@ -51,6 +54,6 @@ def test_quaternion_round_trip_and_interpolation_midpoint():
         back = rotmat_to_qvec(qvec_to_rotmat(q))
         assert np.allclose(back, q * np.sign(q[0]))
     r0, r1 = np.eye(3), Rotation.from_rotvec([0, 0, 0.5]).as_matrix()
-    c, R = interpolate_poses([0, 1], [[0, 0, 0], [2, 0, 0]], [r0, r1], [0.5])
+    c, q = interpolate([0, 1], [[0, 0, 0], [2, 0, 0]], rotmat_to_qvec(np.stack([r0, r1])), [0.5])
     assert np.allclose(c[0], [1, 0, 0])
-    assert np.allclose(Rotation.from_matrix(R[0]).as_rotvec(), [0, 0, 0.25])
+    assert np.allclose(Rotation.from_matrix(qvec_to_rotmat(q[0])).as_rotvec(), [0, 0, 0.25])

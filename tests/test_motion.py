@@ -2,8 +2,9 @@
 import numpy as np
 
 from sim.paths import look_rotation
-from stages.geometry import rotmat_to_qvec
-from stages.motion import flip_horizontal, integrate, motions, read_tum, relative_to_first, resample
+from poses.quaternion import from_matrix as rotmat_to_qvec
+from poses.io import read_tum
+from poses.path import flip_horizontal, integrate, motions, relative_to_first, resample
 from tests.conftest import shared
 
 

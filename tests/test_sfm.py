@@ -10,7 +10,8 @@ import pytest
 from pipeline.config import RunConfig
 from pipeline.runner import Pipeline
 from stages import default_stages
-from stages.sfm import PRESETS, accuracy_against, reconstruct_images
+from sim.video import accuracy_against
+from stages.sfm import PRESETS, reconstruct_images
 from tests.conftest import shared
 
 
@@ -39,12 +40,13 @@ def test_rendered_flight_registers_every_frame_and_matches_ground_truth(tmp_path
     assert json.loads(row["frame_gaps"]) == []
     table = pq.read_table(row["trajectory_path"])
     assert table.num_rows == 45 and table["qw"].null_count == 0
-    accuracy = accuracy_against(table, truth)
+    accuracy = accuracy_against(row["trajectory_path"], truth)
     assert accuracy["ate_pct"] < 1.0 and accuracy["rot_err_deg"] < 1.0, accuracy
     tum = Path(row["tum_path"]).read_text().splitlines()
     assert len(tum) == 46 and len(tum[1].split()) == 8
     assert (Path(row["model_dir"]) / "images.bin").exists()
-    assert not (tmp_path / "w" / "scratch" / "sfm" / row["row_id"]).exists()  # scratch removed
+    assert not any((tmp_path / "w" / "scratch" / "sfm").glob("*"))  # scratch removed
+    assert Path(row["trajectory_path"]).parent.name == row["item_key"]  # files live under the item key
     timings = json.loads(row["timings"])
     assert {"extract_cpu_s", "match_cpu_s", "map_cpu_s"} <= set(timings)
 
@@ -58,7 +60,7 @@ def test_paper_preset_runs_the_papers_settings_on_the_same_clip(tmp_path, flight
     assert row["mapper"] == "incremental" or (row["mapper"] == "global (cross-check)" and cross["first_suspect_reasons"])
     print("paper mapper:", row["mapper"], cross)
     assert row["reconstructed"] == 45  # every 15-fps frame, no subsampling
-    accuracy = accuracy_against(pq.read_table(row["trajectory_path"]), truth)
+    accuracy = accuracy_against(row["trajectory_path"], truth)
     assert accuracy["ate_pct"] < 1.0, accuracy
 
 
@@ -111,7 +113,7 @@ def test_kill_9_during_sfm_then_resume_recomputes_nothing_finished(tmp_path, fli
     config.write_text(f"sources = {json.dumps(sources)}\nworkers = 1\npart_items = 1\n"
                       "[stages.sfm]\nthreads = 1\n")
     root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, "-m", "pipeline.cli", "run", "--until", "sfm", "--no-progress",
+    cmd = [sys.executable, "-m", "app.cli", "run", "--until", "sfm", "--no-progress",
            "--workdir", str(tmp_path / "w"), "--config", str(config)]
     env = {**os.environ, "PYTHONPATH": str(root)}
     proc = subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

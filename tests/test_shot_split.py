@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from stages.media import CorruptVideo
+from poses.video import CorruptVideo
 from stages.shot_split import Shots, clip_bounds, detect_shots
 from tests.conftest import shared
 

@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 
 from sim.corrupt import inject_jump, inject_noise, real_windows
-from stages.calibration import roc_table
-from stages.ukf import normalise, score_path
-from stages.ukf_threshold import UkfThresholdParams, evaluate_path
+from quality.calibration import roc_table
+from poses.quaternion import normalise
+from quality.ukf import score_path
+from quality.rules import ScoreParams, evaluate_path
 from tests.conftest import shared
 
 HOVER_MPS = 0.25  # below this a 10-s window is hover / take-off, not a camera move
@@ -24,7 +25,7 @@ def fps_speed(centers):
 
 
 def test_real_windows_pass_the_filter(windows):
-    params = UkfThresholdParams()
+    params = ScoreParams()
     kept, hover = [], []
     for name, centers, quats in windows:
         result = evaluate_path(centers, quats, params)
@@ -43,7 +44,7 @@ def test_real_windows_pass_the_filter(windows):
 
 
 def test_injected_jumps_and_noise_fail_and_the_score_separates(windows):
-    params = UkfThresholdParams()
+    params = ScoreParams()
     rng = np.random.default_rng(7)
     clean, corrupted, failed = [], [], 0
     for name, centers, quats in windows:
@@ -73,7 +74,7 @@ def test_fast_engine_gives_filterpys_numbers(windows):
 
 
 def test_score_ignores_quaternion_sign_scale_and_pose_of_the_world(windows):
-    params = UkfThresholdParams()
+    params = ScoreParams()
     name, centers, quats = windows[5]
     base = evaluate_path(centers, quats, params)
     flipped = quats * np.where(np.arange(len(quats)) % 3 == 0, -1.0, 1.0)[:, None]
@@ -88,7 +89,7 @@ def test_score_ignores_quaternion_sign_scale_and_pose_of_the_world(windows):
 
 
 def test_rules_fire_in_order_with_their_reasons():
-    params = UkfThresholdParams()
+    params = ScoreParams()
     t = np.arange(10) / 15
     line = np.stack([t, 0 * t, 0 * t], 1)
     ident = np.tile([1.0, 0, 0, 0], (10, 1))

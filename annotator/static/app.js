@@ -4,6 +4,8 @@
 
 const $ = (id) => document.getElementById(id);
 const video = $("video"), canvas = $("view"), ctx = canvas.getContext("2d");
+// the server embeds a per-session token in the page; every POST must carry it (CSRF)
+const CSRF = document.querySelector('meta[name="annotator-csrf"]').content;
 const state = { items: [], index: 0, item: null, frames: [], current: -1,
                 yaw: 0.8, pitch: 0.45, zoom: 2.0, basis: null, busy: false };
 
@@ -173,7 +175,7 @@ async function label(value) {
   if (state.busy || !state.item) return;
   state.busy = true;
   try {
-    await api("/api/label", { method: "POST", headers: { "content-type": "application/json" },
+    await api("/api/label", { method: "POST", headers: { "content-type": "application/json", "x-annotator-csrf": CSRF },
                               body: JSON.stringify({ id: state.item.id, label: value }) });
     state.items[state.index].label = value;
     $("status").textContent = `${state.item.clip_id}: ${value}`;

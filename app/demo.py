@@ -1,0 +1,82 @@
+"""``pipeline demo``: render the demo drone videos (``sim.demo``), serve them on
+127.0.0.1, run every stage on them and print what each stage made of them."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from app.report import print_dataset_statistics
+from pipeline.config import RunConfig
+from pipeline.runner import Pipeline
+from sim.demo import DEMO_PORT, DEMO_VIDEOS, build_demo_site
+from sim.server import LoopbackServer
+from sim.video import accuracy_against
+from stages import default_stages
+
+
+def print_sfm_accuracy(pipe, workdir: Path, site: Path) -> None:
+    """Per SfM clip: registered frames and accuracy against the rendered ground truth."""
+    from manifests.hashing import sha256_file
+
+    truths = {}
+    for video in DEMO_VIDEOS:
+        mp4 = site / f"{video.name}.mp4"
+        if mp4.exists():
+            truths[sha256_file(mp4)] = json.loads((workdir / "groundtruth" / f"{video.name}.json").read_text())
+    print("\nSfM against ground truth (ATE after Sim(3) alignment, % of path length):")
+    for row in pipe.current_view("sfm").to_pylist():
+        if row["status"] != "ok":
+            print(f"  {row['clip_id']}: {row['status']} {row['error_class']}: {row['error_message']}")
+            continue
+        truth = truths.get(row["video_sha256"])
+        acc = accuracy_against(row["trajectory_path"], truth) if truth else None
+        accuracy = (f"ATE {acc['ate_pct']:.3f} %, rotation error {acc['rot_err_deg']:.2f}°"
+                    if acc else "no ground truth")
+        print(f"  {row['clip_id']}: {row['registered']}/{row['reconstructed']} frames registered "
+              f"({row['preset']}, {row['mapper']}), {accuracy}")
+
+
+def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
+
+    workdir = Path(workdir)
+    stamp = workdir / "site.spec.json"
+    before = stamp.read_text() if stamp.exists() else None
+    site = build_demo_site(workdir)
+    if before is not None and stamp.read_text() != before:
+        # New videos at the same URLs: yt-dlp's cached downloads are stale, start over.
+        import shutil
+        shutil.rmtree(workdir / "work", ignore_errors=True)
+    try:  # a fixed port keeps source URLs, hence cached downloads, stable across demo runs
+        server = LoopbackServer(site, port=DEMO_PORT)
+    except OSError:
+        server = LoopbackServer(site)
+    with server as url:
+        pages = [f"{url}/{v.name}.html" for v in DEMO_VIDEOS] + [f"{url}/broken.html", f"{url}/missing.html"]
+        config = RunConfig(workdir=str(workdir / "work"), sources=pages, workers=workers,
+                           executor=executor, retry_backoff_s=0.5, max_attempts=2)
+        print(f"demo: serving {len(pages)} pages on {url}")
+        pipe = Pipeline(default_stages(), config)
+        pipe.run(progress=True)
+        pipe.remember()
+        print()
+        for stage in pipe.stages:
+            view = pipe.current_view(stage.name)
+            for row in view.to_pylist():
+                what = row.get("clip_id") or row.get("video_id") or row.get("source")
+                why = row["reason"] or (f"{row['error_class']}: {row['error_message']}" if row["error_class"] else "")
+                print(f"  {stage.name:<15} {row['status']:<8} {what}  {why[:110]}")
+        print_sfm_accuracy(pipe, workdir, site)
+        print("\nFinal manifest (ukf-threshold → normalize):")
+        for row in pipe.current_view("ukf-threshold").to_pylist():
+            score = f"{row['ukf_score']:.3f}" if row["ukf_score"] is not None else "-"
+            print(f"  {row['clip_id']}: UKF score {score} → {row['status']} {row['reason'] or ''}")
+        print_dataset_statistics(pipe)
+    w = config.workdir
+    print(f"\nInspect: .venv/bin/pipeline status --workdir {w}\n"
+          f"         .venv/bin/pipeline show normalize --workdir {w}\n"
+          f"         .venv/bin/pipeline show sfm --json --workdir {w}\n"
+          f"Training reads {w}/dataset/ (README: Final manifest).\n"
+          f"Label:     .venv/bin/pipeline annotate --workdir {w}   (then open the printed URL; "
+          f"labels go to {w}/labels.parquet)\n"
+          f"Calibrate: .venv/bin/pipeline calibrate --labels {w}/labels.parquet --workdir {w}")
+    return 0
