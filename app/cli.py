@@ -134,13 +134,18 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--workdir", default="work/demo")
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--executor", choices=["local", "dask"], default="local")
+
+    from app import sim_commands, train_commands
+    sim_commands.add_parsers(sub)
+    train_commands.add_parsers(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        command = getattr(args, "func", None) or COMMANDS[args.command]
+        return command(args)
     except LockedError as exc:
         print(f"pipeline {args.command}: {exc}", file=sys.stderr)
         return 3
