@@ -19,6 +19,7 @@ drop reason:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -40,7 +41,7 @@ class ScoreParams:
     EuRoC / UZH-FPV windows (tests/test_ukf.py): all clean windows score ≤ 0.15."""
     angular_acceleration_noise: float = bounded(DEFAULT_NOISE.angular_acceleration, gt=0)
     """UKF process noise: change of angular velocity per frame (radians)."""
-    engine: str = execution_only("fast")
+    engine: Literal["fast", "filterpy"] = execution_only("fast")
     """``fast`` (filterpy's UKF equations on whole sigma-point arrays) or ``filterpy`` (its
     per-point loop, ~25× slower, the same numbers to 1e-13)."""
 

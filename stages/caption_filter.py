@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from pipeline.config import bounded
 from pipeline.stage import Context, Result, Stage, drop, fail, ok
 
 
@@ -175,7 +176,7 @@ def load_captions(path: str, sha256: str | None = None) -> tuple[Cue, ...]:
 
 @dataclass
 class CaptionFilterParams:
-    min_overlap_s: float = 0.0
+    min_overlap_s: float = bounded(0.0, ge=0)
     """A cue must overlap the clip by more than this to count (0: any overlap)."""
 
 

@@ -21,7 +21,7 @@ import pyarrow as pa
 
 from manifests.hashing import sha256_file
 from pipeline.sources import looks_local
-from pipeline.config import execution_only
+from pipeline.config import bounded, execution_only
 from pipeline.stage import Context, Result, Row, Stage, drop, dropped, fail, failed, ok
 from poses.video import CorruptVideo, probe_video
 
@@ -41,9 +41,9 @@ CAPTION_SUFFIXES = (".en.vtt", ".vtt", ".en.srt", ".srt", ".SRT")
 
 @dataclass
 class ScrapeParams:
-    max_height: int = 1080
+    max_height: int = bounded(1080, ge=144)
     """Highest video resolution downloaded (the paper uses 1080p)."""
-    search_results: int = 20
+    search_results: int = bounded(20, ge=1)
     """Results fetched for a plain-text query (searched on YouTube)."""
     blacklist: list[str] = field(default_factory=lambda: list(BLACKLIST))
     """Whole words (plural forms too) that drop a video when found in its title,

@@ -28,6 +28,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pyarrow as pa
@@ -107,7 +108,7 @@ CROSS_CHECK_MIN_REGISTERED = 0.9
 
 @dataclass
 class SfmParams:
-    preset: str = "fast"
+    preset: Literal["fast", "paper"] = "fast"
     """``fast`` (default) or ``paper`` (exactly the paper's COLMAP settings)."""
     fps: float = bounded(float(FPS), gt=0)
     """Frame rate at which the clip is sampled (the paper: 15 fps)."""
