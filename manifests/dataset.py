@@ -51,6 +51,7 @@ TRAJECTORY_COLUMNS = [
     "trajectory_id", "clip_id", "video_id", "start_time_s", "trajectory_duration_s",
     "num_frames", "num_images", "scale", "ukf_score", "max_speed_ratio", "fpv", "preset",
     "registered_fraction", "reproj_error", "focal_px", "width", "height",
+    "source",  # optional: "synthetic" for `pipeline synth` flights; rows without it still export
 ]
 
 

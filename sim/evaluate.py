@@ -1,0 +1,427 @@
+"""Closed-loop evaluation: fly policies from the same starts, measure, report.
+
+    from sim.evaluate import EvalConfig, evaluate
+    report = evaluate(["straight", "orbit"], EvalConfig(scenes=11, starts=3), "runs/eval")
+
+Every policy flies exactly the same episodes: evaluation scene i is
+``sim.scenes.scene_ids("eval", N)[i]`` and start k on it is drawn by
+``sim.env.start_rng(scene, k)``; one task flies every policy from one start, so a
+paired comparison is exact. Tasks run in parallel with joblib (processes: embreex holds
+the GIL); each worker keeps the last two scenes it built.
+
+Metrics per episode (docs/SIMULATOR.md states them with the paper's Table 2):
+
+- ``collided``: the swept sphere touched the scene; ``collision rate`` is their mean;
+- ``flight_time_s``: seconds flown before the first contact (the episode length if none);
+- ``distance_m``: length of the flown path;
+- ``dv`` and ``dw``: the maximum relative change of velocity and angular velocity between
+  consecutive 15-fps steps (``smoothness``).
+
+Policies come from a registry of factories, ``name[:arg]`` → Policy: ``straight``,
+``straight:1.5``, ``orbit``, ``orbit:25``; learned policies register themselves by name
+(``register_policy("dvgformer", factory)``, the factory taking the text after the colon,
+e.g. a checkpoint path) from ``app/``, which may import ``train/``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from poses import FPS
+from poses.path import motions
+from sim.env import DroneEnv, EnvConfig, StartConfig, json_safe, load_world
+from sim.heuristics import OrbitPolicy, StraightPolicy
+from sim.policy import Policy
+from sim.render import ShadingConfig
+from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
+
+# ---------------------------------------------------------------- policy registry
+
+PolicyFactory = Callable[[str | None], Policy]
+POLICIES: dict[str, PolicyFactory] = {}
+"""name → factory(arg or None) → Policy. Factories must be importable module-level
+functions: joblib sends them to worker processes by reference."""
+
+
+def register_policy(name: str, factory: PolicyFactory) -> None:
+    if ":" in name:
+        raise ValueError("a policy name has no ':' (the text after it is the factory's argument)")
+    POLICIES[name] = factory
+
+
+def straight_factory(arg: str | None) -> Policy:
+    """``straight[:SPEED]``: constant motion along the optical axis (units per step)."""
+    return StraightPolicy(speed=float(arg) if arg else 1.0)
+
+
+def orbit_factory(arg: str | None) -> Policy:
+    """``orbit[:RADIUS]``: circle a point RADIUS units ahead (default 40 units: 20 m non-FPV)."""
+    return OrbitPolicy(radius=float(arg) if arg else 40.0)
+
+
+register_policy("straight", straight_factory)
+register_policy("orbit", orbit_factory)
+
+
+def resolve_policy(spec: str) -> tuple[PolicyFactory, str | None]:
+    name, _, arg = spec.partition(":")
+    if name not in POLICIES:
+        raise KeyError(f"unknown policy {name!r}; registered: {', '.join(sorted(POLICIES))}")
+    return POLICIES[name], (arg or None)
+
+
+def make_policy(spec: str) -> Policy:
+    """The policy that ``spec`` (``name[:arg]``) names."""
+    factory, arg = resolve_policy(spec)
+    return factory(arg)
+
+
+# ---------------------------------------------------------------- metrics
+
+OMEGA_FLOOR_RAD_PER_STEP = math.radians(1.0) / FPS
+"""Floor on the mean angular speed in Δω's denominator (1°/s): a path that barely turns
+would otherwise turn numerical dust into huge relative changes."""
+
+
+def smoothness(centers: np.ndarray, quats: np.ndarray) -> tuple[float, float]:
+    """(Δv, Δω) of a 15-fps path, as fractions (×100 for %)::
+
+        v_t, ω_t = poses.path.motions(C, q)          # local motion of step t (m, rad)
+        Δv = max_t ‖v_{t+1} − v_t‖ / mean_t ‖v_t‖
+        Δω = max_t ‖ω_{t+1} − ω_t‖ / max(mean_t ‖ω_t‖, 1°/s)
+
+    Motions are in the current camera's frame (what a policy outputs), so a steady orbit
+    or a steady pan has Δv = Δω = 0. NaN when the path has fewer than three poses."""
+    if len(centers) < 3:
+        return float("nan"), float("nan")
+    v, w = motions(np.asarray(centers, float), np.asarray(quats, float))
+    speed = np.linalg.norm(v, axis=1).mean()
+    jump_v = np.linalg.norm(np.diff(v, axis=0), axis=1).max()
+    jump_w = np.linalg.norm(np.diff(w, axis=0), axis=1).max()
+    dv = 0.0 if jump_v == 0 else (jump_v / speed if speed > 0 else float("nan"))
+    dw = 0.0 if jump_w == 0 else jump_w / max(np.linalg.norm(w, axis=1).mean(), OMEGA_FLOOR_RAD_PER_STEP)
+    return float(dv), float(dw)
+
+
+def bootstrap_ci(values, samples: int = 2000, seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high): percentile bootstrap interval of the mean over episodes (NaN left out)."""
+    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
+    if not len(x):
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), (samples, len(x)))].mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(x.mean()), float(lo), float(hi)
+
+
+# ---------------------------------------------------------------- configuration
+
+@dataclass
+class EvalConfig:
+    """What an evaluation flies (the same for every policy)."""
+
+    scenes: int = 11
+    """Evaluation scenes, kinds in turn (11 = one of each natural type and a city)."""
+    starts: int = 3
+    """Starts per scene (the paper: 3 per natural scene, 10 per city)."""
+    seconds: float = 10.0
+    """Episode length (the paper: 10 s, and 20 s with chunking)."""
+    kinds: tuple = SCENE_TYPES
+    scene_offset: int = 0
+    """Index of the first evaluation scene (to fly a different set of the eval split)."""
+    fpv: bool = False
+    resolution: str = "225x400"
+    jobs: int = 2
+    """Worker processes (joblib); 1 runs in this process."""
+    plots: bool = True
+    """A top-down + 3D plot per start (every policy's episode from it)."""
+    video: bool = False
+    """An mp4 per episode, every 15-fps pose re-rendered (≈ 3 s per 10-s episode)."""
+    bootstrap: int = 2000
+    """Bootstrap resamples for the confidence intervals."""
+    backend: str = "embree"
+    """RGB renderer of the observations: "embree" or "blender" (``sim.blender``)."""
+    blender_samples: int = 1
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    start: StartConfig = field(default_factory=StartConfig)
+    shading: ShadingConfig = field(default_factory=ShadingConfig)
+
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(split="eval", kinds=tuple(self.kinds), seconds=self.seconds, fpv=self.fpv,
+                         resolution=self.resolution, backend=self.backend, blender_samples=self.blender_samples,
+                         scene=self.scene, start=self.start, shading=self.shading)
+
+    def episodes(self) -> list[tuple[SceneId, int]]:
+        """(scene, start index) of every episode, scene-major."""
+        ids = scene_ids("eval", self.scenes, tuple(self.kinds), self.scene_offset)
+        return [(sid, k) for sid in ids for k in range(self.starts)]
+
+
+# ---------------------------------------------------------------- episodes
+
+def run_episode(env: DroneEnv, policy: Policy, scene, start: int, pose=None) -> dict:
+    """Fly one episode from start #``start`` of ``scene`` (a SceneId, its name, or a Scene;
+    ``pose`` overrides the start); returns its record (metrics, the world path under ``path``)."""
+    started, cpu_started = time.perf_counter(), time.process_time()
+    options = {"scene": scene, "start": start}
+    if pose is not None:
+        options["pose"] = pose
+    obs, info = env.reset(options=options)
+    policy.reset(obs, fpv=env.config.fpv)
+    policy_s = 0.0
+    terminated = truncated = False
+    while not (terminated or truncated):
+        t = time.perf_counter()
+        action = policy.select_action(obs)
+        policy_s += time.perf_counter() - t
+        obs, _, terminated, truncated, info = env.step(action)
+    centers, quats = env.trajectory()
+    collision = env.collision
+    steps = len(centers) - 1
+    lengths = np.linalg.norm(np.diff(centers, axis=0), axis=1)
+    distance = float(lengths.sum())
+    flown = float(steps)
+    if collision is not None:  # the part of the colliding step flown before contact
+        flown += collision["fraction"]
+        distance += float(np.linalg.norm(np.asarray(collision["center"]) - centers[-1]))
+    dv, dw = smoothness(centers, quats)
+    return {"scene": str(env.scene_id), "kind": env.scene_id.kind, "start": start, "collided": collision is not None,
+            "collision_step": collision["step"] if collision else None,
+            "flight_time_s": flown / FPS, "distance_m": distance, "dv": dv, "dw": dw,
+            "steps": steps, "episode_s": time.perf_counter() - started,
+            "episode_cpu_s": time.process_time() - cpu_started, "policy_s": policy_s,
+            "start_center": centers[0].tolist(), "start_quat": quats[0].tolist(),
+            "path": {"centers": centers, "quats": quats, "contact": collision["center"] if collision else None}}
+
+
+_POLICY_CACHE: dict = {}
+
+
+def _policy(spec: str, factory: PolicyFactory, arg: str | None) -> Policy:
+    """One instance per spec per worker process (a learned policy loads its checkpoint once)."""
+    if spec not in _POLICY_CACHE:
+        _POLICY_CACHE[spec] = factory(arg)
+    return _POLICY_CACHE[spec]
+
+
+def _safe(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text)
+
+
+def run_start(policies: list[tuple[str, PolicyFactory, str | None]], scene: SceneId, start: int,
+              config: EvalConfig, out_dir: str | None) -> list[dict]:
+    """Every policy from one start (one joblib task), with its plot and videos."""
+    env = DroneEnv(config.env_config())
+    t = time.perf_counter()  # the scene once per worker (cached): reported apart from the episodes
+    load_world(scene, env.config.scene, env.config.shading, env.config.radius_m)
+    scene_load_s = time.perf_counter() - t
+    records = []
+    for spec, factory, arg in policies:
+        record = run_episode(env, _policy(spec, factory, arg), scene, start)
+        record["policy"] = spec
+        record["scene_load_s"] = scene_load_s
+        if out_dir and config.video:
+            path = Path(out_dir) / "episodes" / str(scene) / f"start{start}-{_safe(spec)}.mp4"
+            write_video(env, record["path"], path)
+            record["video"] = str(path.relative_to(out_dir))
+        records.append(record)
+    env.close()
+    if out_dir and config.plots:
+        path = Path(out_dir) / "episodes" / str(scene) / f"start{start}.png"
+        plot_start(env.world, records, path, title=f"{scene} start {start}")
+        for r in records:
+            r["plot"] = str(path.relative_to(out_dir))
+    for r in records:
+        r["path"] = {k: (np.asarray(v).round(4).tolist() if v is not None else None) for k, v in r["path"].items()}
+    return records
+
+
+def write_video(env: DroneEnv, path_record: dict, path: Path, fps: int = FPS) -> None:
+    """An H.264 mp4 of an episode: every 15-fps pose rendered again."""
+    from fractions import Fraction
+
+    import av
+
+    from poses.quaternion import to_matrix
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    camera = env.camera
+    tmp = path.with_suffix(".tmp.mp4")
+    with av.open(str(tmp), "w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=Fraction(fps, 1))
+        stream.width, stream.height, stream.pix_fmt = camera.width - camera.width % 2, camera.height - camera.height % 2, "yuv420p"
+        stream.options = {"crf": "20", "preset": "veryfast"}
+        for i, (c, q) in enumerate(zip(path_record["centers"], path_record["quats"])):
+            image, _ = env.world.renderer.render(to_matrix(q), c, camera)
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image[:stream.height, :stream.width]), format="rgb24")
+            frame.pts = i
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    tmp.replace(path)
+
+
+def plot_start(world, records: list[dict], path: Path, title: str = "") -> None:
+    """Top-down (over an orthographic map of the scene) and 3D view of every policy's path
+    from one start; a cross marks a collision."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    paths = [np.asarray(r["path"]["centers"]) for r in records]
+    everything = np.concatenate(paths)
+    lo, hi = everything[:, :2].min(0), everything[:, :2].max(0)
+    centre = (lo + hi) / 2
+    half = max(float((hi - lo).max()) / 2 + 15.0, 30.0)
+    image, extent = world.renderer.top_down(centre, half, 200)
+    fig = Figure(figsize=(10, 4.6), dpi=90)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 2, 1)
+    ax.imshow(image, extent=extent, origin="upper")
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    colors = ["#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#a65628"]
+    for k, (r, c) in enumerate(zip(records, paths)):
+        col = colors[k % len(colors)]
+        label = f"{r['policy']}{' (crash)' if r['collided'] else ''}"
+        ax.plot(c[:, 0], c[:, 1], color=col, lw=1.8, label=label)
+        ax3.plot(c[:, 0], c[:, 1], c[:, 2], color=col, lw=1.5)
+        if r["collided"]:
+            p = r["path"]["contact"]
+            ax.plot(p[0], p[1], "x", color=col, ms=10, mew=2.5)
+            ax3.scatter([p[0]], [p[1]], [p[2]], color=col, marker="x", s=60)
+    ax.plot(paths[0][0, 0], paths[0][0, 1], "o", color="white", mec="black", ms=7, label="start")
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper right", fontsize=7)
+    ax3.set_xlabel("x")
+    ax3.set_ylabel("y")
+    ax3.set_zlabel("z (m)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+# ---------------------------------------------------------------- the whole run
+
+METRICS = (("collided", "collision", 100.0, "%"), ("dv", "Δv", 100.0, "%"), ("dw", "Δω", 100.0, "%"),
+           ("flight_time_s", "flight time", 1.0, "s"), ("distance_m", "distance", 1.0, "m"),
+           ("episode_s", "episode wall", 1.0, "s"))
+"""(record field, column, factor, unit) of the report table."""
+
+PAPER_TABLE_2 = {"RT-1 inspired (paper)": {"preference": 29.5, "collision": 33.7, "dv": 1.2, "dw": 18.4},
+                 "DVGFormer (paper)": {"preference": 70.5, "collision": 15.2, "dv": 0.7, "dw": 16.8}}
+"""The paper's Table 2 (%, Blender over 38 InfiniGen scenes and 7 city scans, 184 videos)."""
+
+
+def summarize(records: list[dict], samples: int = 2000, seed: int = 0) -> dict:
+    """Per policy: every metric's mean with a 95 % bootstrap interval; per kind: collision
+    rate; and, against the first policy, the paired difference in collision rate."""
+    policies = list(dict.fromkeys(r["policy"] for r in records))
+    out = {"policies": {}, "by_kind": {}, "paired": {}}
+    for p in policies:
+        rs = [r for r in records if r["policy"] == p]
+        out["policies"][p] = {"episodes": len(rs)}
+        for key, _, factor, _ in METRICS:
+            m, lo, hi = bootstrap_ci([float(r[key]) * factor for r in rs], samples, seed)
+            out["policies"][p][key] = {"mean": m, "low": lo, "high": hi}
+        kinds = list(dict.fromkeys(r["kind"] for r in rs))
+        out["by_kind"][p] = {k: 100.0 * float(np.mean([r["collided"] for r in rs if r["kind"] == k])) for k in kinds}
+    base = policies[0] if policies else None
+    index = {(r["policy"], r["scene"], r["start"]): r for r in records}
+    for p in policies[1:]:
+        pairs = [(index[(p, s, k)]["collided"], index[(base, s, k)]["collided"])
+                 for (q, s, k) in index if q == p and (base, s, k) in index]
+        diff = [100.0 * (float(a) - float(b)) for a, b in pairs]
+        m, lo, hi = bootstrap_ci(diff, samples, seed)
+        out["paired"][p] = {"against": base, "collision_difference": {"mean": m, "low": lo, "high": hi}, "pairs": len(pairs)}
+    return out
+
+
+def _cell(stat: dict, digits: int = 1) -> str:
+    if not np.isfinite(stat["mean"]):
+        return "–"
+    return f"{stat['mean']:.{digits}f} [{stat['low']:.{digits}f}, {stat['high']:.{digits}f}]"
+
+
+def markdown_report(summary: dict, config: EvalConfig, command: str | None, timing: dict) -> str:
+    lines = ["# Closed-loop evaluation", ""]
+    if command:
+        lines += ["```", command, "```", ""]
+    lines += [f"{config.scenes} evaluation scenes × {config.starts} starts, {config.seconds:g} s episodes "
+              f"({'FPV, 1.0' if config.fpv else 'non-FPV, 0.5'} m per unit), {config.resolution}, drone radius "
+              f"{config.env_config().radius_m} m; the same starts for every policy. Means with 95 % bootstrap "
+              f"intervals ({config.bootstrap} resamples) over episodes.", ""]
+    header = "| policy | episodes | " + " | ".join(f"{name} ({unit})" for _, name, _, unit in METRICS) + " |"
+    lines += [header, "|" + "---|" * (2 + len(METRICS))]
+    for p, stats in summary["policies"].items():
+        cells = [_cell(stats[key], 2 if key in ("dv", "dw", "episode_s") else 1) for key, *_ in METRICS]
+        lines.append(f"| {p} | {stats['episodes']} | " + " | ".join(cells) + " |")
+    for name, row in PAPER_TABLE_2.items():
+        lines.append(f"| {name} | 184 | {row['collision']} | {row['dv']} | {row['dw']} | – | – | – |")
+    if summary["paired"]:
+        lines += ["", "Paired difference in collision rate (same scene and start), percentage points:", ""]
+        for p, d in summary["paired"].items():
+            lines.append(f"- {p} − {d['against']}: {_cell(d['collision_difference'])} over {d['pairs']} starts")
+    kinds = list(dict.fromkeys(k for per in summary["by_kind"].values() for k in per))
+    if kinds:
+        lines += ["", "Collision rate (%) by scene type:", "",
+                  "| policy | " + " | ".join(kinds) + " |", "|" + "---|" * (1 + len(kinds))]
+        for p, per in summary["by_kind"].items():
+            lines.append(f"| {p} | " + " | ".join(f"{per.get(k, float('nan')):.0f}" for k in kinds) + " |")
+    lines += ["", "Definitions (docs/SIMULATOR.md): collision = the 0.3-m sphere swept along a 15-fps step "
+              "touches the scene; Δv = max_t ‖v_{t+1} − v_t‖ / mean_t ‖v_t‖ and Δω = max_t ‖ω_{t+1} − ω_t‖ / "
+              "max(mean_t ‖ω_t‖, 1°/s) over the local 15-fps motions of the flown path (the paper's Table 2 "
+              "reports the maximum relative change without a formula); flight time = seconds before the first "
+              "contact.", "",
+              f"Wall time {timing['wall_s']:.1f} s for {timing['episodes']} episodes on {config.jobs} worker(s), "
+              f"{timing['scene_load_s_total']:.1f} s of it building scenes; {timing['episode_s_mean']:.2f} s wall, "
+              f"{timing['episode_cpu_s_mean']:.2f} CPU-s per episode (scene build excluded; target: < 2 s for a "
+              "10-s episode on one core).", ""]
+    return "\n".join(lines)
+
+
+def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir: str | Path | None = None,
+             progress: bool = True, command: str | None = None) -> dict:
+    """Fly every policy over the configured episodes; write ``report.json``, ``report.md``
+    and per-start plots (and videos) under ``out_dir``. Returns the report."""
+    from joblib import Parallel, delayed
+    from tqdm import tqdm
+
+    config = config or EvalConfig()
+    policies = [(spec, *resolve_policy(spec)) for spec in policy_specs]
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+    episodes = config.episodes()
+    started = time.perf_counter()
+    tasks = (delayed(run_start)(policies, sid, k, config, str(out_dir) if out_dir else None) for sid, k in episodes)
+    if config.jobs == 1:
+        results = (run_start(policies, sid, k, config, str(out_dir) if out_dir else None) for sid, k in episodes)
+    else:
+        results = Parallel(n_jobs=config.jobs, return_as="generator_unordered")(tasks)
+    records = []
+    for chunk in tqdm(results, total=len(episodes), desc="starts", disable=not progress):
+        records.extend(chunk)
+    order = {spec: i for i, (spec, *_) in enumerate(policies)}
+    records.sort(key=lambda r: (order[r["policy"]], r["scene"], r["start"]))
+    wall = time.perf_counter() - started
+    summary = summarize(records, config.bootstrap)
+    timing = {"wall_s": wall, "episodes": len(records),
+              "episode_s_mean": float(np.mean([r["episode_s"] for r in records])) if records else float("nan"),
+              "episode_cpu_s_mean": float(np.mean([r["episode_cpu_s"] for r in records])) if records else float("nan"),
+              "scene_load_s_total": float(sum(r["scene_load_s"] for r in records if r["policy"] == policy_specs[0]))}
+    report = {"config": json_safe(asdict(config)), "policies": policy_specs, "summary": summary,
+              "paper_table_2": PAPER_TABLE_2, "timing": timing, "episodes": records}
+    if out_dir is not None:
+        (out_dir / "report.json").write_text(json.dumps(json_safe(report), indent=1, allow_nan=False))
+        (out_dir / "report.md").write_text(markdown_report(summary, config, command, timing))
+    return report

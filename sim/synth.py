@@ -1,0 +1,417 @@
+"""A synthetic training set: cinematic flights through training-only scenes, written as
+the final manifest (``WORKDIR/dataset``, ``manifests.dataset``), ground-truth poses.
+
+    pipeline synth --flights 1000 --workdir W [--seed S] [--seconds 10] [--jobs 2]
+
+Why: the scraped pipeline needs hours of video and COLMAP; a synthetic set with exact
+poses trains and tests the model half in minutes, and ``pipeline train`` reads it like
+any pipeline output (same columns, ``source = "synthetic"``).
+
+Flights (speeds and heights of real drone footage; ``FLIGHT_TYPES``):
+
+- ``flyover``: straight-ish at 4–12 m/s, 15–60 m up, camera pitched 10–35° down;
+- ``orbit``: 20–70 m around a point on the ground at 3–8 m/s, looking at it;
+- ``reveal``: from 3–10 m, climbing 1.5–4 m/s while pitching up from 60° to 5° down;
+- ``pan``: near-hover (0.5–1.5 m/s drift) yawing 8–25°/s;
+- ``follow_terrain``: 6–14 m/s at 8–25 m over the smoothed surface below;
+- ``fpv_dive``: FPV, 12–22 m/s, diving from 40–80 m to 4–10 m, banking into turns.
+
+Every flight is checked along its whole path with the swept sphere at a clearance of 1 m
+(a flight that would graze anything is drawn again), then normalised like
+``stages/normalize.py``: poses relative to the first frame, scaled to a mean speed of one
+unit per 15-fps frame, local motions per ``poses.path.motions``, 3-fps images
+(168×294 JPEG) stored by content hash under ``W/media/images/ab/<sha256>.jpg``.
+
+Scenes come from the training seed range only (``sim.scenes.scene_ids("train", …)``), so an
+evaluation scene is never in the training set. A flight's folder is keyed by its spec, so
+a second run with the same arguments re-uses every flight already written.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from manifests.dataset import FRAME_SCHEMA, MOTION_COLUMNS, export_dataset
+from manifests.hashing import sha256_bytes, sha256_file, sha256_json
+from manifests.store import atomic_write_bytes
+from poses import FPS
+from poses.io import write_tum
+from poses.path import motions, relative_to_first
+from poses.quaternion import from_matrix, sign_continuous, to_matrix
+from sim.env import World, free_along, json_safe, load_world
+from sim.paths import look_rotation
+from sim.render import RENDER_VERSION, ShadingConfig, make_camera
+from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
+
+FLIGHT_TYPES = ("flyover", "orbit", "reveal", "pan", "follow_terrain", "fpv_dive")
+SYNTH_VERSION = "1"
+"""Bump when a flight's path or files change for the same spec (new item keys)."""
+PER_IMAGE = 5
+"""15-fps frames per 3-fps image."""
+
+
+@dataclass
+class SynthConfig:
+    """What ``synthesize`` renders."""
+
+    flights: int = 1000
+    seconds: float = 10.0
+    """Length of each flight (the paper's trajectories are ≤ 10 s)."""
+    seed: int = 0
+    """Picks the training scenes and every flight's random draws."""
+    flights_per_scene: int = 10
+    """Flights through one scene (a scene, its Embree scene and BVH take ≈ 1 s to build)."""
+    kinds: tuple = SCENE_TYPES
+    types: tuple = FLIGHT_TYPES
+    resolution: str = "168x294"
+    """Stored image size (H×W); the release's 168×294."""
+    jpeg_quality: int = 95
+    clearance_m: float = 1.0
+    """Radius of the sphere swept along every flight: nothing comes closer."""
+    max_speed_ratio: float = 3.0
+    """The pipeline's rule: max speed ≤ 3 × mean speed (a flight beyond it is drawn again)."""
+    tries: int = 40
+    """Draws per flight before the flight type is given up for another."""
+    jobs: int = 2
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    shading: ShadingConfig = field(default_factory=ShadingConfig)
+
+
+@dataclass
+class Flight:
+    """One planned flight: the world path at 15 fps and what it is."""
+
+    kind: str
+    centers: np.ndarray
+    quats: np.ndarray
+    fpv: bool
+    params: dict
+
+
+# ---------------------------------------------------------------- camera paths
+
+def _camera(forward: np.ndarray, roll: float = 0.0) -> np.ndarray:
+    """Camera→world rotation looking along ``forward`` (level), turned by ``roll`` about it."""
+    R = look_rotation(forward)
+    if roll:
+        c, s = math.cos(roll), math.sin(roll)
+        right, down = R[:, 0].copy(), R[:, 1].copy()
+        R[:, 0], R[:, 1] = c * right + s * down, -s * right + c * down
+    return R
+
+
+def _dir(yaw, pitch) -> np.ndarray:
+    return np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), math.sin(pitch)])
+
+
+def _wobble(rng, t: np.ndarray, amplitude: float, freq=(0.05, 0.25)) -> np.ndarray:
+    """A smooth random signal: three low-frequency sines (a pilot's hand is not a robot's)."""
+    out = np.zeros_like(t)
+    for _ in range(3):
+        out += amplitude / 3 * np.sin(2 * np.pi * rng.uniform(*freq) * t + rng.uniform(0, 2 * np.pi))
+    return out
+
+
+def _surface(world: World, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Height of the highest surface below each (x, y): ground, water, roof or tree top."""
+    top = float(world.scene.vertices[:, 2].max()) + 10
+    origins = np.stack([x, y, np.full(len(x), top)], 1)
+    hits = world.renderer.cast(origins, np.broadcast_to(np.array([0, 0, -1.0]), origins.shape))
+    return np.where(hits.hit, top - hits.t, np.nan)
+
+
+def _envelope(values: np.ndarray, sigma_frames: float) -> np.ndarray:
+    """A smooth curve that stays above ``values``: a running maximum over ±2σ, then a
+    Gaussian of σ (smoothing alone would cut through tree tops and roofs)."""
+    from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+
+    peak = maximum_filter1d(values, size=int(4 * sigma_frames) + 1, mode="nearest")
+    return gaussian_filter1d(peak, sigma_frames, mode="nearest")
+
+
+def plan_flight(kind: str, world: World, rng: np.random.Generator, seconds: float) -> Flight:
+    """A flight of this kind through the world (not yet checked for collisions)."""
+    n = int(round(seconds * FPS))
+    t = np.arange(n) / FPS
+    half = 0.35 * world.scene.size_m
+    x0, y0 = rng.uniform(-half, half, 2)
+    ground0 = float(_surface(world, np.array([x0]), np.array([y0]))[0])
+    if not np.isfinite(ground0):
+        ground0 = 0.0
+    yaw0 = rng.uniform(0, 2 * np.pi)
+    if kind in ("flyover", "follow_terrain", "fpv_dive"):  # fast flights head inwards: they stay over the scene
+        yaw0 = math.atan2(-y0, -x0) + rng.uniform(-1.0, 1.0)
+    fpv = False
+    p = {}
+    if kind == "flyover":
+        p = dict(speed=rng.uniform(4, 12), height=rng.uniform(15, 60), pitch=-rng.uniform(10, 35))
+        heading = yaw0 + _wobble(rng, t, 0.15)
+        step = p["speed"] / FPS
+        x = x0 + np.cumsum(step * np.cos(heading)) - step * np.cos(heading[0])
+        y = y0 + np.cumsum(step * np.sin(heading)) - step * np.sin(heading[0])
+        z = ground0 + p["height"] + _wobble(rng, t, 2.0)
+        yaw = heading + _wobble(rng, t, 0.1)
+        pitch = np.radians(p["pitch"]) + _wobble(rng, t, 0.05)
+        R = [_camera(_dir(a, b)) for a, b in zip(yaw, pitch)]
+    elif kind == "orbit":
+        p = dict(radius=rng.uniform(20, 70), speed=rng.uniform(3, 8), height=rng.uniform(10, 50),
+                 direction=float(rng.choice([-1, 1])))
+        angle = yaw0 + p["direction"] * p["speed"] / p["radius"] * t
+        radius = p["radius"] + _wobble(rng, t, 3.0)
+        x, y = x0 + radius * np.cos(angle), y0 + radius * np.sin(angle)
+        z = ground0 + p["height"] + _wobble(rng, t, 1.5)
+        target = np.array([x0, y0, ground0 + 2.0]) + np.stack([_wobble(rng, t, 1.0), _wobble(rng, t, 1.0),
+                                                               np.zeros(n)], 1)
+        R = [_camera(aim - np.array([a, b, c])) for aim, a, b, c in zip(target, x, y, z)]
+    elif kind == "reveal":
+        p = dict(height=rng.uniform(3, 10), climb=rng.uniform(1.5, 4), speed=rng.uniform(1, 4))
+        s = t / max(seconds, 1e-6)
+        x = x0 + p["speed"] * t * math.cos(yaw0)
+        y = y0 + p["speed"] * t * math.sin(yaw0)
+        z = ground0 + p["height"] + p["climb"] * t
+        pitch = np.radians(-60 + 55 * (3 * s * s - 2 * s ** 3))
+        yaw = yaw0 + _wobble(rng, t, 0.08)
+        R = [_camera(_dir(a, b)) for a, b in zip(yaw, pitch)]
+    elif kind == "pan":
+        p = dict(height=rng.uniform(10, 50), drift=rng.uniform(0.5, 1.5), rate=np.radians(rng.uniform(8, 25)),
+                 sign=float(rng.choice([-1, 1])), pitch=-rng.uniform(5, 25))
+        drift_dir = rng.uniform(0, 2 * np.pi)
+        x = x0 + p["drift"] * t * math.cos(drift_dir)
+        y = y0 + p["drift"] * t * math.sin(drift_dir)
+        z = ground0 + p["height"] + _wobble(rng, t, 0.5)
+        yaw = yaw0 + p["sign"] * p["rate"] * t
+        R = [_camera(_dir(a, np.radians(p["pitch"]))) for a in yaw]
+    elif kind == "follow_terrain":
+        p = dict(speed=rng.uniform(6, 14), height=rng.uniform(8, 25), pitch=-rng.uniform(15, 35))
+        heading = yaw0 + _wobble(rng, t, 0.2)
+        step = p["speed"] / FPS
+        x = x0 + np.cumsum(step * np.cos(heading)) - step * np.cos(heading[0])
+        y = y0 + np.cumsum(step * np.sin(heading)) - step * np.sin(heading[0])
+        below = _surface(world, x, y)
+        below = np.where(np.isfinite(below), below, ground0)
+        z = _envelope(below, 1.0 * FPS) + p["height"]
+        slope = np.gradient(z) / step
+        pitch = np.radians(p["pitch"]) + 0.5 * np.arctan(slope)
+        R = [_camera(_dir(a, b)) for a, b in zip(heading, pitch)]
+    elif kind == "fpv_dive":
+        fpv = True
+        p = dict(speed=rng.uniform(12, 22), start=rng.uniform(40, 80), end=rng.uniform(4, 10),
+                 turn=np.radians(rng.uniform(10, 40)), dive=rng.uniform(0.4, 0.7))
+        turn_rate = p["turn"] * np.sin(2 * np.pi * rng.uniform(0.05, 0.15) * t + rng.uniform(0, 6.3))
+        heading = yaw0 + np.cumsum(turn_rate) / FPS
+        step = p["speed"] / FPS
+        x = x0 + np.cumsum(step * np.cos(heading)) - step * np.cos(heading[0])
+        y = y0 + np.cumsum(step * np.sin(heading)) - step * np.sin(heading[0])
+        s = np.clip(t / (p["dive"] * seconds), 0, 1)
+        height = p["end"] + (p["start"] - p["end"]) * 0.5 * (1 + np.cos(np.pi * s))
+        below = _surface(world, x, y)
+        below = np.where(np.isfinite(below), below, ground0)
+        z = _envelope(below, 0.7 * FPS) + height
+        climb = np.gradient(z) / step
+        pitch = np.arctan(climb) - np.radians(12)
+        roll = np.clip(turn_rate * p["speed"] / 9.81, -0.6, 0.6)  # bank into the turn
+        R = [_camera(_dir(a, b), r) for a, b, r in zip(heading, pitch, roll)]
+    else:
+        raise ValueError(f"unknown flight type {kind!r}; one of {', '.join(FLIGHT_TYPES)}")
+    centers = np.stack([x, y, z], 1)
+    quats = from_matrix(np.array(R))
+    return Flight(kind, centers, sign_continuous(quats), fpv, {k: float(v) for k, v in p.items()})
+
+
+def flight_is_valid(world: World, flight: Flight, config: SynthConfig) -> str | None:
+    """None when the flight is usable, else why not."""
+    c = flight.centers
+    if not np.isfinite(c).all():
+        return "not finite"
+    if np.abs(c[:, :2]).max() > world.scene.size_m / 2 - 10:
+        return "leaves the scene"
+    steps = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    if steps.mean() <= 1e-6 or steps.max() > config.max_speed_ratio * steps.mean():
+        return "speed ratio"
+    up_down = np.array([[0, 0, 1.0], [0, 0, -1.0], [1.0, 0, 0], [-1.0, 0, 0]])
+    if not free_along(world, c[0], up_down, np.zeros(4)):
+        return "starts inside an object"
+    collider = world.collider
+    if collider.sphere_hits(c[0], config.clearance_m):
+        return "start not clear"
+    for a, b in zip(c[:-1], c[1:]):
+        if collider.segment_hits(a, b, config.clearance_m):
+            return "collides"
+    return None
+
+
+def draw_flight(world: World, rng: np.random.Generator, config: SynthConfig, preferred: str) -> Flight:
+    """A valid flight, preferably of type ``preferred`` (others when it cannot fit here)."""
+    order = [preferred] + [k for k in config.types if k != preferred]
+    for kind in order:
+        for _ in range(config.tries):
+            flight = plan_flight(kind, world, rng, config.seconds)
+            if flight_is_valid(world, flight, config) is None:
+                return flight
+    raise RuntimeError(f"no valid flight in {world.scene.kind}-{world.scene.seed}")
+
+
+# ---------------------------------------------------------------- writing
+
+def normalise(centers: np.ndarray, quats: np.ndarray):
+    """The normalize stage's sample: relative poses scaled to mean speed 1 per frame, and
+    local motions (``stages/normalize.normalized_path``; the last frame has none)."""
+    positions, rel_q = relative_to_first(centers, quats)
+    scale = 1.0 / float(np.linalg.norm(np.diff(centers, axis=0), axis=1).mean())
+    positions = positions * scale
+    v, w = motions(positions, rel_q)
+    return positions, rel_q, v, w, scale
+
+
+def store_jpeg(image_rgb: np.ndarray, media: Path, quality: int) -> tuple[str, str]:
+    """A JPEG stored once by content hash: (sha256, ``images/ab/<sha256>.jpg``)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(image_rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    data = buf.tobytes()
+    digest = sha256_bytes(data)
+    rel = f"images/{digest[:2]}/{digest}.jpg"
+    path = media / rel
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, data, durable=False)
+    return digest, rel
+
+
+VIEW_SCHEMA = pa.schema([
+    ("item_key", pa.string()), ("data_version", pa.string()), ("status", pa.string()),
+    ("trajectory_id", pa.string()), ("clip_id", pa.string()), ("video_id", pa.string()),
+    ("start_time_s", pa.float64()), ("trajectory_duration_s", pa.float64()),
+    ("num_frames", pa.int32()), ("num_images", pa.int32()), ("scale", pa.float64()),
+    ("ukf_score", pa.float64()), ("max_speed_ratio", pa.float64()), ("fpv", pa.bool_()),
+    ("preset", pa.string()), ("registered_fraction", pa.float64()), ("reproj_error", pa.float64()),
+    ("focal_px", pa.float64()), ("width", pa.int64()), ("height", pa.int64()), ("source", pa.string()),
+    ("frames_path", pa.string()), ("frames_sha256", pa.string()), ("normalized_tum_path", pa.string()),
+])
+"""The rows ``export_dataset`` reads, as the normalize view has them (+ ``source``)."""
+
+
+def write_flight(world: World, flight: Flight, spec: dict, workdir: Path, config: SynthConfig) -> dict:
+    """Render a flight's 3-fps images, write its frames table and TUM file into its own
+    key folder (``media/synth/ab/<key>/``, renamed into place whole), return its row."""
+    key = sha256_json(spec)
+    media = workdir / "media"
+    final = media / "synth" / key[:2] / key
+    trajectory_id = key[:32]
+    n = len(flight.centers)
+    positions, rel_q, v, w, scale = normalise(flight.centers, flight.quats)
+    camera = make_camera(config.resolution, flight.fpv)
+    if not (final / "frames.parquet").is_file():
+        image_frames = list(range(0, n, PER_IMAGE))
+        stored = {}
+        for i in image_frames:
+            image, _ = world.renderer.render(to_matrix(flight.quats[i]), flight.centers[i], camera)
+            stored[i] = store_jpeg(image, media, config.jpeg_quality)
+        motion = np.full((n, len(MOTION_COLUMNS)), np.nan)
+        motion[:-1] = np.c_[v, w]
+        image_index = np.full(n, -1)
+        image_index[image_frames] = np.arange(len(image_frames))
+        t = np.arange(n) / FPS
+        columns = {
+            "trajectory_id": pa.array([trajectory_id] * n), "frame": pa.array(np.arange(n), pa.int32()),
+            "t": t, "video_time_s": t,
+            **{c: positions[:, k] for k, c in enumerate("xyz")},
+            **{c: rel_q[:, k] for k, c in enumerate(("qw", "qx", "qy", "qz"))},
+            **{c: pa.array(motion[:, k], pa.float64(), mask=np.isnan(motion[:, k])) for k, c in enumerate(MOTION_COLUMNS)},
+            "interpolated": np.zeros(n, bool),
+            "image_index": pa.array(image_index, pa.int32(), mask=image_index < 0),
+            "image_sha256": pa.array([stored[i][0] if i in stored else None for i in range(n)], pa.string()),
+            "image_path": pa.array([stored[i][1] if i in stored else None for i in range(n)], pa.string()),
+        }
+        staging = media / "synth" / f".staging-{uuid.uuid4().hex[:8]}"
+        staging.mkdir(parents=True)
+        pq.write_table(pa.Table.from_pydict(columns, schema=FRAME_SCHEMA), staging / "frames.parquet")
+        write_tum(staging / "normalized.tum", t, positions, rel_q, "normalised: first frame at the origin, mean speed 1/frame")
+        (staging / "flight.json").write_bytes(
+            json.dumps(json_safe({"spec": spec, "params": flight.params,
+                                                "centers_m": flight.centers, "quats": flight.quats})).encode())
+        final.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            staging.rename(final)
+        except OSError:  # written meanwhile by another run: theirs is the same content
+            shutil.rmtree(staging, ignore_errors=True)
+    frames_sha = sha256_file(final / "frames.parquet")
+    steps = np.linalg.norm(np.diff(flight.centers, axis=0), axis=1)
+    row = {"item_key": key, "status": "ok", "trajectory_id": trajectory_id,
+           "clip_id": f"synth/{spec['scene']}/{spec['index']}-{flight.kind}", "video_id": f"synth/{spec['scene']}",
+           "start_time_s": 0.0, "trajectory_duration_s": n / FPS, "num_frames": n,
+           "num_images": len(range(0, n, PER_IMAGE)), "scale": scale, "ukf_score": None,
+           "max_speed_ratio": float(steps.max() / steps.mean()), "fpv": flight.fpv, "preset": f"synthetic:{flight.kind}",
+           "registered_fraction": 1.0, "reproj_error": 0.0, "focal_px": float(camera.focal),
+           "width": camera.width, "height": camera.height, "source": "synthetic",
+           "frames_path": str(final / "frames.parquet"), "frames_sha256": frames_sha,
+           "normalized_tum_path": str(final / "normalized.tum")}
+    row["data_version"] = sha256_json({"stage": "synth", "payload": {k: v for k, v in row.items()
+                                                                    if k not in ("frames_path", "normalized_tum_path")}})
+    return row
+
+
+def scene_plan(config: SynthConfig) -> list[tuple[SceneId, list[int]]]:
+    """Which training scene flies which flight indices (deterministic from the seed)."""
+    n_scenes = max(1, math.ceil(config.flights / config.flights_per_scene))
+    offset = (config.seed * 7919) % (1_000_000 - n_scenes)
+    ids = scene_ids("train", n_scenes, tuple(config.kinds), offset)
+    return [(sid, list(range(i * config.flights_per_scene, min((i + 1) * config.flights_per_scene, config.flights))))
+            for i, sid in enumerate(ids)]
+
+
+def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[dict]:
+    """Every flight of one scene (one joblib task)."""
+    world = load_world(scene, config.scene, config.shading, config.clearance_m)
+    rows = []
+    for index in indices:
+        rng = np.random.default_rng([config.seed, scene.seed, index, 0x5717])
+        preferred = config.types[int(rng.integers(len(config.types)))]
+        flight = draw_flight(world, rng, config, preferred)
+        spec = {"synth": SYNTH_VERSION, "render": RENDER_VERSION, "scene": str(scene), "index": index,
+                "seed": config.seed, "seconds": config.seconds, "resolution": config.resolution,
+                "jpeg_quality": config.jpeg_quality, "clearance_m": config.clearance_m, "type": flight.kind,
+                "scene_config": asdict(config.scene), "shading": asdict(config.shading)}
+        rows.append(write_flight(world, flight, json_safe(spec), Path(workdir), config))
+    return rows
+
+
+def synthesize(workdir: str | Path, config: SynthConfig | None = None, progress: bool = True, log=print) -> Path:
+    """Render the flights and export ``workdir/dataset``; returns the dataset path."""
+    from joblib import Parallel, delayed
+    from tqdm import tqdm
+
+    config = config or SynthConfig()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    plan = scene_plan(config)
+    started = time.perf_counter()
+    if config.jobs == 1:
+        results = (synth_scene(sid, idx, config, str(workdir)) for sid, idx in plan)
+    else:
+        results = Parallel(n_jobs=config.jobs, return_as="generator_unordered")(
+            delayed(synth_scene)(sid, idx, config, str(workdir)) for sid, idx in plan)
+    rows = []
+    with tqdm(total=config.flights, desc="flights", disable=not progress) as bar:
+        for chunk in results:
+            rows.extend(chunk)
+            bar.update(len(chunk))
+    view = pa.Table.from_pylist(rows, schema=VIEW_SCHEMA)
+    link = export_dataset(view, workdir, log=log)
+    kinds: dict[str, int] = {}
+    for r in rows:
+        kind = r["preset"].partition(":")[2]
+        kinds[kind] = kinds.get(kind, 0) + 1
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
+    log(f"synth: {len(rows)} flights ({counts}) over {len(plan)} training scenes "
+        f"in {time.perf_counter() - started:.1f} s")
+    return link
