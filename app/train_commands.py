@@ -1,7 +1,71 @@
-"""``pipeline train`` (DVGFormer and the RT-1-style baseline). Filled in by the training
-work; ``add_parsers`` registers subcommands with ``set_defaults(func=...)``."""
+"""``pipeline train`` (DVGFormer and the RT-1-style baseline; docs/TRAINING.md).
+
+    pipeline train --dataset W/dataset --model dvgformer|rt1 [--config train.toml]
+                   [--out runs/NAME] [--resume] [--set KEY=VALUE ...] [--features-only]
+
+The same command runs under ``torchrun --nproc_per_node N $(which pipeline) train ...``
+(DistributedDataParallel). ``pipeline train --show-config`` prints every setting with its
+documentation.
+"""
 from __future__ import annotations
+
+import dataclasses
+import json
 
 
 def add_parsers(sub) -> None:
-    pass
+    p = sub.add_parser("train", help="train DVGFormer or the RT-1 baseline on a final manifest",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--dataset", help="the final manifest folder (WORKDIR/dataset)")
+    p.add_argument("--model", choices=["dvgformer", "rt1"], help="default: the config's (dvgformer)")
+    p.add_argument("--config", help="TOML file: TrainConfig fields, [data], [dvgformer], [rt1] tables")
+    p.add_argument("--out", help="run folder for checkpoint.pt, metrics.csv, config.json (default: runs/MODEL)")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a setting, e.g. --set backbones=tiny --set data.flip_prob=0")
+    p.add_argument("--features-only", action="store_true",
+                   help="fill the feature cache and stop (before a multi-GPU run)")
+    p.add_argument("--show-config", action="store_true", help="print the settings with their docs and exit")
+    p.set_defaults(func=cmd_train)
+
+
+def _describe(config, prefix: str = "") -> list[str]:
+    from pipeline.config import field_docs
+
+    docs = field_docs(type(config))
+    lines = []
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            lines.append(f"[{f.name}]")
+            lines += _describe(value, prefix + "  ")
+        else:
+            lines.append(f"{prefix}{f.name} = {json.dumps(value)}    # {docs.get(f.name, '')}")
+    return lines
+
+
+def cmd_train(args) -> int:
+    from train.trainer import Trainer, load_config
+
+    overrides = list(args.set) + ([f"model={args.model}"] if args.model else [])
+    config = load_config(args.config, overrides)
+    if args.show_config:
+        print("\n".join(_describe(config)))
+        return 0
+    if not args.dataset:
+        raise ValueError("give --dataset WORKDIR/dataset")
+    out = args.out or f"runs/{config.model}"
+    trainer = Trainer(args.dataset, out, config, resume=args.resume)
+    try:
+        if args.features_only:
+            trainer.fill_feature_cache()
+            return 0
+        summary = trainer.run()
+        if trainer.rank == 0:
+            print(json.dumps(summary, indent=1))
+        return 0
+    finally:
+        import torch.distributed as dist
+
+        if dist.is_initialized():  # under torchrun
+            dist.destroy_process_group()

@@ -1,0 +1,242 @@
+"""Training windows from the final manifest (README "Final manifest").
+
+A *window* is up to 10 s of one trajectory: ``frames`` = 30 images at 3 fps, each with its
+pose and the 5 motions (15 fps) that follow it, 150 motions in all. A trajectory shorter
+than 10 s gives a padded window; ``frame_mask`` / ``motion_mask`` say what is real. A
+longer one gives a window at a random image (training) or consecutive windows (validation),
+its poses re-referenced to the window's first pose, as chunked generation does.
+
+Everything here is array indexing over the whole manifest held in memory (one row per
+15-fps frame): a batch is built by one gather, with no Python loop over frames or
+samples. Randomness (window start, flip, ``<Cond>`` noise, RT-1 target frames) comes in
+as arrays (``draw``) so that the trainer can draw them for a *global* batch from a seed
+and the step number and give each process its slice: resume and DDP then see the same
+numbers as one uninterrupted process.
+
+Augmentation: the horizontal flip of ``poses.path.flip_horizontal`` on poses and
+motions, with the feature of the mirrored image (the feature cache holds both).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+
+from manifests.dataset import MOTION_COLUMNS
+from poses.path import flip_horizontal
+from poses.quaternion import qconj, qmul, to_matrix
+
+FPV_CODES = {False: 0, True: 1, None: 2}
+"""Drone-type token: 0 non-FPV, 1 FPV, 2 unknown (the manifest's ``fpv`` is null when the
+title does not say FPV)."""
+
+
+@dataclass
+class DataConfig:
+    frames: int = 30
+    """Images per window (10 s at 3 fps), the model's context."""
+    motions_per_frame: int = 5
+    """15-fps motions per 3-fps image."""
+    flip_prob: float = 0.5
+    """Probability of the horizontal flip (images, poses and motions together)."""
+    position_scale: float = 0.02
+    """Pose tokens see positions × this: mean speed is ≈ 1 unit per 15-fps frame, so a
+    10-s window spans ≈ 150 units; scaled, about ±3."""
+    val_fraction: float = 0.1
+    """Share of *videos* held out for validation (all clips of a video on one side)."""
+    targets_per_window: int = 8
+    """RT-1 baseline: frames per window used as training targets (each is one 2-s context)."""
+
+
+@dataclass
+class Normalizer:
+    """How raw poses and motions become model inputs and targets (saved with a model)."""
+    motion_mean: list
+    motion_std: list
+    position_scale: float = 0.02
+
+    @classmethod
+    def from_stats(cls, stats: dict, position_scale: float) -> "Normalizer":
+        if stats.get("motion_columns", list(MOTION_COLUMNS)) != list(MOTION_COLUMNS):
+            raise ValueError(f"stats.json motion columns {stats.get('motion_columns')} != {MOTION_COLUMNS}")
+        std = np.maximum(np.asarray(stats["motion_std"], float), 1e-4)  # a constant column
+        return cls(list(map(float, stats["motion_mean"])), list(map(float, std)), position_scale)
+
+    def normalise_motions(self, m):
+        mean, std = np.asarray(self.motion_mean), np.asarray(self.motion_std)
+        if isinstance(m, torch.Tensor):
+            mean, std = m.new_tensor(mean), m.new_tensor(std)
+        return (m - mean) / std
+
+    def denormalise_motions(self, m):
+        mean, std = np.asarray(self.motion_mean), np.asarray(self.motion_std)
+        if isinstance(m, torch.Tensor):
+            mean, std = m.new_tensor(mean), m.new_tensor(std)
+        return m * std + mean
+
+    def pose_tokens(self, positions, quats):
+        """(…, 7) pose-token input: scaled position and the quaternion with w ≥ 0."""
+        if isinstance(positions, torch.Tensor):
+            quats = torch.where(quats[..., :1] < 0, -quats, quats)
+            return torch.cat([positions * self.position_scale, quats], -1)
+        quats = np.where(quats[..., :1] < 0, -quats, quats)
+        return np.concatenate([positions * self.position_scale, quats], -1)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def video_split(video_ids: list[str], val_fraction: float) -> set[str]:
+    """The validation videos: those whose id hashes below ``val_fraction``. A hash, not a
+    shuffle, so a video stays on its side when the dataset grows. At least one video on
+    each side when there are two or more and ``val_fraction`` > 0."""
+    videos = sorted(set(video_ids))
+    if val_fraction <= 0 or len(videos) < 2:
+        return set()
+    h = {v: int(hashlib.sha256(v.encode()).hexdigest()[:12], 16) / 16 ** 12 for v in videos}
+    val = {v for v in videos if h[v] < val_fraction}
+    if not val:
+        val = {min(videos, key=h.get)}
+    if len(val) == len(videos):
+        val.discard(max(videos, key=h.get))
+    return val
+
+
+class Manifest:
+    """The final manifest's frames and trajectories as flat arrays (one row per frame).
+
+    ``offset[k]`` is the first row of trajectory k; image rows are every 5th frame;
+    ``image_id`` indexes ``image_sha256`` / ``image_path`` (the feature table's rows)."""
+
+    def __init__(self, dataset_dir: str | Path):
+        self.dir = Path(dataset_dir)
+        if not (self.dir / "trajectories.parquet").is_file():
+            raise FileNotFoundError(f"{self.dir} is not a final manifest (no trajectories.parquet): "
+                                    "run the pipeline to normalize first (README 'Final manifest')")
+        self.stats = json.loads((self.dir / "stats.json").read_text())
+        trajectories = pq.read_table(self.dir / "trajectories.parquet").sort_by("trajectory_id")
+        frames = pq.read_table(self.dir / "frames").sort_by([("trajectory_id", "ascending"),
+                                                             ("frame", "ascending")])
+        ids = frames["trajectory_id"].to_numpy(zero_copy_only=False)
+        self.trajectory_id = trajectories["trajectory_id"].to_numpy(zero_copy_only=False)
+        self.video_id = trajectories["video_id"].to_numpy(zero_copy_only=False)
+        self.fpv = np.array([FPV_CODES[f] for f in trajectories["fpv"].to_pylist()], np.int64)
+        first = np.searchsorted(ids, self.trajectory_id)
+        self.offset = first.astype(np.int64)
+        self.n_frames = (np.searchsorted(ids, self.trajectory_id, side="right") - first).astype(np.int64)
+        col = lambda c: frames[c].to_numpy(zero_copy_only=False).astype(np.float64)
+        self.position = np.stack([col(c) for c in "xyz"], 1)
+        self.quat = np.stack([col(c) for c in ("qw", "qx", "qy", "qz")], 1)
+        self.motion = np.stack([col(c) for c in MOTION_COLUMNS], 1)  # NaN where null
+        sha = frames["image_sha256"]
+        has_image = pc.is_valid(sha).to_numpy(zero_copy_only=False)
+        self.image_sha256 = sha.filter(has_image).to_numpy(zero_copy_only=False)
+        self.image_path = frames["image_path"].filter(has_image).to_numpy(zero_copy_only=False)
+        self.image_id = np.full(len(ids), -1, np.int64)
+        self.image_id[has_image] = np.arange(has_image.sum())
+        self.n_images = -(-self.n_frames // 5)
+
+    def __len__(self) -> int:
+        return len(self.trajectory_id)
+
+
+class WindowDataset:
+    """Windows of one split (``train``, ``val`` or ``all``) of a manifest.
+
+    ``features`` is a ``train.features.FeatureTable`` whose rows follow
+    ``manifest.image_sha256`` (or None: batches then carry ``image_id`` only)."""
+
+    def __init__(self, manifest: Manifest, split: str, config: DataConfig, normalizer: Normalizer,
+                 features=None, noise_dim: int = 384):
+        self.m, self.config, self.norm, self.features, self.noise_dim = manifest, config, normalizer, features, noise_dim
+        val = video_split(list(manifest.video_id), config.val_fraction)
+        in_val = np.isin(manifest.video_id, list(val))
+        keep = {"train": ~in_val, "val": in_val, "all": np.ones(len(manifest), bool)}[split]
+        trajectories = np.flatnonzero(keep)
+        self.split = split
+        if split == "train":  # one window per trajectory per epoch, its start drawn per step
+            self.window_traj = trajectories
+            self.window_start = np.full(len(trajectories), -1)
+        else:  # consecutive windows covering each trajectory, for a fixed validation set
+            counts = -(-manifest.n_images[trajectories] // config.frames)
+            self.window_traj = np.repeat(trajectories, counts)
+            self.window_start = (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)) * config.frames
+        self.videos = sorted(set(manifest.video_id[trajectories]))
+
+    def __len__(self) -> int:
+        return len(self.window_traj)
+
+    def fpv_counts(self) -> list[int]:
+        """Windows per drone-type code: which ``<FPV>`` embeddings get trained."""
+        return np.bincount(self.m.fpv[self.window_traj], minlength=3).tolist()
+
+    def draw(self, rng: np.random.Generator, n: int, train: bool = True) -> dict:
+        """The random numbers for ``n`` samples (one global batch)."""
+        return {"start_u": rng.random(n), "flip": (rng.random(n) < self.config.flip_prob) & train,
+                "noise": rng.standard_normal((n, self.noise_dim)).astype(np.float32),
+                "target_u": rng.random((n, self.config.targets_per_window))}
+
+    def batch(self, indices, random: dict | None = None) -> dict:
+        """The tensors of windows ``indices`` (B,) with ``random`` from ``draw``. Without it
+        (validation): the windows' own starts, no flip, zero noise, and every frame an
+        RT-1 target, so that both models are scored on the same motions."""
+        c, m = self.config, self.m
+        idx = np.asarray(indices, np.int64)
+        B, T, K = len(idx), c.frames, c.motions_per_frame
+        if random is None:
+            random = {"start_u": np.zeros(B), "flip": np.zeros(B, bool),
+                      "noise": np.zeros((B, self.noise_dim), np.float32), "target_u": None}
+        traj = self.window_traj[idx]
+        n_frames, n_images = m.n_frames[traj], m.n_images[traj]
+        start = self.window_start[idx]
+        drawn = np.floor(random["start_u"] * np.maximum(n_images - T + 1, 1)).astype(np.int64)
+        start = np.where(start < 0, drawn, start)  # first image of the window
+
+        local = start[:, None] * K + np.arange(T * K)[None]  # (B, T·K) frame in its trajectory
+        valid = local < n_frames[:, None]
+        row = m.offset[traj][:, None] + np.where(valid, local, 0)
+        motion = m.motion[row]  # (B, T·K, 6)
+        motion_mask = valid & ~np.isnan(motion).any(-1)
+        image_row, frame_mask = row[:, ::K], valid[:, ::K]  # (B, T)
+
+        origin = m.offset[traj] + start * K
+        R0 = to_matrix(m.quat[origin])  # (B, 3, 3)
+        positions = np.einsum("bji,btj->bti", R0, m.position[image_row] - m.position[origin][:, None])
+        quats = qmul(qconj(m.quat[origin])[:, None], m.quat[image_row])
+
+        flip = np.asarray(random["flip"], bool)
+        v, w = motion[..., :3], motion[..., 3:]
+        fp, fq, fv, fw = flip_horizontal(positions, quats, v, w)
+        f3 = flip[:, None, None]
+        positions, quats = np.where(f3, fp, positions), np.where(f3, fq, quats)
+        motion = np.concatenate([np.where(f3, fv, v), np.where(f3, fw, w)], -1)
+
+        motion = np.where(motion_mask[..., None], self.norm.normalise_motions(np.nan_to_num(motion)), 0.0)
+        pose = np.where(frame_mask[..., None], self.norm.pose_tokens(positions, quats), 0.0)
+        image_id = np.where(frame_mask, m.image_id[image_row], -1)
+
+        n_valid = frame_mask.sum(1)[:, None]
+        if random["target_u"] is None:  # every frame (padding has no real motion: no loss)
+            targets = np.broadcast_to(np.arange(T), (B, T)).copy()
+        else:
+            targets = np.minimum(np.floor(random["target_u"] * n_valid), n_valid - 1).astype(np.int64)
+        out = {
+            "pose": torch.from_numpy(pose.astype(np.float32)),                       # (B, T, 7)
+            "motion": torch.from_numpy(motion.reshape(B, T, K, 6).astype(np.float32)),  # (B, T, 5, 6)
+            "motion_mask": torch.from_numpy(motion_mask.reshape(B, T, K)),          # (B, T, 5)
+            "frame_mask": torch.from_numpy(frame_mask),                              # (B, T)
+            "fpv": torch.from_numpy(m.fpv[traj]),                                    # (B,)
+            "noise": torch.from_numpy(np.asarray(random["noise"], np.float32)),     # (B, d)
+            "image_id": torch.from_numpy(image_id),                                  # (B, T)
+            "flip": torch.from_numpy(flip),
+            "targets": torch.from_numpy(targets),                                    # (B, K) RT-1
+        }
+        if self.features is not None:
+            out["dino"], out["depth"] = self.features.gather(out["image_id"], out["flip"])
+        return out

@@ -1,0 +1,235 @@
+"""Generating camera paths: auto-regressive decoding, chunking, and the simulator's Policy.
+
+DVGFormer decodes a frame in six transformer calls: the frame's pose, 45 image tokens and
+``<BoA>`` together (one prefill; the previous frame's last motion token rides along),
+then one call per motion token. With the KV cache each call attends over the cached keys
+and values of everything before it, instead of re-running the whole sequence
+(``use_cache=False`` does that, as the reference the tests and ``bench/inference.py``
+compare against).
+
+Paths longer than the 10-s context are made by chunking (release: chunk 30 frames,
+step 15): when a 31st frame comes, the context drops its first 15 frames, the poses of
+the rest are re-referenced to the new first frame (the model only ever saw windows that
+start at the origin), and the cache is rebuilt from those 15 frames in one prefill. The
+path itself is never restarted: motions are local, and the world path is their
+integration from the episode's start (``train.geometry.integrate``, vectorised).
+
+``LearnedPolicy`` wraps either model as ``sim.policy.Policy`` (``reset`` /
+``select_action``, duck-typed): per observation it runs the frozen backbones
+(``train.features.FeatureExtractor``), decodes five motions and returns them in the
+manifest's units.
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from train.baseline import RT1Baseline, RT1Config
+from train.data import FPV_CODES, Normalizer
+from train.geometry import integrate, rereference
+from train.model import DVGFormer, DVGFormerConfig
+
+CHUNK_STEP = 15
+"""Frames dropped from the context when it is full (release: chunk 30, step 15)."""
+
+
+class DVGFormerDecoder:
+    """The decoding state of B paths of one DVGFormer: frames so far, the KV cache (or the
+    token history when decoding without it), the chunk's first frame."""
+
+    def __init__(self, model: DVGFormer, normalizer: Normalizer, noise: torch.Tensor, fpv: torch.Tensor,
+                 use_cache: bool = True, chunk_step: int = CHUNK_STEP):
+        self.model, self.norm, self.use_cache = model, normalizer, use_cache
+        self.noise, self.fpv = noise, fpv
+        self.chunk_step = chunk_step
+        self.frames: list[dict] = []  # per frame: position, quat (episode frame), dino, depth, motion
+        self.chunk_start = 0
+        self.cache = None
+        self.tokens = None  # what has been fed (no-cache mode re-runs all of it)
+        self.pending = None  # the previous frame's last motion token, fed with the next frame
+        self.rebuilds = 0
+
+    def _feed(self, x: torch.Tensor) -> torch.Tensor:
+        """Feed new tokens; the motion predicted by the last one (B, 6)."""
+        if self.use_cache:
+            hidden, self.cache = self.model.run(x, self.cache, use_cache=True)
+        else:
+            self.tokens = x if self.tokens is None else torch.cat([self.tokens, x], 1)
+            hidden, _ = self.model.run(self.tokens)
+        return self.model.predict(hidden[:, -1]).float()
+
+    def _pose_tokens(self, position, quat):
+        """(B, L, 7) pose tokens of (B, L, 3/4) episode poses, relative to the chunk's first frame."""
+        origin = self.frames[self.chunk_start]
+        return self.norm.pose_tokens(*rereference(position, quat, origin["position"], origin["quat"]))
+
+    def _restart_chunk(self) -> None:
+        """Drop the oldest ``chunk_step`` frames; prefill the rest, re-referenced."""
+        m = self.model
+        self.chunk_start += self.chunk_step
+        kept = self.frames[self.chunk_start:]
+        stack = lambda key: torch.stack([f[key] for f in kept], 1)
+        pose = self._pose_tokens(stack("position"), stack("quat"))
+        x = torch.cat([m.prefix_tokens(self.noise, self.fpv),
+                       m.frame_tokens(pose, stack("dino"), stack("depth"), stack("motion")).flatten(1, 2)], 1)
+        self.cache, self.tokens, self.pending = None, None, None
+        if self.use_cache:
+            _, self.cache = m.run(x, None, use_cache=True)
+        else:
+            self.tokens = x
+        self.rebuilds += 1
+
+    @torch.inference_mode()
+    def step(self, position: torch.Tensor, quat: torch.Tensor, dino: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """The next frame (pose in the episode's frame (B, 3), (B, 4); features (B, 45, C),
+        (B, 5, 9)) → its five motions (B, 5, 6), normalised."""
+        m, c = self.model, self.model.config
+        if len(self.frames) - self.chunk_start == c.max_frames:
+            self._restart_chunk()
+        self.frames.append({"position": position, "quat": quat, "dino": dino, "depth": depth})
+        t = len(self.frames) - 1 - self.chunk_start  # position in the context
+        x = m.partial_frame_tokens(t, pose=self._pose_tokens(position[:, None], quat[:, None])[:, 0], dino=dino,
+                                   depth=depth)
+        parts = ([m.prefix_tokens(self.noise, self.fpv)] if self.cache is None and self.tokens is None else [])
+        parts += ([self.pending] if self.pending is not None else []) + [x]
+        motions = [self._feed(torch.cat(parts, 1))]
+        for k in range(c.motions_per_frame - 1):
+            motions.append(self._feed(m.partial_frame_tokens(t, motion=motions[-1], k=k)))
+        self.pending = m.partial_frame_tokens(t, motion=motions[-1], k=c.motions_per_frame - 1)
+        out = torch.stack(motions, 1)
+        self.frames[-1]["motion"] = out
+        return out
+
+
+class RT1Decoder:
+    """The baseline's state: the last 6 frames' features (no cache: the context slides)."""
+
+    def __init__(self, model: RT1Baseline, batch: int):
+        self.model, self.batch = model, batch
+        self.frames: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    @torch.inference_mode()
+    def step(self, position, quat, dino, depth) -> torch.Tensor:
+        H = self.model.config.history
+        self.frames = (self.frames + [(dino, depth)])[-H:]
+        pad = H - len(self.frames)
+        d = torch.stack([torch.zeros_like(dino)] * pad + [f[0] for f in self.frames], 1)
+        z = torch.stack([torch.zeros_like(depth)] * pad + [f[1] for f in self.frames], 1)
+        valid = torch.arange(H, device=dino.device)[None].expand(len(dino), -1) >= pad
+        return self.model.predict(d, z, valid)
+
+
+def fpv_code(model, fpv: bool | None) -> int:
+    """The drone-type token to use: the asked one if training saw it, else "unknown"."""
+    code = FPV_CODES[fpv]
+    seen = model.fpv_seen.tolist()
+    if sum(seen) and not seen[code]:
+        fallback = FPV_CODES[None] if seen[FPV_CODES[None]] else int(np.argmax(seen))
+        warnings.warn(f"the model never trained on fpv={fpv}; using drone-type code {fallback}")
+        code = fallback
+    return code
+
+
+def make_decoder(model, normalizer: Normalizer, noise: torch.Tensor, fpv: bool | None = None,
+                 use_cache: bool = True, chunk_step: int = CHUNK_STEP):
+    """A decoder for B = len(noise) paths of either model."""
+    if isinstance(model, RT1Baseline):
+        return RT1Decoder(model, len(noise))
+    code = torch.full((len(noise),), fpv_code(model, fpv), dtype=torch.long, device=noise.device)
+    return DVGFormerDecoder(model, normalizer, noise, code, use_cache, chunk_step)
+
+
+@torch.inference_mode()
+def generate(model, normalizer: Normalizer, features, n_frames: int, noise: torch.Tensor,
+             fpv: bool | None = None, use_cache: bool = True, chunk_step: int = CHUNK_STEP) -> dict:
+    """An open-loop path of ``n_frames`` frames (5 motions each) for each noise row.
+
+    ``features(t, position, quat)`` gives frame t's (dino (B, 45, C), depth (B, 5, 9)) at
+    the pose reached so far (a renderer would render there; a test may ignore it).
+    Returns normalised and raw motions (B, N, 5, 6) and the path (B, 5N + 1, 3 / 4)."""
+    B = len(noise)
+    decoder = make_decoder(model, normalizer, noise, fpv, use_cache, chunk_step)
+    position = noise.new_zeros(B, 3)
+    quat = noise.new_tensor([1.0, 0, 0, 0]).expand(B, 4)
+    normalised, raw = [], []
+    for t in range(n_frames):
+        dino, depth = features(t, position, quat)
+        a = decoder.step(position, quat, dino, depth)
+        r = normalizer.denormalise_motions(a)
+        p, q = integrate(position, quat, r[..., :3], r[..., 3:])
+        position, quat = p[:, -1], q[:, -1]
+        normalised.append(a)
+        raw.append(r)
+    raw = torch.stack(raw, 1)
+    flat = raw.flatten(1, 2)
+    positions, quats = integrate(noise.new_zeros(B, 3), noise.new_tensor([1.0, 0, 0, 0]).expand(B, 4),
+                                 flat[..., :3], flat[..., 3:])
+    return {"motions": torch.stack(normalised, 1), "raw_motions": raw, "positions": positions,
+            "quats": quats, "decoder": decoder}
+
+
+def build_model(kind: str, config: dict):
+    """A model from its kind and config dict (as a checkpoint stores them)."""
+    config = dict(config)
+    if "image_grid" in config:
+        config["image_grid"] = tuple(config["image_grid"])
+    if kind == "dvgformer":
+        return DVGFormer(DVGFormerConfig(**config))
+    if kind == "rt1":
+        return RT1Baseline(RT1Config(**config))
+    raise ValueError(f"unknown model {kind!r}: dvgformer or rt1")
+
+
+def load_checkpoint(path: str | Path, device="cpu"):
+    """(model in eval mode, Normalizer, checkpoint dict) from a ``pipeline train`` checkpoint."""
+    ckpt = torch.load(Path(path), map_location=device, weights_only=False)
+    model = build_model(ckpt["model_kind"], ckpt["model_config"])
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval(), Normalizer(**ckpt["normalizer"]), ckpt
+
+
+class LearnedPolicy:
+    """``sim.policy.Policy`` for a trained model: ``reset(observation, fpv)``, then
+    ``select_action(observation)`` every 3-fps frame → (5, 6) motions (manifest units).
+
+    The ``<Cond>`` noise of episode k is drawn from ``seed`` and k: the same seed gives the
+    same episodes, another seed other paths."""
+
+    def __init__(self, model, normalizer: Normalizer, extractor, seed: int = 0, use_cache: bool = True):
+        self.model, self.norm, self.extractor = model.eval(), normalizer, extractor
+        self.seed, self.use_cache = seed, use_cache
+        self.episode = -1
+        self.decoder = None
+        self.device = next(model.parameters()).device
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, extractor=None, seed: int = 0, device="cpu") -> "LearnedPolicy":
+        from train.features import FeatureExtractor
+
+        model, norm, ckpt = load_checkpoint(path, device)
+        if extractor is None:
+            spec = ckpt["backbones"]
+            extractor = (FeatureExtractor.tiny(spec["seed"], spec["hidden"]) if spec["kind"] == "tiny"
+                         else FeatureExtractor.pretrained(spec["dino"], spec["depth"])).to(device)
+        if extractor.revision != ckpt["backbone_revision"]:
+            raise ValueError(f"the model was trained on features of backbone revision {ckpt['backbone_revision']}, "
+                             f"this extractor is {extractor.revision}")
+        return cls(model, norm, extractor, seed)
+
+    def reset(self, observation: dict, fpv: bool | None = None) -> None:
+        self.episode += 1
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.episode)
+        d = getattr(self.model.config, "hidden_size")
+        noise = torch.randn(1, d, generator=g).to(self.device)
+        self.decoder = make_decoder(self.model, self.norm, noise, fpv, self.use_cache)
+
+    def select_action(self, observation: dict) -> np.ndarray:
+        if self.decoder is None:
+            raise RuntimeError("call reset(observation, fpv) first")
+        dino, depth = self.extractor(np.asarray(observation["image"])[None])
+        f = lambda k: torch.as_tensor(np.asarray(observation[k], np.float32), device=self.device)[None]
+        a = self.decoder.step(f("position"), f("quat"), dino.to(self.device), depth.to(self.device))
+        return self.norm.denormalise_motions(a[0]).double().cpu().numpy()

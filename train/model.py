@@ -1,0 +1,230 @@
+"""DVGFormer (Hou, Zheng, Torr, CVPR 2025; SPEC §2), in one file.
+
+The sequence the GPT-2 backbone reads, for T ≤ 30 frames at 3 fps::
+
+    <Cond> <FPV> | c_0 x_0^0 … x_0^44 <BoA> a_0^0 … a_0^4 | c_1 … | …
+      2 tokens     52 tokens per frame
+
+- ``<Cond>``: a Gaussian noise vector, the condition for the whole path: at inference a
+  different noise gives a different path, the same noise the same path.
+- ``<FPV>``: a learned embedding for FPV / non-FPV / unknown (the release trained one and
+  then replaced it by an untrained head at inference; here it is the same token in both).
+- ``c_t``: the pose (position, quaternion; relative to the window's first frame) through a
+  3-layer MLP. ``x_t``: 45 image tokens, the DINOv2 branch (5×9 pooled patch features, a
+  2-layer MLP) plus the depth branch (5×9 pooled depth, three 3×3 convolutions).
+  ``<BoA>``: a learned token, "begin of action". ``a_t^k``: the 15-fps motions (v, ω),
+  normalised, through a 3-layer MLP.
+- Prediction: the output at ``<BoA>`` predicts a_t^0, the output at a_t^k predicts
+  a_t^{k+1}; the output at a_t^4 predicts nothing (the next frame's pose and image come
+  from the world). Teacher forcing in training; the same layout decoded token by token at
+  inference (``train.infer``).
+- Positions: frame-level (30 × 192) and sub-frame-level (52 × 192) embeddings, interleaved
+  (even channels frame, odd channels sub-frame) to 384 and added to the tokens; the two
+  prefix tokens have their own learned embeddings. GPT-2's ``wpe`` is zeroed and frozen.
+- Loss: L1 on the normalised motions, averaged over the *real* motions only (the release
+  averaged over padding too).
+
+The frozen backbones are not part of this module: their pooled outputs come cached
+(``train.features``). Everything here is trained.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+
+PREFIX = 2
+"""``<Cond>`` and ``<FPV>``."""
+
+
+@dataclass
+class DVGFormerConfig:
+    hidden_size: int = 384
+    """Token width (GPT-2 ``n_embd``); the positional halves are hidden_size / 2 each."""
+    n_layer: int = 12
+    """GPT-2 blocks."""
+    n_head: int = 6
+    """Attention heads."""
+    max_frames: int = 30
+    """Frames in the context (10 s at 3 fps): rows of the frame-level embedding."""
+    motions_per_frame: int = 5
+    """Motion tokens per frame (15 fps / 3 fps)."""
+    image_grid: tuple = (5, 9)
+    """Image token grid (45 tokens)."""
+    dino_dim: int = 384
+    """Channels of the cached DINOv2 features (ViT-S: 384); set from the extractor."""
+    pose_dim: int = 7
+    """Pose input: position (3) and quaternion (4)."""
+    motion_dim: int = 6
+    """Motion: v (3) and ω (3) in the current camera's frame."""
+    dropout: float = 0.1
+    """GPT-2's residual, embedding and attention dropout."""
+
+    @property
+    def image_tokens(self) -> int:
+        return self.image_grid[0] * self.image_grid[1]
+
+    @property
+    def tokens_per_frame(self) -> int:
+        return 1 + self.image_tokens + 1 + self.motions_per_frame
+
+    @property
+    def boa_index(self) -> int:
+        """Sub-frame index of ``<BoA>``; the motion tokens follow it."""
+        return 1 + self.image_tokens
+
+    @property
+    def max_tokens(self) -> int:
+        return PREFIX + self.max_frames * self.tokens_per_frame
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """Linear layers with GELU between them (SPEC: GELU everywhere)."""
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers += [nn.Linear(a, b)] + ([nn.GELU()] if i < len(sizes) - 2 else [])
+    return nn.Sequential(*layers)
+
+
+class ImageTokenizer(nn.Module):
+    """Cached DINOv2 and depth features of one frame → 45 tokens (the two branches added)."""
+
+    def __init__(self, dino_dim: int, d: int, grid: tuple):
+        super().__init__()
+        self.grid = tuple(grid)
+        self.dino = mlp([dino_dim, d, d])
+        self.depth = nn.Sequential(nn.Conv2d(1, d, 3, padding=1), nn.GELU(),
+                                   nn.Conv2d(d, d, 3, padding=1), nn.GELU(),
+                                   nn.Conv2d(d, d, 3, padding=1))
+
+    def forward(self, dino: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """dino (..., 45, C), depth (..., 5, 9) → (..., 45, d)."""
+        lead = depth.shape[:-2]
+        # Depth-Anything's output is relative (inverse) depth with an arbitrary scale per
+        # image: divide by the image's mean so that only the shape of the map counts.
+        depth = depth / depth.mean((-2, -1), keepdim=True).abs().clamp_min(1e-20)
+        z = self.depth(depth.reshape(-1, 1, *self.grid)).flatten(2).transpose(1, 2)
+        return self.dino(dino) + z.reshape(*lead, -1, z.shape[-1])
+
+
+def gpt2(d: int, n_layer: int, n_head: int, n_positions: int, dropout: float):
+    """A GPT-2 that reads ``inputs_embeds`` only: one-entry vocabulary, ``wpe`` zeroed
+    and frozen (the positions are added before it, bi-level)."""
+    from transformers import GPT2Config, GPT2Model
+
+    config = GPT2Config(n_embd=d, n_layer=n_layer, n_head=n_head, n_positions=n_positions, vocab_size=1,
+                        bos_token_id=0, eos_token_id=0, resid_pdrop=dropout, embd_pdrop=dropout,
+                        attn_pdrop=dropout)
+    model = GPT2Model(config)
+    for table in (model.wpe, model.wte):
+        table.weight.data.zero_()
+        table.weight.requires_grad_(False)
+    return model
+
+
+class DVGFormer(nn.Module):
+    kind = "dvgformer"
+
+    def __init__(self, config: DVGFormerConfig):
+        super().__init__()
+        self.config = c = config
+        d = c.hidden_size
+        self.pose_tokenizer = mlp([c.pose_dim, d, d, d])
+        self.motion_tokenizer = mlp([c.motion_dim, d, d, d])
+        self.image_tokenizer = ImageTokenizer(c.dino_dim, d, c.image_grid)
+        self.boa = nn.Parameter(torch.randn(d) * 0.02)
+        self.fpv_embedding = nn.Embedding(3, d)  # 0 non-FPV, 1 FPV, 2 unknown (train.data.FPV_CODES)
+        self.prefix_pe = nn.Parameter(torch.randn(PREFIX, d) * 0.02)
+        self.frame_pe = nn.Embedding(c.max_frames, d // 2)
+        self.sub_pe = nn.Embedding(c.tokens_per_frame, d - d // 2)
+        self.embed_ln = nn.LayerNorm(d)
+        self.transformer = gpt2(d, c.n_layer, c.n_head, c.max_tokens, c.dropout)
+        self.head = nn.Linear(d, c.motion_dim)
+        # training windows per drone-type code: an embedding never trained is not used at
+        # inference (``train.infer`` falls back to "unknown")
+        self.register_buffer("fpv_seen", torch.zeros(3, dtype=torch.long))
+
+    # -- tokens --------------------------------------------------------------------------
+    def position(self, frame: torch.Tensor, sub: torch.Tensor) -> torch.Tensor:
+        """Bi-level positional embedding of tokens at (frame, sub-frame) indices."""
+        frame, sub = torch.broadcast_tensors(frame, sub)
+        f, s = self.frame_pe(frame), self.sub_pe(sub)
+        if f.shape[-1] == s.shape[-1]:
+            return torch.stack([f, s], -1).flatten(-2)  # interleaved: f0 s0 f1 s1 …
+        return torch.cat([f, s], -1)
+
+    def prefix_tokens(self, noise: torch.Tensor, fpv: torch.Tensor) -> torch.Tensor:
+        """(B, 2, d): ``<Cond>`` and ``<FPV>``, positioned. The noise goes in as drawn: a
+        standard normal vector already has the scale of a normalised token."""
+        fpv_token = self.embed_ln(self.fpv_embedding(fpv))
+        return torch.stack([noise.to(fpv_token.dtype), fpv_token], 1) + self.prefix_pe
+
+    def frame_tokens(self, pose, dino, depth, motion, first_frame: int = 0) -> torch.Tensor:
+        """(B, T, 52, d) for T frames: pose (B, T, 7), dino (B, T, 45, C), depth
+        (B, T, 5, 9), motion (B, T, 5, 6) normalised. Frame t sits at ``first_frame + t``."""
+        B, T = pose.shape[:2]
+        parts = [self.pose_tokenizer(pose).unsqueeze(2), self.image_tokenizer(dino, depth),
+                 self.boa.expand(B, T, 1, -1), self.motion_tokenizer(motion)]
+        x = self.embed_ln(torch.cat(parts, 2))
+        frame = torch.arange(first_frame, first_frame + T, device=x.device)
+        sub = torch.arange(self.config.tokens_per_frame, device=x.device)
+        return x + self.position(frame[:, None], sub[None, :])
+
+    def partial_frame_tokens(self, t: int, pose=None, dino=None, depth=None, motion=None, k: int = 0):
+        """Tokens of frame ``t`` one piece at a time, for decoding: the first 47
+        (pose, image, ``<BoA>``) when ``pose`` is given, else motion token ``k`` (B, 1, d)."""
+        device = self.boa.device
+        if pose is not None:
+            B = pose.shape[0]
+            x = torch.cat([self.pose_tokenizer(pose)[:, None], self.image_tokenizer(dino, depth),
+                           self.boa.expand(B, 1, -1)], 1)
+            sub = torch.arange(self.config.boa_index + 1, device=device)
+        else:
+            x = self.motion_tokenizer(motion)[:, None]
+            sub = torch.tensor([self.config.boa_index + 1 + k], device=device)
+        return self.embed_ln(x) + self.position(torch.full_like(sub, t), sub)
+
+    # -- backbone ------------------------------------------------------------------------
+    def run(self, x: torch.Tensor, cache=None, use_cache: bool = False):
+        """GPT-2 over token embeddings; returns (hidden, cache)."""
+        out = self.transformer(inputs_embeds=x, cache=cache, use_cache=use_cache)
+        return out.last_hidden_state, out.cache
+
+    def predict(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.head(hidden)
+
+    # -- training ------------------------------------------------------------------------
+    def forward(self, batch: dict) -> dict:
+        """Teacher-forced predictions and the masked L1.
+
+        Returns ``pred`` (B, T, 5, 6), ``err_sum`` (Σ |pred − target| over real motions and
+        their 6 channels), ``count`` (real motions × 6) and ``loss`` = err_sum / count."""
+        c = self.config
+        B, T = batch["pose"].shape[:2]
+        frames = self.frame_tokens(batch["pose"], batch["dino"], batch["depth"], batch["motion"])
+        x = torch.cat([self.prefix_tokens(batch["noise"], batch["fpv"]), frames.flatten(1, 2)], 1)
+        hidden, _ = self.run(x)
+        hidden = hidden[:, PREFIX:].reshape(B, T, c.tokens_per_frame, -1)
+        # <BoA> predicts a^0, a^k predicts a^{k+1}: the 5 outputs before the last token
+        pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame]).float()
+        return masked_l1(pred, batch["motion"], batch["motion_mask"])
+
+    def count_targets(self, batch: dict) -> torch.Tensor:
+        """What ``forward``'s ``count`` will be, without running it (loss normalisation
+        across accumulation steps and processes)."""
+        return batch["motion_mask"].sum() * self.config.motion_dim
+
+
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> dict:
+    """L1 over the real motions only: padding adds nothing to the sum or the count."""
+    err = (pred - target.float()).abs() * mask[..., None]
+    err_sum, count = err.sum(), mask.sum() * pred.shape[-1]
+    return {"pred": pred, "err_sum": err_sum, "count": count, "loss": err_sum / count.clamp_min(1)}
+
+
+def parameter_count(model: nn.Module, trainable: bool = True) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable)

@@ -1,0 +1,496 @@
+"""Training loop for DVGFormer and the RT-1 baseline (``pipeline train``).
+
+One loop for one process or many (``torchrun --nproc_per_node N``: DistributedDataParallel,
+NCCL on GPUs, gloo on CPU). What makes it exact and restartable:
+
+- **Batches are a function of (seed, step).** The window order of an epoch is
+  ``torch.utils.data.DistributedSampler``'s (seeded by the epoch); the random numbers of a
+  step (window starts, flips, ``<Cond>`` noise, RT-1 targets) are drawn for the *global*
+  batch from ``numpy.random.default_rng([seed, step])`` and each process takes its
+  slice. N processes therefore see exactly the windows and numbers one process would,
+  and a resumed run the ones the uninterrupted run would.
+- **The loss is normalised by the global count** of real motions in the step (all
+  accumulation micro-batches, all processes), so accumulation and DDP's gradient
+  averaging give the gradient of the one global masked mean.
+- **Checkpoints** (``OUT/checkpoint.pt``) hold model, optimizer, schedule, step and every
+  process's torch RNG state, written to a temp file and renamed. ``--resume`` continues
+  from the step after it; the metrics CSV is cut back to that step.
+
+Frozen features are computed first (once, by rank 0) into the feature cache
+(``train.features``); training then reads them from memory. bf16 autocast on CUDA, fp32
+on CPU. AdamW, linear warmup over 3 % of the steps then cosine decay (SPEC §2).
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+import tomllib
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from train.baseline import RT1Baseline, RT1Config
+from train.data import DataConfig, Manifest, Normalizer, WindowDataset
+from train.features import DEPTH_REPO, DINO_REPO, FeatureExtractor, features_for
+from train.model import DVGFormer, DVGFormerConfig, parameter_count
+
+
+@dataclass
+class TrainConfig:
+    model: str = "dvgformer"
+    """Which model: ``dvgformer`` or ``rt1`` (the RT-1-inspired baseline)."""
+    seed: int = 0
+    """Seeds the initialisation, the window order and every augmentation draw."""
+    batch_size: int = 32
+    """Windows per process per micro-step (paper: 32 per GPU)."""
+    grad_accum: int = 4
+    """Micro-steps per optimizer step (paper: 4). Global batch = batch_size × grad_accum × processes."""
+    lr: float = 1e-4
+    """Peak learning rate (release: 1e-4)."""
+    weight_decay: float = 0.01
+    """AdamW weight decay, on matrices and convolution kernels only (not biases, norms, embeddings' 1-D tokens)."""
+    warmup_fraction: float = 0.03
+    """Share of the steps spent in linear warmup before the cosine decay (SPEC: 3 %)."""
+    epochs: int = 10
+    """Passes over the training windows (release: 10); ignored when ``max_steps`` > 0."""
+    max_steps: int = 0
+    """Optimizer steps in all (0: ``epochs`` × steps per epoch)."""
+    grad_clip: float = 1.0
+    """Gradient norm clip (0: off)."""
+    log_every: int = 10
+    """Steps between rows of ``metrics.csv``."""
+    eval_every: int = 500
+    """Steps between validation passes (and at the end)."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (and at the end)."""
+    backbones: str = "pretrained"
+    """``pretrained`` (DINOv2-S with registers, Depth-Anything-V2-S from a local folder or the HF cache) or ``tiny`` (random small backbones: tests and CPU demos only)."""
+    dino: str = DINO_REPO
+    """DINOv2 weights: a Hugging Face id (in the local cache) or a folder."""
+    depth: str = DEPTH_REPO
+    """Depth-Anything-V2 weights: a Hugging Face id (in the local cache) or a folder."""
+    tiny_hidden: int = 32
+    """Width of the ``tiny`` backbones."""
+    feature_cache: str = ""
+    """Feature cache root (default: ``features/`` beside the ``dataset`` link, i.e. WORKDIR/features)."""
+    device: str = "auto"
+    """``auto`` (CUDA when there is one), ``cpu`` or ``cuda``."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """Windows and augmentation (``[data]`` table)."""
+    dvgformer: DVGFormerConfig = field(default_factory=DVGFormerConfig)
+    """DVGFormer architecture (``[dvgformer]`` table)."""
+    rt1: RT1Config = field(default_factory=RT1Config)
+    """Baseline architecture (``[rt1]`` table)."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+RUN_ONLY = {"log_every", "eval_every", "checkpoint_every", "progress", "device", "feature_cache"}
+"""Fields a resumed run may change: they do not alter the numbers."""
+
+
+def config_from_dict(data: dict, origin: str = "config") -> TrainConfig:
+    """A TrainConfig from nested dicts (TOML tables for ``data``/``dvgformer``/``rt1``);
+    unknown keys are an error that lists the known ones."""
+    def build(cls, values: dict, where: str):
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(values) - set(fields)
+        if unknown:
+            raise ValueError(f"{origin}: unknown keys {sorted(unknown)} {'in ' + where.strip() if where else 'at the top level'}; "
+                             f"known: {sorted(fields)}")
+        kwargs = {}
+        for name, value in values.items():
+            default = fields[name].default_factory() if fields[name].default_factory is not dataclasses.MISSING else fields[name].default
+            if dataclasses.is_dataclass(default):
+                if not isinstance(value, dict):
+                    raise ValueError(f"{origin}: {where}{name} must be a table")
+                value = build(type(default), value, f"[{name}] ")
+            elif isinstance(default, tuple):
+                value = tuple(value)
+            elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            elif default is not None and not isinstance(value, type(default)):
+                raise ValueError(f"{origin}: {where}{name} = {value!r} should be {type(default).__name__}")
+            kwargs[name] = value
+        return cls(**kwargs)
+
+    return build(TrainConfig, data, "")
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> TrainConfig:
+    """TOML file (optional) then ``key=value`` / ``table.key=value`` overrides (TOML values;
+    a bare word is a string)."""
+    data: dict = {}
+    if path:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        key, raw = item.split("=", 1)
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        *tables, name = key.strip().split(".")
+        target = data
+        for t in tables:
+            target = target.setdefault(t, {})
+        target[name] = value
+    return config_from_dict(data, str(path or "--set"))
+
+
+def lr_factor(step: int, total: int, warmup_fraction: float) -> float:
+    """Linear warmup to 1 over ``warmup_fraction`` of the steps, then cosine to 0."""
+    warmup = max(1, round(warmup_fraction * total))
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """``Trainer(dataset, out, config).run()``; ``resume=True`` continues ``out``'s checkpoint."""
+
+    def __init__(self, dataset: str | Path, out: str | Path, config: TrainConfig | None = None,
+                 resume: bool = False, log=print):
+        self.dataset, self.out = Path(dataset), Path(out)
+        self.config, self.resume, self.log = config or TrainConfig(), resume, log
+        self.history: list[tuple[int, float]] = []  # (step, train loss) of every step run here
+
+    # -- set-up ------------------------------------------------------------------------------
+    def _distributed(self):
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        cfg = self.config
+        if cfg.device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        else:
+            device = cfg.device
+        if device == "cuda":
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+            torch.cuda.set_device(device)
+        self.device = torch.device(device)
+        if world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.world = dist.get_world_size() if dist.is_initialized() else 1
+        self.rank = dist.get_rank() if dist.is_initialized() else 0
+
+    def _barrier(self):
+        if self.world > 1:
+            dist.barrier()
+
+    def _all_sum(self, value: torch.Tensor) -> torch.Tensor:
+        if self.world > 1:
+            value = value.clone()
+            dist.all_reduce(value)
+        return value
+
+    def extractor(self) -> FeatureExtractor:
+        cfg = self.config
+        if cfg.backbones == "tiny":
+            return FeatureExtractor.tiny(cfg.seed, cfg.tiny_hidden)
+        if cfg.backbones == "pretrained":
+            return FeatureExtractor.pretrained(cfg.dino, cfg.depth)
+        raise ValueError(f"backbones = {cfg.backbones!r}: pretrained or tiny")
+
+    def backbone_spec(self) -> dict:
+        cfg = self.config
+        return ({"kind": "tiny", "seed": cfg.seed, "hidden": cfg.tiny_hidden} if cfg.backbones == "tiny"
+                else {"kind": "pretrained", "dino": cfg.dino, "depth": cfg.depth})
+
+    def prepare_features(self, manifest: Manifest):
+        """Rank 0 fills the cache; then every rank loads the table."""
+        extractor = self.extractor().to(self.device)
+        self.revision = extractor.revision
+        root = Path(self.config.feature_cache) if self.config.feature_cache else self.dataset.absolute().parent / "features"
+        if self.rank == 0:
+            features_for(manifest, extractor, root, progress=self.config.progress, log=self.log)
+        self._barrier()
+        return extractor, features_for(manifest, extractor, root, compute=False)
+
+    def fill_feature_cache(self) -> None:
+        """Compute the features of every image of the dataset (``--features-only``)."""
+        self._distributed()
+        self.prepare_features(Manifest(self.dataset))
+
+    def build_model(self, dino_dim: int):
+        cfg = self.config
+        if cfg.model == "dvgformer":
+            mc = dataclasses.replace(cfg.dvgformer, dino_dim=dino_dim, max_frames=cfg.data.frames,
+                                     motions_per_frame=cfg.data.motions_per_frame)
+            return DVGFormer(mc)
+        if cfg.model == "rt1":
+            return RT1Baseline(dataclasses.replace(cfg.rt1, dino_dim=dino_dim,
+                                                   motions_per_frame=cfg.data.motions_per_frame))
+        raise ValueError(f"model = {cfg.model!r}: dvgformer or rt1")
+
+    def setup(self) -> None:
+        cfg = self.config
+        self._distributed()
+        self.ckpt_path = self.out / "checkpoint.pt"
+        saved = None
+        if self.resume:
+            if not self.ckpt_path.is_file():
+                raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
+            saved = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+            self._check_same_config(saved["train_config"])
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        manifest = Manifest(self.dataset)
+        self.normalizer = Normalizer.from_stats(manifest.stats, cfg.data.position_scale)
+        self.feature_extractor, features = self.prepare_features(manifest)
+        model = self.build_model(self.feature_extractor.dino_dim)
+        d = model.config.hidden_size
+        self.train_set = WindowDataset(manifest, "train", cfg.data, self.normalizer, features, noise_dim=d)
+        self.val_set = WindowDataset(manifest, "val", cfg.data, self.normalizer, features, noise_dim=d)
+        if not len(self.train_set):
+            raise ValueError(f"{self.dataset}: no training windows")
+        model.fpv_seen.copy_(torch.tensor(self.train_set.fpv_counts()))
+        self.model = model.to(self.device)
+        torch.manual_seed(cfg.seed + 1 + self.rank)  # dropout differs across processes
+        self.ddp = None
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+            self.ddp = DistributedDataParallel(self.model, device_ids=[self.device] if self.device.type == "cuda" else None)
+        self.sampler = torch.utils.data.DistributedSampler(
+            self.train_set, num_replicas=self.world, rank=self.rank, shuffle=True, seed=cfg.seed, drop_last=True)
+        per_step = cfg.batch_size * cfg.grad_accum
+        self.steps_per_epoch = len(self.sampler) // per_step
+        if self.steps_per_epoch == 0:
+            raise ValueError(f"{len(self.train_set)} training windows over {self.world} process(es): one step needs "
+                             f"batch_size × grad_accum = {per_step} per process; lower them")
+        self.total_steps = cfg.max_steps or cfg.epochs * self.steps_per_epoch
+        decay = [p for p in self.model.parameters() if p.requires_grad and p.ndim >= 2]
+        other = [p for p in self.model.parameters() if p.requires_grad and p.ndim < 2]
+        self.optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                            {"params": other, "weight_decay": 0.0}], lr=cfg.lr)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(s, self.total_steps, cfg.warmup_fraction))
+        self.start_step = 0
+        if saved is not None:
+            self._restore(saved)
+        self._order_epoch, self._order = None, None
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+            self.log(f"{cfg.model}: {parameter_count(self.model):,} trainable parameters; "
+                     f"{len(self.train_set)} train / {len(self.val_set)} val windows "
+                     f"({len(self.train_set.videos)} / {len(self.val_set.videos)} videos); "
+                     f"{self.total_steps} steps of {per_step * self.world} windows; device {self.device}, "
+                     f"{self.world} process(es)")
+
+    def _check_same_config(self, saved: dict) -> None:
+        now = self.config.to_dict()
+        diff = sorted(k for k in set(now) | set(saved) if k not in RUN_ONLY and now.get(k) != saved.get(k))
+        if diff:
+            raise ValueError(f"--resume with a different config ({', '.join(diff)}): an exact resume needs the "
+                             f"checkpoint's; see {self.out / 'config.json'}")
+
+    def _restore(self, saved: dict) -> None:
+        self.model.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.scheduler.load_state_dict(saved["scheduler"])
+        self.start_step = saved["step"]
+        rng = saved["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state(rng["numpy"])
+        if len(rng["torch"]) == self.world:
+            torch.set_rng_state(rng["torch"][self.rank])
+            if self.device.type == "cuda" and rng.get("cuda"):
+                torch.cuda.set_rng_state(rng["cuda"][self.rank], self.device)
+        else:
+            self.log(f"resume: checkpoint from {len(rng['torch'])} processes, now {self.world}: "
+                     "dropout draws will differ")
+
+    # -- batches -----------------------------------------------------------------------------
+    def epoch_order(self, epoch: int) -> list[int]:
+        if self._order_epoch != epoch:
+            self.sampler.set_epoch(epoch)
+            self._order, self._order_epoch = list(self.sampler), epoch
+        return self._order
+
+    def step_batches(self, step: int) -> list[dict]:
+        """This process's micro-batches of optimizer step ``step``."""
+        cfg = self.config
+        epoch, k = divmod(step, self.steps_per_epoch)
+        order = self.epoch_order(epoch)
+        per_step = cfg.batch_size * cfg.grad_accum
+        drawn = self.train_set.draw(np.random.default_rng([cfg.seed, step]), per_step * self.world)
+        batches = []
+        for a in range(cfg.grad_accum):
+            j = np.arange(a * cfg.batch_size, (a + 1) * cfg.batch_size)
+            indices = [order[k * per_step + i] for i in j]
+            mine = {key: value[j * self.world + self.rank] for key, value in drawn.items()}  # global positions
+            batches.append(self._to_device(self.train_set.batch(indices, mine)))
+        return batches
+
+    def _to_device(self, batch: dict) -> dict:
+        return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+
+    def autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda")
+
+    # -- the loop ----------------------------------------------------------------------------
+    def train_step(self, step: int) -> float:
+        batches = self.step_batches(step)
+        module = self.model
+        count = self._all_sum(sum(module.count_targets(b) for b in batches).double())
+        err = torch.zeros((), dtype=torch.float64, device=self.device)
+        runner = self.ddp or self.model
+        for i, batch in enumerate(batches):
+            sync = contextlib.nullcontext() if self.ddp is None or i == len(batches) - 1 else self.ddp.no_sync()
+            with sync, self.autocast():
+                out = runner(batch)
+                loss = out["err_sum"] * (self.world / count.clamp_min(1)).float()
+            loss.backward()
+            err += out["err_sum"].detach().double()
+        if self.config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        return float(self._all_sum(err) / count.clamp_min(1))
+
+    @torch.no_grad()
+    def validate(self) -> float | None:
+        """Masked L1 over every validation window (fixed: own starts, no flip, zero noise)."""
+        if not len(self.val_set):
+            return None
+        self.model.eval()
+        err = count = 0.0
+        for start in range(0, len(self.val_set), self.config.batch_size):
+            batch = self._to_device(self.val_set.batch(np.arange(start, min(start + self.config.batch_size, len(self.val_set)))))
+            with self.autocast():
+                out = self.model(batch)
+            err, count = err + float(out["err_sum"]), count + float(out["count"])
+        self.model.train()
+        return err / max(count, 1)
+
+    def checkpoint(self, step: int) -> None:
+        torch_states = [torch.get_rng_state()]
+        cuda_states = [torch.cuda.get_rng_state(self.device)] if self.device.type == "cuda" else []
+        if self.world > 1:
+            gathered = [None] * self.world
+            dist.all_gather_object(gathered, (torch_states[0], cuda_states[0] if cuda_states else None))
+            torch_states = [g[0] for g in gathered]
+            cuda_states = [g[1] for g in gathered] if cuda_states else []
+        if self.rank == 0:
+            atomic_torch_save({
+                "step": step, "model_kind": self.model.kind, "model_config": self.model.config.to_dict(),
+                "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "normalizer": self.normalizer.to_dict(),
+                "backbones": self.backbone_spec(), "backbone_revision": self.revision,
+                "train_config": self.config.to_dict(), "world_size": self.world,
+                "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
+                        "torch": torch_states, "cuda": cuda_states},
+            }, self.ckpt_path)
+        self._barrier()
+
+    def run(self, stop_after: int | None = None) -> dict:
+        """Train to the end (or until step ``stop_after`` is done: an interruption, for tests)."""
+        self.setup()
+        cfg = self.config
+        metrics = MetricsLog(self.out / "metrics.csv", self.start_step, enabled=self.rank == 0)
+        board = tensorboard(self.out) if self.rank == 0 else None
+        bar = None
+        if cfg.progress and self.rank == 0:
+            from tqdm import tqdm
+            bar = tqdm(total=self.total_steps, initial=self.start_step, desc=f"train {cfg.model}", unit="step")
+        self.model.train()
+        t0, last_t, last_step = time.time(), time.time(), self.start_step
+        windows = cfg.batch_size * cfg.grad_accum * self.world
+        loss = val = None
+        end = self.total_steps if stop_after is None else min(self.total_steps, stop_after)
+        if self.start_step >= end and self.rank == 0:
+            self.log(f"nothing to do: step {self.start_step} of {self.total_steps} is done ({self.ckpt_path})")
+        for step in range(self.start_step, end):
+            loss = self.train_step(step)
+            self.history.append((step, loss))
+            done = step + 1
+            last = done == self.total_steps
+            val = None
+            if done % cfg.eval_every == 0 or last:
+                val = self.validate() if self.rank == 0 else None
+                self._barrier()
+            if done % cfg.log_every == 0 or last or val is not None or done == end:
+                now = time.time()
+                rate = windows * (done - last_step) / max(now - last_t, 1e-9)
+                row = {"step": done, "epoch": round(done / self.steps_per_epoch, 4),
+                       "lr": self.scheduler.get_last_lr()[0], "loss": loss,
+                       "val_loss": "" if val is None else val, "samples_per_s": round(rate, 2),
+                       "elapsed_s": round(now - t0, 2)}
+                metrics.write(row)
+                if board is not None:
+                    board.add_scalar("loss/train", loss, done)
+                    if val is not None:
+                        board.add_scalar("loss/val", val, done)
+                last_t, last_step = now, done
+            if bar:
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4f}", **({"val": f"{val:.4f}"} if val is not None else {}))
+            if done % cfg.checkpoint_every == 0 or last or done == end:
+                self.checkpoint(done)
+        if bar:
+            bar.close()
+        if board is not None:
+            board.close()
+        return {"out": str(self.out), "steps": end, "loss": loss, "val_loss": val,
+                "checkpoint": str(self.ckpt_path), "parameters": parameter_count(self.model)}
+
+
+class MetricsLog:
+    """``metrics.csv``: one row per logged step. On resume, rows after the checkpoint's step
+    are dropped (those steps run again)."""
+
+    FIELDS = ["step", "epoch", "lr", "loss", "val_loss", "samples_per_s", "elapsed_s"]
+
+    def __init__(self, path: Path, start_step: int, enabled: bool = True):
+        self.path, self.enabled = path, enabled
+        if not enabled:
+            return
+        rows = []
+        if start_step and path.is_file():
+            with path.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
+        tmp = path.with_name(".tmp-" + path.name)
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, self.FIELDS)
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, path)
+
+    def write(self, row: dict) -> None:
+        if self.enabled:
+            with self.path.open("a", newline="") as f:
+                csv.DictWriter(f, self.FIELDS).writerow(row)
+
+
+def tensorboard(out: Path):
+    """A SummaryWriter when TensorBoard is installed, else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
