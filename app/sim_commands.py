@@ -5,7 +5,7 @@
                       [--seconds 10] [--out DIR] [--jobs 2] [--video] [--fpv]
 
 ``--policy`` takes ``name[:arg]`` from ``sim.evaluate.POLICIES`` (``straight``, ``orbit``;
-learned policies are added there by name, e.g. ``dvgformer:CKPT``, once ``train/`` has them).
+and the learned ``dvgformer:CKPT`` / ``rt1:CKPT``, registered here).
 """
 from __future__ import annotations
 
@@ -13,7 +13,22 @@ import shlex
 import sys
 
 
+def learned_factory(arg: str | None):
+    """``dvgformer:CKPT`` / ``rt1:CKPT``: a checkpoint of ``pipeline train`` (it records
+    which model it holds and which backbones made its features)."""
+    from train.infer import LearnedPolicy
+
+    if not arg:
+        raise ValueError("a learned policy needs its checkpoint: dvgformer:runs/NAME/checkpoint.pt")
+    return LearnedPolicy.from_checkpoint(arg)
+
+
 def add_parsers(sub) -> None:
+    from sim.evaluate import register_policy
+
+    # the app is where the simulator meets the model half (neither imports the other)
+    register_policy("dvgformer", learned_factory)
+    register_policy("rt1", learned_factory)
     s = sub.add_parser("synth", help="render synthetic cinematic flights as a final manifest (WORKDIR/dataset)",
                        description="Cinematic flights (flyover, orbit, reveal, pan, follow-terrain, FPV dive) "
                                    "through training-only procedural scenes, written as the final manifest "
