@@ -18,7 +18,7 @@ from collections import deque
 from concurrent.futures import FIRST_COMPLETED, wait
 from typing import Callable, Iterable, Iterator
 
-from joblib.externals.loky import get_reusable_executor
+from joblib.externals.loky import ProcessPoolExecutor
 from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
 
 from pipeline.worker import Task, crashed_rows, run_item, watch_parent
@@ -32,6 +32,7 @@ class LocalExecutor:
     def __init__(self, workers: int = 1, window: int = 2):
         self.workers = max(1, int(workers))
         self.window = max(1, int(window))
+        self._executor, self._size = None, 0
 
     def map(self, tasks: Iterable[Task], fn: Callable[[Task], Outcome] = run_item) -> Iterator[Outcome]:
         if self.workers == 1:
@@ -40,10 +41,15 @@ class LocalExecutor:
             return
         yield from self._map_pool(iter(tasks), fn, self.workers)
 
-    @staticmethod
-    def _pool(workers: int):
-        return get_reusable_executor(max_workers=workers, reuse=True, initializer=watch_parent,
-                                     initargs=(os.getpid(),))
+    def _pool(self, workers: int, fresh: bool = False):
+        """This run's own loky pool (not loky's process-wide reusable one, which joblib's
+        ``Parallel`` in the same process would also take over); a new one after a crash."""
+        if fresh or self._executor is None or self._size != workers:
+            self.close()
+            self._executor = ProcessPoolExecutor(max_workers=workers, initializer=watch_parent,
+                                                 initargs=(os.getpid(),))
+            self._size = workers
+        return self._executor
 
     def _map_pool(self, tasks: Iterator[Task], fn, workers: int) -> Iterator[Outcome]:
         executor = self._pool(workers)
@@ -73,19 +79,21 @@ class LocalExecutor:
                 in_flight.clear()
                 yield from self._isolate(list(suspects), fn)
                 suspects.clear()
-                executor = self._pool(workers)
+                executor = self._pool(workers, fresh=True)
             refill()
 
     def _isolate(self, suspects: Iterable[Task], fn) -> Iterator[Outcome]:
         for task in suspects:
-            executor = self._pool(1)
+            executor = self._pool(1, fresh=True)
             try:
                 yield executor.submit(fn, task).result()
             except (TerminatedWorkerError, BrokenProcessPool) as exc:
                 yield crashed_rows(task, f"worker process died running this item: {exc}"[:500])
 
     def close(self) -> None:
-        pass  # the pool is reused by the next run in this process; its workers die with it
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, kill_workers=True)
+            self._executor = None
 
 
 class DaskExecutor:
