@@ -71,6 +71,7 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
             score = f"{row['ukf_score']:.3f}" if row["ukf_score"] is not None else "-"
             print(f"  {row['clip_id']}: UKF score {score} → {row['status']} {row['reason'] or ''}")
         print_dataset_statistics(pipe)
+    train_and_fly(workdir / "work" / "dataset", workdir / "runs")
     w = config.workdir
     print(f"\nInspect: .venv/bin/pipeline status --workdir {w}\n"
           f"         .venv/bin/pipeline show normalize --workdir {w}\n"
@@ -80,3 +81,37 @@ def run_demo(workdir: Path, workers: int = 2, executor: str = "local") -> int:
           f"labels go to {w}/labels.parquet)\n"
           f"Calibrate: .venv/bin/pipeline calibrate --labels {w}/labels.parquet --workdir {w}")
     return 0
+
+
+def train_and_fly(dataset: Path, runs: Path, steps: int = 60) -> Path:
+    """The demo's model: a tiny DVGFormer (2 layers, small random backbones: no pretrained
+    weights here) trained for a few steps on the demo's final manifest, then flown in the
+    simulator from the same starts as the straight and orbit heuristics. A smoke run of
+    the whole chain, not a model worth its numbers."""
+    from sim.evaluate import EvalConfig, evaluate, register_policy
+    from sim.scenes import SceneConfig
+    from train.trainer import Trainer, load_config
+
+    from app.sim_commands import learned_factory
+
+    settings = {"model": "dvgformer", "backbones": "tiny", "batch_size": 2, "grad_accum": 1,
+                "max_steps": steps, "lr": 1e-3, "progress": "false", "log_every": 10,
+                "eval_every": 1000, "checkpoint_every": 1000, "data.val_fraction": 0.0,
+                "dvgformer.hidden_size": 64, "dvgformer.n_layer": 2, "dvgformer.n_head": 2}
+    print(f"\nTraining a tiny DVGFormer on {dataset} ({steps} steps)")
+    Trainer(dataset, runs / "dvgformer", load_config(None, [f"{k}={v}" for k, v in settings.items()]),
+            log=lambda *a: None).run()
+    checkpoint = runs / "dvgformer" / "checkpoint.pt"
+    register_policy("dvgformer", learned_factory)
+    config = EvalConfig(scenes=2, starts=1, seconds=4.0, kinds=("plain", "city"), resolution="168x294",
+                        jobs=1, bootstrap=200, scene=SceneConfig(size_m=240.0))
+    out = runs / "evaluate"
+    report = evaluate([f"dvgformer:{checkpoint}", "straight", "orbit"], config, out, progress=False,
+                      command="pipeline demo")
+    print("Closed-loop evaluation (2 scenes, 4-s flights; docs/SIMULATOR.md):")
+    for spec, stats in report["summary"]["policies"].items():
+        name = spec.split(":")[0]
+        print(f"  {name:<10} collision {stats['collided']['mean']:5.1f} %  over {stats['episodes']} episodes")
+    print(f"report: {out / 'report.md'}")
+    return out / "report.md"
+
