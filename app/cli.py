@@ -233,7 +233,7 @@ def cmd_show(args) -> int:
           f"{counts['failed']} failed)")
     stage = pipe.by_name[args.stage]
     shown = [c for c in ("video_id", "clip_id", "title", "start_s", "end_s", "duration_s", "width",
-                         "height", "caption_kinds") if c in stage.columns][:6]
+                         "height", "caption_kinds", "ukf_score") if c in pipe.columns[stage.name]][:6]
     for row in rows[:50]:
         detail = row["reason"] or (f"{row['error_class']}: {row['error_message']}" if row["error_class"] else "")
         cells = "  ".join(f"{c}={_fmt(row.get(c))}" for c in shown)

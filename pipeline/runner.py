@@ -116,7 +116,6 @@ class Pipeline:
         # calibration replaces defaults; an explicit config or --set value still wins
         calibrated = self.calibrated().get(stage.name, {})
         explicit = self.config.stages.get(stage.name, {})
-        build_params(stage.Params, calibrated, stage.name, origin=str(self.workdir / self.CALIBRATION))
         origins = {**{k: str(self.workdir / self.CALIBRATION) for k in calibrated},
                    **self.config.param_origins(stage.name)}
         return build_params(stage.Params, {**calibrated, **explicit}, stage.name, origin=origins)

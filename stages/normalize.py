@@ -109,8 +109,7 @@ class Normalize(Stage):
             images = frames_at(row["video_path"], [float(video_times[i]) for i in image_frames])
         except CorruptVideo as exc:
             return fail("CorruptVideo", f"{row['clip_id']}: {exc}")
-        image_store = ctx.shared_dir("images").parent
-        stored = {i: store_image(img, image_store, params.image_width, params.image_height,
+        stored = {i: store_image(img, ctx.workdir / "media", params.image_width, params.image_height,
                                  params.jpeg_quality) for i, img in zip(image_frames, images)}
         trajectory_id = ctx.item_key[:32]
         motion = np.full((n, len(MOTION_COLUMNS)), np.nan)

@@ -38,6 +38,7 @@ def finished(tmp_path_factory, flight):
                        stages={"sfm": {"threads": 1}})
     pipe = Pipeline(default_stages(), config)
     pipe.run(**QUIET)
+    pipe.remember()  # as `pipeline run` does: `show`/`status` then describe this run
     return pipe, truth
 
 
@@ -90,6 +91,7 @@ def test_dataset_export_loads_with_hf_datasets(finished):
     assert (root / frame["image_path"]).is_file()  # images travel with the export
     show = cli("show", "normalize", "--workdir", pipe.workdir).stdout
     assert "after filtering" in show and "motion std" in show
+    assert "clip_id=" in show  # carried columns are shown too, not only the stage's own
 
 
 def test_score_trajectory_on_its_tum_file_and_colmap_model(finished):
