@@ -2,6 +2,7 @@
 
     pipeline train --dataset W/dataset --model dvgformer|rt1 [--config train.toml]
                    [--out runs/NAME] [--resume] [--set KEY=VALUE ...] [--features-only]
+                   [--init-from-release CKPT]
 
 The same command runs under ``torchrun --nproc_per_node N $(which pipeline) train ...``
 (DistributedDataParallel). ``pipeline train --show-config`` prints every setting with its
@@ -26,6 +27,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--features-only", action="store_true",
                    help="fill the feature cache and stop (before a multi-GPU run)")
     p.add_argument("--show-config", action="store_true", help="print the settings with their docs and exit")
+    p.add_argument("--init-from-release", metavar="CKPT",
+                   help="start DVGFormer from the authors' released weights (a yunzhong-hou/DVGFormer snapshot "
+                        "folder or weights file with its config.json), mapped by train/release.py and folded "
+                        "into this dataset's normalisation; the report goes to OUT/release_init.json")
     p.set_defaults(func=cmd_train)
 
 
@@ -55,7 +60,17 @@ def cmd_train(args) -> int:
     if not args.dataset:
         raise ValueError("give --dataset WORKDIR/dataset")
     out = args.out or f"runs/{config.model}"
-    trainer = Trainer(args.dataset, out, config, resume=args.resume)
+    if args.init_from_release:
+        from train.release import release_init_trainer
+
+        if args.resume:
+            raise ValueError("--init-from-release starts a new run; --resume continues OUT/checkpoint.pt "
+                             "(which already holds the loaded weights): give one of them")
+        if config.model != "dvgformer":
+            raise ValueError(f"--init-from-release loads a DVGFormer; --model is {config.model}")
+        trainer = release_init_trainer(args.dataset, out, config, args.init_from_release)
+    else:
+        trainer = Trainer(args.dataset, out, config, resume=args.resume)
     try:
         if args.features_only:
             trainer.fill_feature_cache()
