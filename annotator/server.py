@@ -233,11 +233,20 @@ def build_session(workdir: Path, labels_path: Path, annotator: str, sample: int,
 
 
 def serve(session: Session, host: str, port: int, log=print) -> None:
+    banner = (f"annotator: {len(session.queue)} reconstructions to label as {session.annotator!r}; "
+              f"labels → {session.labels.path}")
+    # the Host check follows the bound address
+    serve_app(create_app(session, host), host, port, session.token, banner, log)
+
+
+def serve_app(app, host: str, port: int, token: str | None, banner: str, log=print) -> None:
+    """Bind ``host:port`` (0: any free port), print ``banner`` and the URL to open, and
+    serve ``app`` until interrupted. Shared by the labeling page and the preference study
+    (``annotator.compare``)."""
     import socket
 
     import uvicorn
 
-    app = create_app(session, host)  # the Host check follows the bound address
     # bind first, so port 0 gives a real port to print before serving
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -245,9 +254,8 @@ def serve(session: Session, host: str, port: int, log=print) -> None:
     sock.listen(128)  # connections made right after the URL is printed wait in the backlog
     port = sock.getsockname()[1]
     shown = f"[{host}]" if ":" in host else host
-    url = f"http://{shown}:{port}/" + (f"?token={session.token}" if session.token else "")
-    log(f"annotator: {len(session.queue)} reconstructions to label as {session.annotator!r}; "
-        f"labels → {session.labels.path}")
+    url = f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
+    log(banner)
     log(f"open {url}")
     # no proxy sits in front of the annotator: X-Forwarded-* from loopback is not to be trusted
     config = uvicorn.Config(app, log_level="warning", proxy_headers=False)

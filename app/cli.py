@@ -117,10 +117,20 @@ def build_parser() -> argparse.ArgumentParser:
     ann.add_argument("--host", default="127.0.0.1",
                      help="address to bind; anything but loopback requires the printed access token")
     ann.add_argument("--annotator", default=None, help="your name, stored with each label (default: $USER)")
-    ann.add_argument("--labels", help="labels Parquet to append to (default WORKDIR/labels.parquet)")
+    ann.add_argument("--labels", help="labels Parquet to append to (default WORKDIR/labels.parquet; "
+                                      "with --compare REPORT/preferences.parquet)")
     ann.add_argument("--seed", type=int, default=None,
                      help="sampling seed (default: from the annotator's name, so two annotators "
-                          "working at once get different clips first)")
+                          "working at once get different clips first); with --compare: order and sides")
+    ann.add_argument("--compare", metavar="REPORT",
+                     help="preference study instead: pairs of videos from the same start, from a report "
+                          "folder of `pipeline evaluate --video` (docs/SIMULATOR.md)")
+    ann.add_argument("--pair", nargs=2, action="append", metavar=("POLICY_A", "POLICY_B"),
+                     help="with --compare: the policies to compare (repeatable; default: the first learned "
+                          "policy against each other)")
+    ann.add_argument("--tally", action="store_true",
+                     help="with --compare: print the preference rates with their intervals, write "
+                          "REPORT/preference.json and .md, and exit")
 
     calib = sub.add_parser("calibrate", help="choose the ukf-threshold threshold from labeled reconstructions")
     _add_common(calib)
@@ -138,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     from app import sim_commands, train_commands
     sim_commands.add_parsers(sub)
     train_commands.add_parsers(sub)
+    from app import release
+    release.add_parsers(sub)
     return parser
 
 
@@ -322,6 +334,13 @@ def cmd_annotate(args) -> int:
 
     from annotator.server import build_session, serve
 
+    if args.compare:
+        from annotator.compare import run_compare
+
+        return run_compare(args.compare, args.labels, args.annotator or getpass.getuser(), args.pair, args.host,
+                           args.port, args.seed, tally_only=args.tally, log=functools.partial(print, flush=True))
+    if args.pair or args.tally:
+        raise ValueError("--pair and --tally go with --compare REPORT")
     pipe = _pipeline(_config(args))
     labels = Path(args.labels) if args.labels else pipe.workdir / "labels.parquet"
     session = build_session(pipe.workdir, labels, args.annotator or getpass.getuser(), args.sample,
