@@ -1,8 +1,10 @@
 """``pipeline synth`` and ``pipeline evaluate``: the flight simulator's commands (docs/SIMULATOR.md).
 
     pipeline synth --flights N --workdir W [--seed S] [--seconds 10] [--jobs 2]
+    pipeline synth --via-pipeline --flights N --workdir W [--video-size 720x1280] [--video-fps 30]
     pipeline evaluate --policy straight --policy orbit [--scenes 11] [--starts 3]
                       [--seconds 10] [--out DIR] [--jobs 2] [--video] [--fpv]
+                      [--executor dask [--scheduler ADDR]]
 
 ``--policy`` takes ``name[:arg]`` from ``sim.evaluate.POLICIES`` (``straight``, ``orbit``;
 and the learned ``dvgformer:CKPT`` / ``rt1:CKPT``, registered here).
@@ -40,6 +42,17 @@ def add_parsers(sub) -> None:
     s.add_argument("--per-scene", type=int, default=10, help="flights per scene (default 10)")
     s.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     s.add_argument("--scene-size", type=float, default=None, help="scene side in metres (default 480)")
+    s.add_argument("--types", help="comma-separated flight types (default: all of "
+                                   "flyover,orbit,reveal,pan,follow_terrain,fpv_dive)")
+    s.add_argument("--via-pipeline", action="store_true",
+                   help="render each flight as an mp4 and send the videos through scrape → … → normalize "
+                        "(in WORKDIR/pipeline): SfM poses instead of ground truth, source = 'synthetic-sfm', "
+                        "the truth in WORKDIR/synth_truth and each flight's ATE in WORKDIR/synth_report.json")
+    s.add_argument("--video-size", default="720x1280", metavar="HxW",
+                   help="with --via-pipeline: size of the rendered videos (default 720x1280)")
+    s.add_argument("--video-fps", type=int, default=30, help="with --via-pipeline: their frame rate (default 30)")
+    s.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
+                   help="with --via-pipeline: a stage parameter (see `pipeline params`), e.g. sfm.preset=paper")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 
@@ -53,7 +66,14 @@ def add_parsers(sub) -> None:
     e.add_argument("--starts", type=int, default=3, help="starts per scene (default 3)")
     e.add_argument("--seconds", type=float, default=10.0, help="episode length (default 10)")
     e.add_argument("--out", default="runs/evaluate", help="report folder (default runs/evaluate)")
-    e.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    e.add_argument("--jobs", type=int, default=2,
+                   help="worker processes (default 2; with --executor dask and no --scheduler: LocalCluster workers)")
+    e.add_argument("--executor", choices=["local", "dask"], default="local",
+                   help="local: joblib processes on this machine (default); dask: dask.distributed tasks, "
+                        "on --scheduler's cluster or a LocalCluster on 127.0.0.1")
+    e.add_argument("--scheduler", metavar="ADDR",
+                   help="with --executor dask: an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers "
+                        "write plots and videos under --out: a shared filesystem, or --no-plots)")
     e.add_argument("--kinds", help="comma-separated scene kinds (default: all 11)")
     e.add_argument("--resolution", default="225x400", help="HxW of rendered frames (default 225x400; release 168x294)")
     e.add_argument("--fpv", action="store_true", help="fly as FPV: 1.0 m per unit, 12-mm lens")
@@ -74,14 +94,51 @@ def _scene_config(size):
 
 
 def cmd_synth(args) -> int:
-    from sim.synth import SynthConfig, synthesize
+    from sim.render import parse_resolution
+    from sim.synth import FLIGHT_TYPES, SynthConfig, synthesize
 
     if args.flights < 1 or args.seconds <= 0 or args.per_scene < 1:
         print("pipeline synth: --flights, --seconds and --per-scene must be positive", file=sys.stderr)
         return 2
+    types = tuple(t.strip() for t in args.types.split(",") if t.strip()) if args.types else FLIGHT_TYPES
+    unknown = [t for t in types if t not in FLIGHT_TYPES]
+    if unknown or not types:
+        print(f"pipeline synth: unknown flight types {unknown}; known: {', '.join(FLIGHT_TYPES)}", file=sys.stderr)
+        return 2
+    if not args.via_pipeline and (args.set or args.video_size != "720x1280" or args.video_fps != 30):
+        print("pipeline synth: --set, --video-size and --video-fps need --via-pipeline", file=sys.stderr)
+        return 2
+    try:
+        height, width = parse_resolution(args.video_size)
+    except ValueError:
+        height = width = 0
+    if height < 16 or width < 16 or height % 2 or width % 2 or not 1 <= args.video_fps <= 240:
+        print(f"pipeline synth: --video-size {args.video_size!r} must be HxW, even and ≥ 16 "
+              f"(H.264), and --video-fps 1–240", file=sys.stderr)
+        return 2
     config = SynthConfig(flights=args.flights, seconds=args.seconds, seed=args.seed, flights_per_scene=args.per_scene,
-                         jobs=args.jobs, scene=_scene_config(args.scene_size))
-    synthesize(args.workdir, config, progress=not args.no_progress)
+                         jobs=args.jobs, types=types, scene=_scene_config(args.scene_size),
+                         video_resolution=f"{height}x{width}", video_fps=args.video_fps)
+    if not args.via_pipeline:
+        synthesize(args.workdir, config, progress=not args.no_progress)
+        return 0
+    from app.synth_pipeline import synthesize_via_pipeline
+    from pipeline.config import RunConfig, apply_overrides, validate_config
+    from pipeline.lock import LockedError
+    from stages import default_stages
+
+    overrides = RunConfig()
+    try:
+        apply_overrides(overrides, args.set)
+        validate_config(overrides, default_stages())
+    except ValueError as exc:
+        print(f"pipeline synth: {exc}", file=sys.stderr)
+        return 2
+    try:
+        synthesize_via_pipeline(args.workdir, config, stages=overrides.stages, progress=not args.no_progress)
+    except LockedError as exc:
+        print(f"pipeline synth: {exc}", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -103,6 +160,9 @@ def cmd_evaluate(args) -> int:
         print(f"pipeline evaluate: bad arguments (unknown kinds {unknown}; --scenes, --starts, --seconds must be "
               "positive)", file=sys.stderr)
         return 2
+    if args.scheduler and args.executor != "dask":
+        print("pipeline evaluate: --scheduler needs --executor dask", file=sys.stderr)
+        return 2
     if args.backend == "blender":
         from sim.blender import blender_status
 
@@ -114,7 +174,12 @@ def cmd_evaluate(args) -> int:
                         resolution=args.resolution, jobs=args.jobs, plots=not args.no_plots, video=args.video,
                         backend=args.backend, blender_samples=args.samples, scene=_scene_config(args.scene_size))
     command = "pipeline " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["evaluate"] else None
-    report = evaluate(specs, config, args.out, progress=not args.no_progress, command=command)
+    try:
+        report = evaluate(specs, config, args.out, progress=not args.no_progress, command=command,
+                          executor=args.executor, scheduler=args.scheduler)
+    except ConnectionError as exc:  # --scheduler unreachable, or a cluster without workers
+        print(f"pipeline evaluate: {exc}", file=sys.stderr)
+        return 2
     for spec, stats in report["summary"]["policies"].items():
         c = stats["collided"]
         print(f"{spec}: collision {c['mean']:.1f} % [{c['low']:.1f}, {c['high']:.1f}] over {stats['episodes']} episodes")

@@ -7,7 +7,8 @@ Every policy flies exactly the same episodes: evaluation scene i is
 ``sim.scenes.scene_ids("eval", N)[i]`` and start k on it is drawn by
 ``sim.env.start_rng(scene, k)``; one task flies every policy from one start, so a
 paired comparison is exact. Tasks run in parallel with joblib (processes: embreex holds
-the GIL); each worker keeps the last two scenes it built.
+the GIL) or on a Dask cluster (``executor="dask"``, ``dask_run_starts``); each worker keeps
+the last two scenes it built.
 
 Metrics per episode (docs/SIMULATOR.md states them with the paper's Table 2):
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -67,6 +69,9 @@ def orbit_factory(arg: str | None) -> Policy:
 
 register_policy("straight", straight_factory)
 register_policy("orbit", orbit_factory)
+HEURISTIC_FACTORIES = (straight_factory, orbit_factory)
+"""The built-in non-learned policies; every other factory counts as learned in the report
+(``report["learned"]``, which the preference study pairs against by default)."""
 
 
 def resolve_policy(spec: str) -> tuple[PolicyFactory, str | None]:
@@ -382,20 +387,71 @@ def markdown_report(summary: dict, config: EvalConfig, command: str | None, timi
               "max(mean_t ‖ω_t‖, 1°/s) over the local 15-fps motions of the flown path (the paper's Table 2 "
               "reports the maximum relative change without a formula); flight time = seconds before the first "
               "contact.", "",
-              f"Wall time {timing['wall_s']:.1f} s for {timing['episodes']} episodes on {config.jobs} worker(s), "
+              f"Wall time {timing['wall_s']:.1f} s for {timing['episodes']} episodes on "
+              + (f"{timing['executor']['workers']} Dask worker(s) ({timing['executor']['scheduler']}), "
+                 if "executor" in timing else f"{config.jobs} worker(s), ") +
               f"{timing['scene_load_s_total']:.1f} s of it building scenes; {timing['episode_s_mean']:.2f} s wall, "
               f"{timing['episode_cpu_s_mean']:.2f} CPU-s per episode (scene build excluded; target: < 2 s for a "
               "10-s episode on one core).", ""]
     return "\n".join(lines)
 
 
+def dask_run_starts(policies, episodes, config: EvalConfig, out_dir: str | None, scheduler: str | None,
+                    cluster_info: dict):
+    """``run_start`` of every episode as dask.distributed tasks, results as they finish:
+    on the cluster at ``scheduler`` (e.g. ``tcp://10.0.0.5:8786``), else on a LocalCluster
+    of ``config.jobs`` single-threaded worker processes bound to 127.0.0.1 (embreex holds
+    the GIL: threads would not overlap). ``pure=False``: a task is never deduplicated away.
+    The workers write the plots and videos under ``out_dir`` themselves, so a remote
+    cluster needs ``out_dir`` on a filesystem it shares (``--no-plots`` otherwise). Fills
+    ``cluster_info`` with the scheduler's address and its number of workers."""
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="30s")
+        except (OSError, TimeoutError) as exc:
+            raise ConnectionError(f"cannot reach the dask scheduler {scheduler}: {exc}") from None
+        try:  # tasks would wait for ever on a cluster without workers
+            client.wait_for_workers(1, timeout=60)
+        except TimeoutError:
+            client.close()
+            raise ConnectionError(f"the dask scheduler {scheduler} has no workers (waited 60 s)") from None
+    else:
+        cluster = LocalCluster(n_workers=max(1, config.jobs), threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address="127.0.0.1:0")
+        client = Client(cluster)
+    try:
+        cluster_info.update(scheduler=client.scheduler.address,
+                            workers=len(client.scheduler_info().get("workers", {})))
+        futures = [client.submit(run_start, policies, sid, k, config, out_dir, pure=False,
+                                 key=f"run_start-{sid}-{k}-{uuid.uuid4().hex[:8]}") for sid, k in episodes]
+        for future in as_completed(futures):
+            yield future.result()
+            future.release()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
 def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir: str | Path | None = None,
-             progress: bool = True, command: str | None = None) -> dict:
+             progress: bool = True, command: str | None = None, executor: str = "local",
+             scheduler: str | None = None) -> dict:
     """Fly every policy over the configured episodes; write ``report.json``, ``report.md``
-    and per-start plots (and videos) under ``out_dir``. Returns the report."""
+    and per-start plots (and videos) under ``out_dir``. Returns the report.
+
+    ``executor``: ``"local"`` (joblib processes, ``config.jobs`` of them) or ``"dask"``
+    (``dask_run_starts``: the cluster at ``scheduler``, else a LocalCluster); both fly
+    the same episodes to the same records (timings aside)."""
     from joblib import Parallel, delayed
     from tqdm import tqdm
 
+    if executor not in ("local", "dask"):
+        raise ValueError(f"unknown executor {executor!r} (choose local or dask)")
+    if scheduler and executor != "dask":
+        raise ValueError("a dask scheduler address needs executor='dask'")
     config = config or EvalConfig()
     policies = [(spec, *resolve_policy(spec)) for spec in policy_specs]
     if out_dir is not None:
@@ -404,7 +460,11 @@ def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir:
     episodes = config.episodes()
     started = time.perf_counter()
     tasks = (delayed(run_start)(policies, sid, k, config, str(out_dir) if out_dir else None) for sid, k in episodes)
-    if config.jobs == 1:
+    cluster_info: dict = {}
+    if executor == "dask":
+        results = dask_run_starts(policies, episodes, config, str(out_dir) if out_dir else None, scheduler,
+                                  cluster_info)
+    elif config.jobs == 1:
         results = (run_start(policies, sid, k, config, str(out_dir) if out_dir else None) for sid, k in episodes)
     else:
         results = Parallel(n_jobs=config.jobs, return_as="generator_unordered")(tasks)
@@ -419,7 +479,10 @@ def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir:
               "episode_s_mean": float(np.mean([r["episode_s"] for r in records])) if records else float("nan"),
               "episode_cpu_s_mean": float(np.mean([r["episode_cpu_s"] for r in records])) if records else float("nan"),
               "scene_load_s_total": float(sum(r["scene_load_s"] for r in records if r["policy"] == policy_specs[0]))}
-    report = {"config": json_safe(asdict(config)), "policies": policy_specs, "summary": summary,
+    if executor == "dask":  # only then: a joblib run's report stays as it was
+        timing["executor"] = {"kind": "dask", **cluster_info}
+    learned = [spec for spec, factory, _ in policies if factory not in HEURISTIC_FACTORIES]
+    report = {"config": json_safe(asdict(config)), "policies": policy_specs, "learned": learned, "summary": summary,
               "paper_table_2": PAPER_TABLE_2, "timing": timing, "episodes": records}
     if out_dir is not None:
         (out_dir / "report.json").write_text(json.dumps(json_safe(report), indent=1, allow_nan=False))

@@ -22,6 +22,11 @@ Every flight is checked along its whole path with the swept sphere at a clearanc
 unit per 15-fps frame, local motions per ``poses.path.motions``, 3-fps images
 (168×294 JPEG) stored by content hash under ``W/media/images/ab/<sha256>.jpg``.
 
+``pipeline synth --via-pipeline`` renders the same flights as mp4s instead
+(``render_flight_videos``: the 15-fps path interpolated to the video's frame rate, with
+the ground truth of every video frame beside it); ``app/synth_pipeline.py`` sends them
+through the stages, which ``sim/`` knows nothing of.
+
 Scenes come from the training seed range only (``sim.scenes.scene_ids("train", …)``), so an
 evaluation scene is never in the training set. A flight's folder is keyed by its spec, so
 a second run with the same arguments re-uses every flight already written.
@@ -45,7 +50,7 @@ from manifests.hashing import sha256_bytes, sha256_file, sha256_json
 from manifests.store import atomic_write_bytes
 from poses import FPS
 from poses.io import write_tum
-from poses.path import motions, relative_to_first
+from poses.path import interpolate, motions, relative_to_first
 from poses.quaternion import from_matrix, sign_continuous, to_matrix
 from sim.env import World, free_along, json_safe, load_world
 from sim.paths import look_rotation
@@ -84,6 +89,12 @@ class SynthConfig:
     jobs: int = 2
     scene: SceneConfig = field(default_factory=SceneConfig)
     shading: ShadingConfig = field(default_factory=ShadingConfig)
+    video_resolution: str = "720x1280"
+    """Size (H×W) of the mp4s that ``--via-pipeline`` renders (a 720p upload)."""
+    video_fps: int = 30
+    """Frame rate of those mp4s (the flight is planned at 15 fps and interpolated)."""
+    video_crf: int = 20
+    """x264 quality of those mp4s (lower is better; 18–23 is what uploads look like)."""
 
 
 @dataclass
@@ -369,10 +380,10 @@ def scene_plan(config: SynthConfig) -> list[tuple[SceneId, list[int]]]:
             for i, sid in enumerate(ids)]
 
 
-def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[dict]:
-    """Every flight of one scene (one joblib task)."""
-    world = load_world(scene, config.scene, config.shading, config.clearance_m)
-    rows = []
+def scene_flights(world: World, scene: SceneId, indices: list[int], config: SynthConfig):
+    """(index, flight, spec) of every flight of one scene: each flight is a function of the
+    seed, the scene and its index only, so ``synthesize`` and ``pipeline synth
+    --via-pipeline`` fly the same paths for the same arguments."""
     for index in indices:
         rng = np.random.default_rng([config.seed, scene.seed, index, 0x5717])
         preferred = config.types[int(rng.integers(len(config.types)))]
@@ -381,8 +392,131 @@ def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir
                 "seed": config.seed, "seconds": config.seconds, "resolution": config.resolution,
                 "jpeg_quality": config.jpeg_quality, "clearance_m": config.clearance_m, "type": flight.kind,
                 "scene_config": asdict(config.scene), "shading": asdict(config.shading)}
-        rows.append(write_flight(world, flight, json_safe(spec), Path(workdir), config))
-    return rows
+        yield index, flight, json_safe(spec)
+
+
+def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[dict]:
+    """Every flight of one scene (one joblib task)."""
+    world = load_world(scene, config.scene, config.shading, config.clearance_m)
+    return [write_flight(world, flight, spec, Path(workdir), config)
+            for _, flight, spec in scene_flights(world, scene, indices, config)]
+
+
+# ---------------------------------------------------------------- videos (``--via-pipeline``)
+
+def video_poses(flight: Flight, fps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(times, centres, camera→world quats) of the flight at a video frame rate: times k/fps
+    over the 15-fps path's span, centres linearly and rotations by slerp between its poses
+    (the paths are smooth at 15 fps; a 30-fps video then holds each planned pose exactly
+    on its even frames)."""
+    n = len(flight.centers)
+    times = np.arange(int(np.floor((n - 1) / FPS * fps + 1e-9)) + 1) / fps
+    centers, quats = interpolate(np.arange(n) / FPS, flight.centers, flight.quats, times)
+    return times, centers, quats
+
+
+def render_flight_video(world: World, flight: Flight, path: Path, resolution: str, fps: int,
+                        crf: int = 20) -> dict:
+    """Render the flight as an H.264 mp4 (written whole, then renamed to ``path``) and
+    return its ground truth in ``sim.video.render_video``'s form: every video frame's
+    world→camera pose (COLMAP convention) and camera centre, so
+    ``sim.video.accuracy_against`` scores an sfm trajectory of it."""
+    from fractions import Fraction
+
+    import av
+
+    camera = make_camera(resolution, flight.fpv)
+    if camera.width % 2 or camera.height % 2:
+        raise ValueError(f"video size {resolution}: H.264 (yuv420p) needs an even width and height")
+    times, centers, quats = video_poses(flight, fps)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.tmp.mp4")
+    frames = []
+    with av.open(str(tmp), "w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=Fraction(int(fps), 1))
+        stream.width, stream.height, stream.pix_fmt = camera.width, camera.height, "yuv420p"
+        # the demo videos' encoder settings (sim/video.py): a keyframe every 2 s, no B-frames
+        stream.options = {"crf": str(crf), "preset": "veryfast",
+                          "x264-params": f"keyint={2 * fps}:min-keyint={fps}:bframes=0"}
+        for index, (t, center, quat) in enumerate(zip(times, centers, quats)):
+            R_cw = to_matrix(quat)
+            image, _ = world.renderer.render(R_cw, center, camera)
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            frame.pts = index
+            for packet in stream.encode(frame):
+                container.mux(packet)
+            R = R_cw.T  # world→camera, COLMAP convention
+            frames.append({"frame": index, "t": float(t), "qvec": from_matrix(R).round(9).tolist(),
+                           "tvec": (-R @ center).round(6).tolist(), "center": center.round(6).tolist()})
+        for packet in stream.encode():
+            container.mux(packet)
+    tmp.replace(path)
+    return {"fps": int(fps), "width": camera.width, "height": camera.height, "fpv": flight.fpv,
+            "K": camera.K().round(6).tolist(), "cuts_frames": [], "cuts_seconds": [],
+            "convention": "world->camera (COLMAP): x_cam = R(qvec) x_world + tvec; qvec = (w,x,y,z)",
+            "frames": frames}
+
+
+def video_name(spec: dict, kind: str) -> str:
+    """File stem (= the scrape stage's title) of a flight's video: scene, index, type and
+    the spec's hash. An FPV flight says "fpv" in it, as an FPV upload's title would (the
+    normalize stage reads the flag from the title)."""
+    return f"{spec['scene']}-{spec['index']:05d}-{kind.replace('_', '-')}-{sha256_json(spec)[:10]}"
+
+
+def video_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[dict]:
+    """Render every flight of one scene as an mp4 under ``W/videos/`` with its ground truth
+    under ``W/synth_truth/`` (one joblib task). A video whose truth file exists is reused."""
+    world = load_world(scene, config.scene, config.shading, config.clearance_m)
+    videos, truths = Path(workdir) / "videos", Path(workdir) / "synth_truth"
+    out = []
+    for index, flight, spec in scene_flights(world, scene, indices, config):
+        spec = {**spec, "video_resolution": config.video_resolution, "video_fps": config.video_fps,
+                "video_crf": config.video_crf}
+        del spec["resolution"], spec["jpeg_quality"]  # the 3-fps images are normalize's here
+        name = video_name(spec, flight.kind)
+        video, truth_path = videos / f"{name}.mp4", truths / f"{name}.json"
+        if not (video.is_file() and truth_path.is_file()):
+            started = time.perf_counter()
+            truth = render_flight_video(world, flight, video, config.video_resolution, config.video_fps,
+                                        config.video_crf)
+            truth.update({"name": name, "spec": spec, "type": flight.kind, "params": flight.params,
+                          "video": video.name, "video_sha256": sha256_file(video),
+                          "render_s": time.perf_counter() - started})
+            truths.mkdir(parents=True, exist_ok=True)
+            R_cw = to_matrix(np.array([f["qvec"] for f in truth["frames"]])).transpose(0, 2, 1)
+            write_tum(truths / f"{name}.tum", [f["t"] for f in truth["frames"]],
+                      np.array([f["center"] for f in truth["frames"]]), from_matrix(R_cw),
+                      f"ground truth of {video.name}: camera→world, world metres, every video frame")
+            atomic_write_bytes(truth_path, json.dumps(json_safe(truth)).encode(), durable=False)
+        out.append({"name": name, "scene": spec["scene"], "index": index, "type": flight.kind, "fpv": flight.fpv,
+                    "video_path": str(video.resolve()), "truth_path": str(truth_path.resolve())})
+    return out
+
+
+def render_flight_videos(workdir: str | Path, config: SynthConfig, progress: bool = True, log=print) -> list[dict]:
+    """The same flights as ``synthesize`` draws for this config, rendered as mp4s
+    (``W/videos/<name>.mp4``, ``W/synth_truth/<name>.json`` and ``.tum``); one record per flight."""
+    from joblib import Parallel, delayed
+    from tqdm import tqdm
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    plan = scene_plan(config)
+    started = time.perf_counter()
+    if config.jobs == 1:
+        results = (video_scene(sid, idx, config, str(workdir)) for sid, idx in plan)
+    else:
+        results = Parallel(n_jobs=config.jobs, return_as="generator")(
+            delayed(video_scene)(sid, idx, config, str(workdir)) for sid, idx in plan)
+    flights = []
+    with tqdm(total=config.flights, desc="videos", disable=not progress) as bar:
+        for chunk in results:
+            flights.extend(chunk)
+            bar.update(len(chunk))
+    log(f"synth: {len(flights)} flight videos ({config.video_resolution} at {config.video_fps} fps) over "
+        f"{len(plan)} training scenes in {time.perf_counter() - started:.1f} s → {workdir / 'videos'}")
+    return flights
 
 
 def synthesize(workdir: str | Path, config: SynthConfig | None = None, progress: bool = True, log=print) -> Path:

@@ -141,3 +141,44 @@ def test_pipeline_evaluate_flies_the_same_starts_for_every_policy(tmp_path):
     summary = report["summary"]["policies"]["straight"]["collided"]
     assert summary["low"] <= summary["mean"] <= summary["high"]
     assert main(["evaluate", "--policy", "nonsense", "--out", str(out)]) == 2
+
+
+TIMINGS = {"episode_s", "episode_cpu_s", "policy_s", "scene_load_s"}
+"""Per-episode fields that measure the run, not the flight: they differ between any two runs."""
+
+
+def test_pipeline_evaluate_on_a_dask_cluster_flies_the_same_episodes_as_joblib(tmp_path):
+    """4 episodes (2 scenes × 1 start × 2 policies) on a real dask.distributed scheduler with
+    2 worker processes on 127.0.0.1, against the joblib run: the same records, bit for bit."""
+    import sys
+
+    from distributed import Client, LocalCluster
+
+    from app.cli import main
+
+    args = ["evaluate", "--policy", "straight,orbit", "--scenes", "2", "--starts", "1", "--seconds", "2",
+            "--scene-size", "120", "--kinds", "forest,city", "--resolution", "168x294", "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "joblib"), "--jobs", "2"]) == 0
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        address = cluster.scheduler_address
+        assert main(args + ["--out", str(tmp_path / "dask"), "--executor", "dask", "--scheduler", address]) == 0
+        # the episodes ran in the cluster's workers: between them they built both scenes
+        built = client.run(lambda: [f"{k[0]}-{k[1]}" for k in getattr(sys.modules.get("sim.env"), "_WORLDS", {})])
+    local, dask = (json.loads((tmp_path / name / "report.json").read_text()) for name in ("joblib", "dask"))
+    assert {s for scenes in built.values() for s in scenes} == {e["scene"] for e in local["episodes"]}
+    assert len(local["episodes"]) == len(dask["episodes"]) == 4
+
+    def flights(report):
+        return [{k: v for k, v in e.items() if k not in TIMINGS} for e in report["episodes"]]
+
+    assert flights(dask) == flights(local)
+    for name, report in (("joblib", local), ("dask", dask)):  # the workers draw the per-start plots
+        assert all((tmp_path / name / e["plot"]).is_file() for e in report["episodes"])
+    for policy, stats in local["summary"]["policies"].items():
+        assert {k: v for k, v in dask["summary"]["policies"][policy].items() if k != "episode_s"} == \
+               {k: v for k, v in stats.items() if k != "episode_s"}
+    assert dask["timing"]["executor"] == {"kind": "dask", "scheduler": address, "workers": 2}
+    assert "executor" not in local["timing"]  # a joblib run's report is as it was
+    assert f"2 Dask worker(s) ({address})" in (tmp_path / "dask" / "report.md").read_text()
+    assert main(args + ["--out", str(tmp_path / "x"), "--scheduler", address]) == 2  # needs --executor dask

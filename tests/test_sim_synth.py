@@ -74,3 +74,69 @@ def test_synthetic_scenes_come_from_the_training_split_only():
     assert len(plan) == 10 and sum(len(i) for _, i in plan) == 95
     assert {s.split for s, _ in plan} == {"train"}
     assert plan == scene_plan(SynthConfig(flights=95, flights_per_scene=10, seed=3))
+
+
+@pytest.mark.slow  # 58–140 s on this busy 2-core machine: rendering and SfM of two clips
+def test_pipeline_synth_via_pipeline_sends_rendered_videos_through_every_stage(tmp_path):
+    """2 flights of 4 s rendered as 216×384 30-fps mp4s, then scrape → … → normalize on
+    them: every flight accounted for, the dataset marked synthetic-sfm, and the SfM paths
+    within 1 % of the ground truth that rendered them."""
+    import glob
+    import json
+
+    from app.cli import main
+    from poses.io import read_tum
+    from poses.video import probe_video
+
+    work = tmp_path / "w"
+    flights = ["--flights", "2", "--seconds", "4", "--per-scene", "1", "--scene-size", "240",
+               "--types", "flyover,orbit", "--jobs", "2", "--no-progress"]
+    args = ["synth", "--via-pipeline", "--workdir", str(work), "--video-size", "216x384", "--set", "sfm.preset=fast",
+            *flights]
+    assert main(args) == 0
+    report = json.loads((work / "synth_report.json").read_text())
+    assert report["source"] == "synthetic-sfm" and report["stages"] == {"sfm": {"preset": "fast"}}
+    records = report["flights"]
+    assert len(records) == 2 and {r["type"] for r in records} <= {"flyover", "orbit"}
+    for r in records:
+        info = probe_video(str(work / r["video"]))
+        assert (info.width, info.height, info.fps) == (384, 216, 30.0)
+        truth = json.loads((work / r["truth"]).read_text())
+        assert len(truth["frames"]) == 119  # 4 s planned at 15 fps (60 poses), interpolated to 30 fps
+        # every flight is in the dataset, or each of its clips says where and why it stopped
+        assert r["status"] == "ok" or (r["clips"] and all(c["why"] for c in r["clips"]))
+        for clip in r["clips"]:
+            if "sfm_ate_pct" in clip:  # SfM noise, but a sound reconstruction
+                assert clip["sfm_ate_pct"] < 1.0 and clip["sfm_rot_err_deg"] < 1.0
+    in_dataset = [c for r in records for c in r["clips"] if c.get("trajectory_id")]
+    assert in_dataset, "no flight reached the dataset"
+    dataset = work / "dataset"
+    trajectories = pq.read_table(dataset / "trajectories.parquet").to_pylist()
+    assert sorted(t["trajectory_id"] for t in trajectories) == sorted(c["trajectory_id"] for c in in_dataset)
+    assert {t["source"] for t in trajectories} == {"synthetic-sfm"}
+    assert {t["preset"] for t in trajectories} == {"fast"} and all(t["ukf_score"] is not None for t in trajectories)
+    frames = pq.read_table(dataset / "frames")
+    assert frames.schema.names == FRAME_SCHEMA.names
+    assert all((dataset / p).is_file() for p in frames["image_path"].to_pylist() if p)
+    for clip in in_dataset:
+        # the dataset's path and the truth normalised the same way (first frame at the
+        # origin, mean speed 1), compared with no alignment at all: the pipeline's axes,
+        # scale and time stamps agree with the renderer's
+        t, centers, quats = read_tum(dataset / "tum" / f"{clip['trajectory_id']}.txt")
+        t_true, c_true, q_true = read_tum(work / "synth_truth" / "tum" / f"{clip['trajectory_id']}.txt")
+        assert np.array_equal(t, t_true) and len(t) == 60
+        assert np.linalg.norm(centers - c_true, axis=1).max() < 0.02 * (len(t) - 1)
+        assert np.degrees(2 * np.arccos(np.clip(np.abs((quats * q_true).sum(1)), 0, 1))).max() < 2.0
+        assert clip["dataset_ate_pct"] < 1.0
+    # the same flights as plain `pipeline synth` draws for these arguments
+    assert main(["synth", "--workdir", str(tmp_path / "direct"), *flights]) == 0
+    direct = {json.loads(open(f).read())["spec"]["index"]: json.loads(open(f).read())["centers_m"]
+              for f in glob.glob(str(tmp_path / "direct" / "media" / "synth" / "*" / "*" / "flight.json"))}
+    for r in records:
+        truth = json.loads((work / r["truth"]).read_text())
+        assert np.allclose([f["center"] for f in truth["frames"][::2]], direct[r["index"]], atol=1e-5)
+    # a rerun renders nothing, runs nothing and exports the same dataset
+    version, mtimes = (dataset / "VERSION").read_text(), [(work / r["video"]).stat().st_mtime_ns for r in records]
+    assert main(args) == 0
+    assert (dataset / "VERSION").read_text() == version
+    assert [(work / r["video"]).stat().st_mtime_ns for r in records] == mtimes
