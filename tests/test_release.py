@@ -236,9 +236,12 @@ def test_the_manifest_is_one_our_readers_take(imported):
             assert streamed[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
     columns = trajectories.column_names
     assert columns == [c for c in TRAJECTORY_COLUMNS if c in columns] and "source" in columns
-    # training reads it
+    # training's reader takes it, and the trainer refuses to train on frames without images
     m = Manifest(dataset)
     assert len(m) == 3 and m.n_frames.sum() == 40 + 23 + 16 and len(m.image_sha256) == 0
+    from train.trainer import Trainer, load_config
+    with pytest.raises(ValueError, match="images are missing"):
+        Trainer(dataset, workdir / "run", load_config(None, ["backbones=tiny", "progress=false"])).setup()
     # the sources list feeds `pipeline run` (one YouTube URL per imported video)
     urls = expand_sources([str(workdir / "release-sources.txt")])
     assert urls == ["https://www.youtube.com/watch?v=vidA0000001", "https://www.youtube.com/watch?v=vidB0000002"]

@@ -177,3 +177,38 @@ def test_missing_pretrained_weights_say_what_to_download(tmp_path, monkeypatch):
     message = str(err.value)
     assert "huggingface-cli download depth-anything/Depth-Anything-V2-Small-hf" in message
     assert "models--depth-anything--Depth-Anything-V2-Small-hf" in message
+
+
+def test_training_reads_the_features_through_a_memory_mapped_table(manifest, extractor, tmp_path, monkeypatch):
+    shas, paths = list(manifest.image_sha256[:20]), [manifest.dir / p for p in manifest.image_path[:20]]
+    store = FeatureStore(tmp_path, extractor.revision)
+    store.compute(extractor, shas, paths, shard_size=6, log=lambda *a: None)  # 4 shards
+    order = shas[::-1]  # the table follows the asked order, across shards
+    # a kill while the table is assembled leaves no table that looks whole
+    real = np.lib.format.open_memmap
+    monkeypatch.setattr(np.lib.format, "open_memmap",
+                        lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt) if "depth" in str(a[0]) else real(*a, **k))
+    with pytest.raises(KeyboardInterrupt):
+        store.load(order)
+    monkeypatch.undo()
+    tables = tmp_path / extractor.revision / "tables"
+    assert not list(tables.glob("*.depth.npy")) and not list(tables.glob(".tmp-*"))
+    table = store.load(order)
+    files = sorted(p.name.split(".", 1)[1] for p in tables.glob("*.npy"))
+    assert files == ["depth.npy", "dino.npy"]
+    # the rows are views of the file on disk, not a copy in memory
+    for key, tensor in (("dino", table.dino), ("depth", table.depth)):
+        assert isinstance(table.files[key], np.memmap)
+        assert tensor.data_ptr() == table.files[key].ctypes.data
+    d, z = extractor(torch.from_numpy(read_images(paths[::-1][:3])))
+    np.testing.assert_allclose(table.dino[:3, 0].float().numpy(), d.numpy(), atol=5e-3)
+    np.testing.assert_allclose(table.depth[:3, 0].numpy(), z.numpy(), rtol=1e-4, atol=1e-12)
+    # a batch gather reads the rows it names (−1 is padding) in either orientation
+    ids = torch.tensor([[0, 5, -1]])
+    dino, depth = table.gather(ids, torch.tensor([True]))
+    np.testing.assert_array_equal(dino[0, 1].numpy(), table.dino[5, 1].float().numpy())
+    assert not dino[0, 2].any() and not depth[0, 2].any()
+    # reopening reuses the table (no rewrite)
+    stamp = {p: p.stat().st_mtime_ns for p in tables.glob("*.npy")}
+    store.load(order)
+    assert stamp == {p: p.stat().st_mtime_ns for p in tables.glob("*.npy")}

@@ -16,6 +16,13 @@ and weights, so new weights never read old features. A shard is written to a tem
 and renamed, so a kill loses at most the shard being written, and a rerun computes only
 the images no shard holds (resumable).
 
+Training reads a dataset's features through one *memory-mapped table* per dataset
+(``ROOT/<revision>/tables/<hash of its image list>.{dino,depth}.npy``, rows in the
+manifest's image order), assembled from the shards once, shard by shard, and renamed into
+place whole. A batch gathers its rows from the map, so only the pages it touches are read:
+at DroneMotion-99k's scale (≈ 3 M images, ≈ 210 GB of features) nothing has to fit in
+memory, and processes of a DDP run share the same page cache.
+
 Weights load from a local folder or the Hugging Face cache, offline; ``tiny`` builds
 randomly initialised small configs of the same classes (tests, the CPU demo).
 """
@@ -160,12 +167,13 @@ def read_images(paths) -> np.ndarray:
 
 
 class FeatureTable:
-    """Features of a list of images in memory, rows in that list's order:
+    """Features of a list of images (memory-mapped, or in memory), rows in that list's order:
     ``dino`` (N, 2, 45, C) float16 and ``depth`` (N, 2, 5, 9) float32; index 1 of the
     second axis is the horizontally flipped image."""
 
-    def __init__(self, dino: torch.Tensor, depth: torch.Tensor):
+    def __init__(self, dino: torch.Tensor, depth: torch.Tensor, files: dict | None = None):
         self.dino, self.depth = dino, depth
+        self.files = files or {}  # the memory maps behind the tensors, when there are
 
     def gather(self, image_id: torch.Tensor, flip: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, T) image ids (−1: padding → zeros) and (B,) flips → (B, T, 45, C), (B, T, 5, 9)."""
@@ -243,28 +251,60 @@ class FeatureStore:
         log(f"features: {len(todo)} images computed → {self.dir}")
         return len(todo)
 
-    def load(self, shas) -> FeatureTable:
-        """The cached features of ``shas`` (all must be cached), in that order."""
-        from safetensors.torch import load_file
-
+    def load(self, shas, table_dir: str | Path | None = None) -> FeatureTable:
+        """The cached features of ``shas`` (all must be cached), in that order, as a
+        memory-mapped table (assembled first if this image list has none yet)."""
         missing = self.missing(shas)
         if missing:
             raise KeyError(f"{len(missing)} images have no cached features in {self.dir} (e.g. {missing[0]})")
-        shards = sorted(set(self.index[s][0] for s in shas))
-        shard_of = np.array([shards.index(self.index[s][0]) for s in shas]) if len(shards) > 1 else np.zeros(len(shas), int)
-        row_of = torch.tensor([self.index[s][1] for s in shas])
-        dino, depth = None, None
-        for k, shard in enumerate(shards):
-            tensors = load_file(str(shard))
-            out_idx = torch.from_numpy(np.flatnonzero(shard_of == k))
-            if dino is None:
-                dino = torch.empty((len(shas), *tensors["dino"].shape[1:]), dtype=torch.float16)
-                depth = torch.empty((len(shas), *tensors["depth"].shape[1:]), dtype=torch.float32)
-            dino[out_idx] = tensors["dino"][row_of[out_idx]]
-            depth[out_idx] = tensors["depth"][row_of[out_idx]]
-        if dino is None:
+        if not len(shas):
             raise KeyError("no images given")
-        return FeatureTable(dino, depth)
+        tables = Path(table_dir) if table_dir else self.dir / "tables"
+        name = hashlib.sha256(",".join(shas).encode()).hexdigest()[:20]
+        paths = {k: tables / f"{name}.{k}.npy" for k in ("dino", "depth")}
+        if not all(p.is_file() for p in paths.values()):
+            self._assemble(shas, paths)
+        # copy-on-write: torch wants a writable buffer; nothing is ever written back
+        arrays = {k: np.load(p, mmap_mode="c") for k, p in paths.items()}
+        if len(arrays["dino"]) != len(shas):
+            raise ValueError(f"{paths['dino']}: {len(arrays['dino'])} rows for {len(shas)} images (a damaged table: "
+                             "delete it to rebuild)")
+        return FeatureTable(torch.from_numpy(arrays["dino"]), torch.from_numpy(arrays["depth"]), files=arrays)
+
+    def _assemble(self, shas, paths: dict[str, Path]) -> None:
+        """Write the table of ``shas`` shard by shard into temp ``.npy`` maps, then rename
+        them into place (depth last: its presence marks a whole table)."""
+        from safetensors import safe_open
+
+        shards = sorted(set(self.index[s][0] for s in shas))
+        shard_pos = {shard: k for k, shard in enumerate(shards)}
+        shard_of = np.array([shard_pos[self.index[s][0]] for s in shas])
+        row_of = np.array([self.index[s][1] for s in shas])
+        folder = next(iter(paths.values())).parent
+        folder.mkdir(parents=True, exist_ok=True)
+        for stale in folder.glob(".tmp-*"):  # left by a kill -9 (an hour old: not a live writer)
+            if time.time() - stale.stat().st_mtime > 3600:
+                stale.unlink(missing_ok=True)
+        tag = uuid.uuid4().hex[:8]
+        tmp = {k: p.with_name(f".tmp-{tag}-{p.name}") for k, p in paths.items()}
+        maps = {}
+        try:
+            for k, shard in enumerate(shards):
+                out_idx = np.flatnonzero(shard_of == k)
+                with safe_open(str(shard), framework="np") as f:
+                    for key in ("dino", "depth"):
+                        block = f.get_tensor(key)
+                        if key not in maps:
+                            maps[key] = np.lib.format.open_memmap(tmp[key], mode="w+", dtype=block.dtype,
+                                                                  shape=(len(shas), *block.shape[1:]))
+                        maps[key][out_idx] = block[row_of[out_idx]]
+            for key in ("dino", "depth"):
+                maps[key].flush()
+                del maps[key]
+                os.replace(tmp[key], paths[key])
+        finally:
+            for t in tmp.values():
+                t.unlink(missing_ok=True)
 
 
 def features_for(manifest, extractor: FeatureExtractor, cache_root: str | Path, progress: bool = False,

@@ -259,6 +259,11 @@ class Trainer:
         np.random.seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         manifest = Manifest(self.dataset)
+        if manifest.stats.get("images_missing"):
+            # a frame without its image would silently train as padding (no image tokens)
+            raise ValueError(f"{self.dataset}: {manifest.stats['images_missing']} images are missing (an imported "
+                             "release manifest: fetch the videos with `pipeline run --source "
+                             "W/release-sources.txt` through normalize first, docs/TRAINING.md)")
         self.normalizer = Normalizer.from_stats(manifest.stats, cfg.data.position_scale)
         self.feature_extractor, features = self.prepare_features(manifest)
         model = self.build_model(self.feature_extractor.dino_dim)
