@@ -1,11 +1,33 @@
-"""SfM cost and accuracy: the ``paper`` and ``fast`` presets on the same rendered clips.
+"""SfM cost and accuracy per motion type: ``fast``, ``paper`` and the default ladder in one run.
 
-Each clip is a ~10-second drone shot rendered with ground-truth poses (cached under
-bench/cache/). Both presets run through the real sfm stage; CPU-seconds are this
-process's plus its children's (the COLMAP child process) as measured by getrusage, so
-every thread and every phase counts. Accuracy: ATE of camera centres after Sim(3)
-alignment, % of path length, and mean rotation error. Writes bench/results/sfm.json.
-Target: fast ≥ 10× fewer CPU-seconds than paper, with ATE ≤ 1.5× paper's.
+Clips: rendered stress clips with exact true poses (``sim.stress``: pans, orbit, hover,
+forward flights, FPV roll, water, snow; cached under bench/cache/) and the shipped real
+clip (``../shared/data/real_drone/shaky_hills.mp4``: no truth, so only what registered,
+which rung, what it cost). Every (clip, preset) runs through the real pipeline up to the
+sfm stage in its own workdir; CPU-seconds are this process's plus its children's
+(getrusage), so decoding, keyframe tracking, every COLMAP child and every rung count.
+
+Per row: status, rung, registered fraction, translation ATE (% of path, Sim(3)-aligned),
+rotation error per 15-fps step (degrees: the relative rotation between consecutive frames
+against the true one; a path's orientation drift does not count twice), the observability
+verdict (``translation_observable``, when the sfm rows have it), whole-item CPU-s.
+Summary: per preset, clips reconstructed and not suspect; per ladder rung, the clips it
+was tried on and reconstructed; whether the ladder covers the union of fast and paper.
+
+``--decode``: the cost of getting the 15-fps frames of a 1080p clip to 360p the old way
+(every frame decoded, full-size RGB, cv2.resize) and the new (frames no tick needs not
+decoded, one swscale call per frame).
+
+The run documented in README "SfM presets" (a few clips; CPU is scarce)::
+
+    python bench/sfm.py --kinds pan60,orbit,forward10,hover,fpv_roll --seconds 4 --size 360x640 \\
+        --presets fast,keyframes,paper,ladder --decode
+
+The full run (every stress kind at 1080p; hours of CPU on 2 cores, paper alone minutes per clip)::
+
+    python bench/sfm.py --kinds all --seconds 5 --size 1080x1920 --decode
+
+Writes bench/results/sfm.json (or ``--out``).
 """
 from __future__ import annotations
 
@@ -20,18 +42,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import pyarrow.parquet as pq  # noqa: E402
+import numpy as np  # noqa: E402
 
 from pipeline.config import RunConfig  # noqa: E402
 from pipeline.runner import Pipeline  # noqa: E402
-from sim.paths import Shot  # noqa: E402
-from sim.video import DemoVideo, render_video  # noqa: E402
 from stages import default_stages  # noqa: E402
-from sim.video import accuracy_against  # noqa: E402
 
-CLIPS = [Shot("flyover", 9.9, "meadow", origin=(-150, -100), heading_deg=30),
-         Shot("orbit", 9.9, "coast", origin=(-60, 140), heading_deg=90),
-         Shot("reveal", 9.9, "alpine", origin=(40, -160), heading_deg=80)]
+REAL_CLIP = ROOT.parent / "shared" / "data" / "real_drone" / "shaky_hills.mp4"
 
 
 def cpu_seconds() -> float:
@@ -39,76 +56,253 @@ def cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--clips", type=int, default=2)
-    parser.add_argument("--width", type=int, default=960)
-    parser.add_argument("--height", type=int, default=540)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--presets", default="paper,fast")
-    parser.add_argument("--only", type=int, nargs="*", help="clip indices to run (default: all)")
-    args = parser.parse_args()
-    cache = ROOT / "bench" / "cache" / f"sfm-{args.width}x{args.height}"
-    videos = []
-    for i, shot in enumerate(CLIPS[:args.clips]):
-        if args.only and i not in args.only:
+def rotation_error_per_step(trajectory_path: str, truth: dict) -> dict:
+    """Degrees between the estimated and the true rotation from each frame to the next
+    (15-fps frames that both have a pose, registered or interpolated)."""
+    from poses.io import read_trajectory_table
+    from poses.quaternion import camera_from_colmap, to_matrix
+
+    table = read_trajectory_table(trajectory_path)
+    frames = {f["frame"]: f for f in truth["frames"]}
+    errors = []
+    for k in range(len(table["t"]) - 1):
+        a, b = int(table["video_frame"][k]), int(table["video_frame"][k + 1])
+        if not (table["has_pose"][k] and table["has_pose"][k + 1] and a in frames and b in frames):
             continue
-        name = f"clip{i}-{shot.kind}"
-        if not (cache / f"{name}.mp4").exists():
-            started = time.perf_counter()
-            render_video(DemoVideo(name, name, [shot], fps=15, width=args.width, height=args.height,
-                                   seed=i + 1), cache, cache)
-            print(f"rendered {name} in {time.perf_counter() - started:.0f} s")
-        videos.append((cache / f"{name}.mp4", json.loads((cache / f"{name}.json").read_text())))
+        est = to_matrix(table["quats"][[k, k + 1]])
+        _, q_true = camera_from_colmap([frames[a]["qvec"], frames[b]["qvec"]], [frames[a]["tvec"], frames[b]["tvec"]])
+        true = to_matrix(q_true)
+        delta = (est[0].T @ est[1]).T @ (true[0].T @ true[1])
+        errors.append(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
+    if not errors:
+        return {"rot_err_deg_per_step": None, "rot_err_deg_per_step_max": None}
+    return {"rot_err_deg_per_step": round(float(np.mean(errors)), 4),
+            "rot_err_deg_per_step_max": round(float(np.max(errors)), 4)}
 
-    results = {}
-    for preset in args.presets.split(","):
-        rows = []
-        for video, truth in videos:
-            with tempfile.TemporaryDirectory() as tmp:
-                config = RunConfig(workdir=tmp, sources=[str(video)], workers=1,
-                                   # min_registered 0: a partial model is still measured
-                                   # (its registered count is reported beside its ATE)
-                                   stages={"sfm": {"preset": preset, "threads": args.threads,
-                                                   "min_registered": 0.0}})
-                pipe = Pipeline(default_stages(), config)
-                pipe.run(until="caption-filter", progress=False, log=lambda *a: None)
-                cpu0, wall0 = cpu_seconds(), time.perf_counter()
-                pipe.run(until="sfm", progress=False, log=lambda *a: None)
-                cpu, wall = cpu_seconds() - cpu0, time.perf_counter() - wall0
-                for row in pipe.current_view("sfm").to_pylist():
-                    entry = {"clip": f"{video.stem}:{row['start_s']:.1f}-{row['end_s']:.1f}",
-                             "status": row["status"], "cpu_s": round(cpu, 1), "wall_s": round(wall, 1)}
-                    if row["trajectory_path"]:  # ok, or dropped as suspect (still measured)
-                        acc = accuracy_against(row["trajectory_path"], truth)
-                        entry.update(reason=row["reason"], registered=row["registered"], reconstructed=row["reconstructed"],
-                                     mapper=row["mapper"], ate_pct=round(acc["ate_pct"], 4),
-                                     rot_err_deg=round(acc["rot_err_deg"], 3),
-                                     suspect=json.loads(row["suspect_reasons"]),
-                                     phases=json.loads(row["timings"]))
-                    else:
-                        entry["error"] = f"{row['error_class']}: {row['error_message']}"
-                    rows.append(entry)
-                    print(preset, entry)
-        results[preset] = rows
 
-    summary = {"resolution": f"{args.width}x{args.height}", "threads": args.threads, "presets": results}
-    if {"paper", "fast"} <= set(results):
-        def total(p, key):
-            return sum(r.get(key, 0) for r in results[p])
-        def worst(p):
-            return max((r.get("ate_pct", float("inf")) for r in results[p]), default=float("inf"))
-        summary["cpu_ratio_paper_over_fast"] = round(total("paper", "cpu_s") / total("fast", "cpu_s"), 2)
-        summary["worst_ate_pct"] = {"paper": worst("paper"), "fast": worst("fast")}
-        summary["fast_within_1_5x_paper_ate"] = all(
-            f.get("ate_pct", float("inf")) <= 1.5 * max(p.get("ate_pct", 0), 0.05)
-            for f, p in zip(results["fast"], results["paper"]))
-        print(f"CPU-s paper {total('paper', 'cpu_s'):.0f} vs fast {total('fast', 'cpu_s'):.0f}: "
-              f"{summary['cpu_ratio_paper_over_fast']}x (target 10x); worst ATE % paper "
-              f"{summary['worst_ate_pct']['paper']}, fast {summary['worst_ate_pct']['fast']}")
-    out = ROOT / "bench" / "results" / ("sfm.json" if not args.only else f"sfm-only-{'-'.join(map(str, args.only))}.json")
+def run_clip(video: Path, truth: dict | None, preset: str, threads: int) -> list[dict]:
+    from sim.video import accuracy_against
+
+    with tempfile.TemporaryDirectory() as tmp:
+        config = RunConfig(workdir=tmp, sources=[str(video)], workers=1,
+                           # min_registered 0: a partial model is still measured
+                           # (its registered count is reported beside its ATE)
+                           stages={"sfm": {"preset": preset, "threads": threads, "min_registered": 0.0}})
+        pipe = Pipeline(default_stages(), config)
+        pipe.run(until="caption-filter", progress=False, log=lambda *a: None)
+        cpu0, wall0 = cpu_seconds(), time.perf_counter()
+        pipe.run(until="sfm", progress=False, log=lambda *a: None)
+        cpu, wall = cpu_seconds() - cpu0, time.perf_counter() - wall0
+        entries = []
+        for row in pipe.current_view("sfm").to_pylist():
+            timings = json.loads(row["timings"] or "{}")
+            entry = {"clip": f"{video.stem}:{row['start_s']:.1f}-{row['end_s']:.1f}", "preset": preset,
+                     "status": row["status"], "reason": row["reason"], "rung": row["sfm_rung"],
+                     "cpu_s": round(cpu, 1), "wall_s": round(wall, 1),
+                     "decode_cpu_s": timings.get("decode_cpu_s"), "rung_cpu_s": timings.get("rung_cpu_s"),
+                     "attempts": json.loads(row["rung_attempts"] or "[]")}
+            if row["trajectory_path"]:  # ok, or dropped as suspect (still measured)
+                entry.update(frames=row["frames"], reconstructed=row["reconstructed"], registered=row["registered"],
+                             registered_fraction=row["registered_fraction"], mapper=row["mapper"],
+                             focal_px=round(row["focal_px"], 1), suspect=json.loads(row["suspect_reasons"]))
+                if "translation_observable" in row:
+                    entry["translation_observable"] = row["translation_observable"]
+                if truth:
+                    acc = accuracy_against(row["trajectory_path"], truth)
+                    entry.update(ate_pct=round(acc["ate_pct"], 4), rot_err_deg=round(acc["rot_err_deg"], 3),
+                                 **rotation_error_per_step(row["trajectory_path"], truth),
+                                 focal_true_px=round(truth["K"][0][0], 1))
+            else:
+                entry["error"] = f"{row['error_class']}: {row['error_message']}"
+            entries.append(entry)
+        split_run_cpu(entries, cpu, wall)
+        return entries
+
+
+def split_run_cpu(entries: list[dict], cpu: float, wall: float) -> None:
+    """One run can make several clips (shot-split cuts a shot): each row gets the run's
+    CPU-s in proportion to what its own item measured (decode + every rung's COLMAP child);
+    ``run_cpu_s`` keeps the run's total."""
+    own = [(e.get("decode_cpu_s") or 0) + sum((e.get("rung_cpu_s") or {}).values()) for e in entries]
+    for entry, part in zip(entries, own):
+        share = part / sum(own) if sum(own) > 0 else 1 / len(entries)
+        entry.update(run_cpu_s=round(cpu, 1), cpu_s=round(cpu * share, 1), wall_s=round(wall * share, 1))
+
+
+def sound(entry: dict) -> bool:
+    """Reconstructed and not suspect (what the ladder counts as success)."""
+    return entry["status"] == "ok"
+
+
+def decode_costs(video: Path, seconds: float = 5.0) -> dict:
+    """CPU-s to bring a clip's 15-fps frames to 360p: old path against new."""
+    import cv2
+
+    from poses.video import frame_to_array, iter_frames_at
+
+    cv2.setNumThreads(1)
+    ticks = np.arange(0.0, seconds, 1 / 15)
+
+    def old():
+        for _, _, frame, _ in iter_frames_at(video, ticks, hold_last=False):
+            image = frame.to_ndarray(format="bgr24")
+            cv2.resize(image, (round(image.shape[1] * 360 / image.shape[0]), 360), interpolation=cv2.INTER_AREA)
+
+    def new():
+        for _, _, frame, _ in iter_frames_at(video, ticks, hold_last=False, skip_unneeded=True):
+            frame_to_array(frame, 360)
+
+    def decode_only():
+        for _ in iter_frames_at(video, ticks, hold_last=False):
+            pass
+
+    out = {}
+    for name, fn in (("old", old), ("new", new), ("decode_only", decode_only)):
+        runs = []
+        for _ in range(3):
+            c0 = time.process_time()
+            fn()
+            runs.append(time.process_time() - c0)
+        out[f"{name}_cpu_s"] = round(min(runs), 3)
+    out["saving"] = round(1 - out["new_cpu_s"] / out["old_cpu_s"], 3)
+    return out
+
+
+def upscaled_real_clip(cache: Path) -> Path:
+    """The real clip scaled to 1920x1080 (H.264 with B-frames, as real 1080p footage has)."""
+    import av
+    from fractions import Fraction
+
+    out = cache / "shaky_hills-1080p.mp4"
+    if out.exists():
+        return out
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp.mp4")
+    with av.open(str(REAL_CLIP)) as src, av.open(str(tmp), "w") as dst:
+        stream = dst.add_stream("libx264", rate=Fraction(30000, 1001))
+        stream.width, stream.height, stream.pix_fmt = 1920, 1080, "yuv420p"
+        stream.options = {"crf": "20", "preset": "veryfast"}
+        for i, frame in enumerate(src.decode(video=0)):
+            big = av.VideoFrame.from_ndarray(frame.to_ndarray(width=1920, height=1080, format="rgb24"), format="rgb24")
+            big.pts = i
+            for packet in stream.encode(big):
+                dst.mux(packet)
+        for packet in stream.encode():
+            dst.mux(packet)
+    tmp.replace(out)
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per preset: clips reconstructed and not suspect, CPU-s; per ladder rung: clips tried
+    and reconstructed, CPU-s when tried; whether the ladder covers fast ∪ paper."""
+    presets = list(dict.fromkeys(r["preset"] for r in rows))
+    # one shot can become several clips (shot-split): a clip is kind + time range
+    name = lambda r: f"{r['kind']}@{r['clip'].rsplit(':', 1)[-1]}"  # noqa: E731
+    by = {(name(r), r["preset"]): r for r in rows}
+    clips = list(dict.fromkeys(name(r) for r in rows))
+    out = {"sound_per_preset": {p: sorted(name(r) for r in rows if r["preset"] == p and sound(r)) for p in presets},
+           "cpu_s_per_preset": {p: round(sum(r["cpu_s"] for r in rows if r["preset"] == p), 1) for p in presets}}
+    rungs = {}
+    for r in rows:
+        for attempt in r["attempts"] if r["preset"] == "ladder" else []:
+            stats = rungs.setdefault(attempt["rung"], {"tried": 0, "sound": 0, "clips_sound": [], "cpu_s": []})
+            stats["tried"] += 1
+            stats["cpu_s"].append((r.get("rung_cpu_s") or {}).get(attempt["rung"]))
+            if attempt["outcome"] == "ok":
+                stats["sound"] += 1
+                stats["clips_sound"].append(name(r))
+    out["ladder_rungs"] = rungs
+    if {"fast", "paper", "ladder"} <= set(presets):
+        compared = [c for c in clips if all((c, p) in by for p in ("fast", "paper", "ladder"))]
+        union = {c for c in compared if sound(by[(c, "fast")]) or sound(by[(c, "paper")])}
+        out["ladder_covers_union_of_fast_and_paper"] = {
+            "clips": compared, "union": sorted(union),
+            "ladder": sorted(c for c in compared if sound(by[(c, "ladder")])),
+            "covered": all(sound(by[(c, "ladder")]) for c in union)}
+        cpu_paper = sum(by[(c, "paper")]["cpu_s"] for c in compared)
+        out["cpu_ratio_paper_over"] = {p: round(cpu_paper / max(sum(by[(c, p)]["cpu_s"] for c in compared), 1e-9), 2)
+                                       for p in ("fast", "ladder")}
+    return out
+
+
+def main() -> int:
+    from sim.stress import STRESS_KINDS, render_stress_clip
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--kinds", default="pan60,orbit,forward10,hover",
+                        help=f"stress clip kinds, comma-separated, 'all' ({', '.join(STRESS_KINDS)}) "
+                             "or 'none' (only the real clip)")
+    parser.add_argument("--seconds", type=float, default=4.0)
+    parser.add_argument("--fps", type=int, default=30)
+    parser.add_argument("--size", default="360x640", help="HEIGHTxWIDTH of the rendered clips")
+    parser.add_argument("--presets", default="fast,paper,ladder")
+    parser.add_argument("--paper-kinds", default=None,
+                        help="run paper only on these kinds (comma-separated; default: every clip)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--no-real", action="store_true", help="leave out the shipped real clip")
+    parser.add_argument("--decode", action="store_true", help="also measure the 1080p decode path")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "sfm.json"))
+    parser.add_argument("--summarise", metavar="JSON", help="recompute the summary of an earlier run's file")
+    parser.add_argument("--merge-into", metavar="JSON",
+                        help="put this run's rows into an earlier run's file (replacing rows of the same "
+                             "kind and preset) and summarise that file again")
+    args = parser.parse_args()
+    if args.summarise:
+        path = Path(args.summarise)
+        earlier = json.loads(path.read_text())
+        earlier.update(summarise(earlier["rows"]))
+        path.write_text(json.dumps(earlier, indent=1))
+        print(json.dumps({k: v for k, v in earlier.items() if k != "rows"}, indent=1))
+        return 0
+    height, width = (int(v) for v in args.size.split("x"))
+    kinds = (list(STRESS_KINDS) if args.kinds == "all" else [] if args.kinds == "none"
+             else args.kinds.split(","))
+    cache = ROOT / "bench" / "cache" / "sfm-stress"
+
+    clips = []
+    for kind in kinds:
+        started = time.perf_counter()
+        clip = render_stress_clip(kind, cache, seconds=args.seconds, fps=args.fps, size=(height, width))
+        print(f"clip {clip.video.name} ready in {time.perf_counter() - started:.0f} s", flush=True)
+        clips.append((kind, clip.video, clip.truth()))
+    if not args.no_real and REAL_CLIP.exists():
+        clips.append(("real:shaky_hover", REAL_CLIP, None))
+
+    presets = args.presets.split(",")
+    paper_kinds = set(args.paper_kinds.split(",")) if args.paper_kinds else None
+    rows = []
+    for kind, video, truth in clips:
+        for preset in presets:
+            if preset == "paper" and paper_kinds is not None and kind not in paper_kinds:
+                continue
+            for entry in run_clip(video, truth, preset, args.threads):
+                entry["kind"] = kind
+                rows.append(entry)
+                print(json.dumps({k: entry.get(k) for k in (
+                    "kind", "preset", "status", "rung", "registered_fraction", "ate_pct",
+                    "rot_err_deg_per_step", "translation_observable", "cpu_s")}), flush=True)
+
+    summary = {"size": args.size, "seconds": args.seconds, "fps": args.fps, "threads": args.threads,
+               "kinds": [k for k, _, _ in clips], "rows": rows, **summarise(rows)}
+    if args.decode:
+        video = upscaled_real_clip(ROOT / "bench" / "cache")
+        summary["decode_1080p_to_360p_5s"] = decode_costs(video)
+        print("decode", summary["decode_1080p_to_360p_5s"], flush=True)
+    if args.merge_into:
+        earlier = json.loads(Path(args.merge_into).read_text())
+        replaced = {(r["kind"], r["preset"]) for r in rows}
+        merged = [r for r in earlier["rows"] if (r["kind"], r["preset"]) not in replaced] + rows
+        summary = {**earlier, "rows": merged, **summarise(merged),
+                   "merged": earlier.get("merged", []) + [{"kinds": sorted({k for k, _ in replaced}),
+                                                           "presets": presets, "argv": sys.argv[1:]}]}
+        args.out = args.merge_into
+    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1))
+    for key in ("sound_per_preset", "cpu_s_per_preset", "ladder_rungs",
+                "ladder_covers_union_of_fast_and_paper", "cpu_ratio_paper_over"):
+        print(key, json.dumps(summary.get(key)))
     return 0
 
 

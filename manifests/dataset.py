@@ -47,11 +47,21 @@ FRAME_SCHEMA = pa.schema([
 ])
 """One row per 15-fps frame of a trajectory (README "Final manifest")."""
 
+OBSERVABILITY_COLUMNS = (
+    "translation_observable", "derotated_parallax_median_deg", "derotated_parallax_p90_deg",
+    "parallax_median_deg", "parallax_p90_deg", "parallax_fraction_2deg", "parallax_fraction_5deg",
+    "baseline_over_depth", "extent_over_depth", "step_baseline_over_depth")
+"""ukf-threshold's verdict on the path's translation and the sfm numbers behind it
+(``quality.observability``, which this bottom layer cannot import: kept equal by a test)."""
+
 TRAJECTORY_COLUMNS = [
     "trajectory_id", "clip_id", "video_id", "start_time_s", "trajectory_duration_s",
     "num_frames", "num_images", "scale", "ukf_score", "max_speed_ratio", "fpv", "preset",
     "registered_fraction", "reproj_error", "focal_px", "width", "height",
     "source",  # optional: "synthetic" for `pipeline synth` flights; rows without it still export
+    # optional (older rows lack them; null = not measured): can SfM's translation be trusted?
+    # (quality.observability; false only under ukf-threshold's unobservable = "mark")
+    *OBSERVABILITY_COLUMNS,
 ]
 
 
@@ -142,7 +152,10 @@ def dataset_statistics(rows: pa.Table, frame_tables: list[pa.Table]) -> dict:
              "hours": float(sum(rows["trajectory_duration_s"].to_pylist())) / 3600 if rows.num_rows else 0.0,
              "frames": frames.num_rows if frames is not None else 0,
              "images": int(sum(rows["num_images"].to_pylist())) if rows.num_rows else 0,
-             "fpv": int(sum(1 for f in rows["fpv"].to_pylist() if f)) if rows.num_rows else 0}
+             "fpv": int(sum(1 for f in rows["fpv"].to_pylist() if f)) if rows.num_rows else 0,
+             # kept under unobservable = "mark": positions unreliable, rotations sound
+             "translation_unobservable": (int(sum(1 for f in rows["translation_observable"].to_pylist() if f is False))
+                                          if "translation_observable" in rows.column_names else 0)}
     if frames is not None and frames.num_rows:
         motion = np.stack([frames[c].to_numpy(zero_copy_only=False).astype(float) for c in MOTION_COLUMNS], 1)
         motion = motion[~np.isnan(motion).any(1)]

@@ -15,6 +15,12 @@ drop reason:
 4. ``ukf score``: the UKF/RTS-smoothed path is more than ``threshold`` (0.2 normalised
    units, a fifth of the mean per-frame displacement) away from an original camera
    centre at some frame.
+5. ``unobservable``: the reconstruction had too little parallax to fix the camera's
+   translation (``quality.observability``: pans, hovers). ``unobservable = "drop"``
+   drops the path; ``"mark"`` keeps it with ``translation_observable = False`` (its
+   rotations are sound; training should mask its translation loss). A path without the
+   observability numbers (a model made before they existed) is not judged
+   (``translation_observable`` None).
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ import numpy as np
 
 from pipeline.config import bounded, execution_only
 from poses.path import speeds
+from quality.observability import MIN_DEROTATED_PARALLAX_DEG, observable_verdict, verdict_reason
 from quality.ukf import NoiseModel, score_path
 
 DEFAULT_NOISE = NoiseModel()
@@ -59,6 +66,14 @@ class RuleParams:
     """Shortest accepted run of consecutive registered frames (15 = 1 s at 15 fps)."""
     max_speed_ratio: float = bounded(3.0, gt=1)
     """Drop a path whose fastest frame-to-frame speed exceeds this multiple of its mean."""
+    unobservable: Literal["drop", "mark"] = "drop"
+    """A path whose translation SfM could not observe (too little parallax: pans, hovers):
+    ``drop`` it, or ``mark`` it (kept, ``translation_observable = false``: rotations are
+    sound, positions are not; for a trainer that masks the translation loss)."""
+    min_derotated_parallax_deg: float = bounded(MIN_DEROTATED_PARALLAX_DEG, ge=0, le=180)
+    """Translation is observable only if the 90th percentile of the points' parallax left
+    once the rotation between frames is removed reaches this (degrees; calibrated on
+    rendered pans, orbits, hovers and forward flights: bench/observability.py)."""
 
 
 MEASUREMENTS = ("frames", "static", "scale", "mean_speed", "max_speed_ratio", "score",
@@ -90,7 +105,9 @@ def measure_path(centers: np.ndarray, quats: np.ndarray, params: ScoreParams) ->
 
 def apply_rules(measured: dict, params: RuleParams) -> dict:
     """The verdict (``keep`` / ``drop``) and, for a drop, the first rule that fails."""
-    out = {**measured, "verdict": "keep", "rule": None, "reason": None}
+    limit = params.min_derotated_parallax_deg
+    observable = observable_verdict(measured, limit)  # None: not measured
+    out = {**measured, "verdict": "keep", "rule": None, "reason": None, "translation_observable": observable}
 
     def dropped(rule, reason):
         out.update(verdict="drop", rule=rule, reason=reason)
@@ -107,6 +124,8 @@ def apply_rules(measured: dict, params: RuleParams) -> dict:
     if measured["score"] > params.threshold:
         return dropped("ukf score", f"ukf score {measured['score']:.3f} > {params.threshold} "
                                     f"(worst at frame {measured['worst_frame']})")
+    if observable is False and params.unobservable == "drop":
+        return dropped("unobservable", verdict_reason(measured, limit))
     return out
 
 

@@ -33,6 +33,7 @@ from poses import FPS
 from poses.io import read_path_table, write_tum
 from poses.path import motions, relative_to_first
 from poses.video import CorruptVideo, frames_at
+from quality.observability import MEASURES as OBSERVABILITY_MEASURES
 
 
 @dataclass
@@ -86,7 +87,9 @@ class Normalize(Stage):
     Params = NormalizeParams
     libraries = ("opencv-python-headless", "av")
     carry = ("video_id", "clip_id", "width", "height", "preset", "registered_fraction",
-             "reproj_error", "focal_px", "scale", "max_speed_ratio", "ukf_score")
+             "reproj_error", "focal_px", "scale", "max_speed_ratio", "ukf_score",
+             # ukf-threshold's verdict (false: positions unreliable, rotations kept) and the numbers behind it
+             "translation_observable", *OBSERVABILITY_MEASURES)
     columns = {
         "trajectory_id": pa.string(), "num_frames": pa.int32(), "num_images": pa.int32(),
         "trajectory_duration_s": pa.float64(), "start_time_s": pa.float64(), "fpv": pa.bool_(),

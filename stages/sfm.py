@@ -1,18 +1,24 @@
 """sfm: one clip → camera poses of its frames (pycolmap).
 
-The clip's time range is decoded once (seek to its start, no full-video re-decode) and
-sampled at 15 fps. COLMAP runs in a child process (``python -m stages.sfm SPEC``) so that
-a per-clip wall-time limit can stop it (``failed: timeout``) and a segfault in C++ cannot
-take the worker down. SIFT extraction, sequential matching, then mapping; the largest
-model is kept. If the first round gives no model, a second round runs the incremental
-mapper with relaxed thresholds (``RELAXED``).
+The clip's time range is decoded once per frame size (seek to its start, no full-video
+re-decode, frames no 15-fps tick needs not decoded, each frame scaled and converted by
+one swscale call: ``ClipFrames``) and sampled at 15 fps. COLMAP runs in a child process
+(``python -m stages.sfm SPEC``) so that a per-clip wall-time limit can stop it
+(``failed: timeout``) and a segfault in C++ cannot take the worker down. SIFT
+extraction, matching, a focal-length estimate (``calibrate_focal``), then mapping; the
+largest model is kept. If the first round gives no model, a second round runs the
+incremental mapper with relaxed thresholds (``RELAXED``).
 
-Presets (``PRESETS``): ``paper`` is the paper's configuration; ``fast`` (default) is what
-measured as accurate for far less CPU (see README, bench/sfm.py). A reconstruction that
-registers every frame can still be wrong (seen: focal 40 % off, k1 ≈ 0.5, a bent path);
-``suspect_reasons`` flags the signs, a suspect result is cross-checked by the other mapper
-on the same matches, and one still suspect is a ``dropped`` row that keeps its files for
-review.
+Configurations (``PRESETS``): ``paper`` is the paper's; ``fast`` was measured as accurate
+for far less CPU (README, bench/sfm.py); ``keyframes`` reconstructs the frames chosen by
+overlap (``KeyframeSelector``: KLT tracks at low resolution) and ``dense`` every frame
+with more features. The default runs them as a ladder (``run_ladder``): cheapest first,
+the next one only when a clip fails or comes out suspect; the row says which rung it
+holds (``sfm_rung``) and what each rung tried did (``rung_attempts``). A reconstruction
+that registers every frame can still be wrong (seen: focal 40 % off, k1 ≈ 0.5, a bent
+path); ``suspect_reasons`` flags the signs, a suspect result is cross-checked by the
+other mapper on the same matches, and one still suspect after the whole ladder is a
+``dropped`` row that keeps its files for review.
 
 Files per clip (under the item's key folder): ``model/`` (COLMAP), ``trajectory.parquet``
 (``poses.io.trajectory_schema``: one row per 15-fps frame, gaps explicit) and
@@ -21,6 +27,7 @@ Files per clip (under the item's key folder): ``model/`` (COLMAP), ``trajectory.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -35,14 +42,15 @@ import pyarrow as pa
 
 from manifests.hashing import sha256_file, sha256_json
 from pipeline.config import bounded, execution_only
-from pipeline.stage import Context, Result, Stage, dropped, fail, ok
+from pipeline.stage import Context, Result, Stage, dropped, fail, failed, ok
 from pipeline.worker import die_with_parent
 from poses import FPS
 from poses.align import trajectory_error
 from poses.io import trajectory_schema, write_tum
 from poses.path import interpolate
 from poses.quaternion import camera_from_colmap, colmap_from_camera, to_matrix
-from poses.video import CorruptVideo, iter_frames_at
+from poses.video import CorruptVideo, frame_to_array, iter_frames_at
+from quality import observability
 
 
 @dataclass(frozen=True)
@@ -72,6 +80,19 @@ class Preset:
     focal_prior: float = 1.2
     """Initial focal length as a multiple of the image width (COLMAP's default 1.2). Drone
     cameras are ~24 mm-equivalent (≈0.67); a prior near it avoids a wrong-focal basin."""
+    frames: str = "stride"
+    """Which 15-fps frames are reconstructed: ``stride`` (every ``frame_step``-th, see
+    ``step_for``), ``keyframes`` (chosen by overlap, ``select_keyframes``) or ``all``."""
+    calibrate_focal: bool = False
+    """Estimate the focal length from the verified pairs before mapping (``calibrate_focal``)
+    and start the mappers from it, where the motion lets it be estimated, instead of
+    always from ``focal_prior``."""
+    exhaustive_below: int = 0
+    """Match every pair of frames, not a sequential window, when fewer than this many are
+    reconstructed (cheap there; finds the loop and the far pairs a window misses)."""
+    fixed_intrinsics_fallback: bool = False
+    """A result still suspect for its lens (focal, distortion) after the cross-check is
+    mapped once more from the same matches with focal length and distortion held fixed."""
 
     def step_for(self, frames: int) -> int:
         return max(1, min(self.frame_step, frames // self.min_frames))
@@ -83,7 +104,26 @@ PRESETS = {
     # every 4th frame, unguided matching 20 frames (1.3 s) deep, global mapper.
     "fast": Preset("fast", 360, 384, False, False, 0, 4, "global", 20, guided_matching=False,
                    focal_prior=0.7),
+    # The ladder's first rung: fast's SIFT on the frames that keep the overlap between
+    # neighbours within OVERLAP_BOUNDS (fewer on slow shots, more on fast pans), the focal
+    # length estimated before mapping. Sequential matching even on short clips: exhaustive
+    # matching (exhaustive_below=40) verified false pairs between views of repetitive
+    # trees that do not overlap, and a 4-s 60°/s pan's rotation error went from 0.07° to
+    # 0.36–1.45° per step (README "SfM presets").
+    "keyframes": Preset("keyframes", 360, 384, False, False, 0, 1, "global", 20,
+                        guided_matching=False, focal_prior=0.7, frames="keyframes",
+                        calibrate_focal=True, fixed_intrinsics_fallback=True),
+    # Every 15-fps frame, 2.7x the features, guided matching, estimated focal length: for
+    # clips the cheap rungs lose (large steps, little texture); same 360p frames.
+    "dense": Preset("dense", 360, 1024, False, False, 0, 1, "global", 20, focal_prior=0.7,
+                    frames="all", calibrate_focal=True, fixed_intrinsics_fallback=True),
 }
+RungName = Literal["keyframes", "fast", "dense", "paper"]
+"""A configuration the ladder can try (a key of ``PRESETS``)."""
+DEFAULT_LADDER: tuple[str, ...] = ("keyframes", "fast", "dense", "paper")
+"""Cheapest first. ``fast`` and ``paper`` are rungs as they are, so the ladder reconstructs
+every clip either of them reconstructs alone (their seeds are fixed: same input, same
+result); README "SfM presets" gives each rung's cost."""
 
 # Second round when the first gives no model: COLMAP's defaults in brackets.
 RELAXED = {"init_min_num_inliers": 50,   # [100]
@@ -108,49 +148,258 @@ CROSS_CHECK_MIN_REGISTERED = 0.9
 
 @dataclass
 class SfmParams:
-    preset: Literal["fast", "paper"] = "fast"
-    """``fast`` (default) or ``paper`` (exactly the paper's COLMAP settings)."""
+    preset: Literal["ladder", "keyframes", "fast", "dense", "paper"] = "ladder"
+    """``ladder`` (default): the rungs of ``ladder`` in turn until one gives a
+    reconstruction that is neither failed nor suspect; or one configuration alone:
+    ``fast`` (the previous default), ``paper`` (exactly the paper's COLMAP settings),
+    ``keyframes``, ``dense`` (README "SfM presets")."""
+    ladder: tuple[RungName, ...] = DEFAULT_LADDER
+    """Rungs that ``preset = "ladder"`` tries, in order (cheapest first). Part of the item
+    key: another ladder can give another result."""
     fps: float = bounded(float(FPS), gt=0)
     """Frame rate at which the clip is sampled (the paper: 15 fps)."""
     threads: int = execution_only(1, ge=1)
     """COLMAP threads per clip. COLMAP's default (all cores) oversubscribes under a pool:
     set workers × threads ≈ cores."""
     timeout_s: float = execution_only(1800.0, gt=0)
-    """Wall-time limit per clip; past it the clip is a ``failed: timeout`` row."""
+    """Wall-time limit per clip, all rungs of the ladder together; past it the clip is a
+    ``failed: timeout`` row."""
     keep_scratch: bool = execution_only(False)
     """Keep the extracted frames and COLMAP database (in the item's output folder)."""
     min_registered: float = bounded(0.5, ge=0, le=1)
     """A model registering fewer of the clip's frames than this is a failure."""
 
+    def __post_init__(self):
+        if not self.ladder:
+            raise ValueError("[stages.sfm] ladder: name at least one rung, e.g. "
+                             f"{list(DEFAULT_LADDER)}")
+
+    def rungs(self) -> list[str]:
+        """The configurations this run tries, in order."""
+        return list(self.ladder) if self.preset == "ladder" else [self.preset]
+
 
 # -- frames ------------------------------------------------------------------------------
-def extract_frames(video: str, start_s: float, end_s: float, fps: float, out_dir: Path,
-                   max_height: int, step: int = 1) -> list[dict]:
-    """The frame nearest each 1/fps tick of [start_s, end_s), from one decode pass; every
-    ``step``-th (and the last) written as JPEG. One record per tick (written or not)."""
-    import cv2
+TRACK_HEIGHT = 180
+"""Keyframes are chosen from KLT tracks on frames at most this tall (the bounds are
+fractions of the image, so resolution matters little; this keeps tracking ≈ 3 ms a frame)."""
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ticks = np.arange(start_s, end_s - 1e-6, 1.0 / fps)
-    records = []
-    for k, t, frame, rate in iter_frames_at(video, ticks, hold_last=False):
-        name = f"{k:05d}.jpg"
-        written = k % step == 0 or k == len(ticks) - 1
-        if written:
-            image = frame.to_ndarray(format="bgr24")
-            if image.shape[0] > max_height:
-                scale = max_height / image.shape[0]
-                image = cv2.resize(image, (round(image.shape[1] * scale), max_height),
-                                   interpolation=cv2.INTER_AREA)
-            cv2.imwrite(str(out_dir / name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        records.append({"frame": k, "t": t, "video_frame": int(round(t * rate)), "name": name,
-                        "written": written})
-    return records
+
+@dataclass(frozen=True)
+class OverlapBounds:
+    """What consecutive keyframes must share (``select_keyframes``); README "Keyframes"."""
+
+    min_survival: float = 0.6
+    """At least this share of the corners found in a keyframe is still tracked in the next."""
+    max_flow: float = 0.12
+    """Median displacement of those tracks at most this share of the image width."""
+    max_rotation_deg: float = 10.0
+    """Camera rotation between them at most this (from the tracks' bearings, assuming a
+    24-mm-equivalent lens: focal 0.7 × width)."""
+    max_gap: int = 8
+    """At most this many 15-fps steps between keyframes (0.53 s): what interpolation spans."""
+    min_frames: int = 15
+    """At least this many keyframes per clip (a short clip's gap shrinks to fit)."""
+    min_tracks: int = 30
+    """Fewer corners than this tracked (water, snow, dark): overlap unknown, keep the frame."""
+
+
+OVERLAP_BOUNDS = OverlapBounds()
+TRACK_FOCAL_FACTOR = 0.7
+"""Focal length / image width assumed when turning tracks into a rotation (only for the
+rotation bound; the flow and survival bounds need no focal length)."""
+
+
+class KeyframeSelector:
+    """Chooses keyframes from a stream of grey frames (one per 15-fps tick, same size).
+
+    Corners found in the current keyframe are tracked frame to frame (pyramidal
+    Lucas-Kanade, forward-backward checked). A frame whose tracks break a bound
+    (``OverlapBounds``) makes the frame before it (the last one within bounds) the next
+    keyframe, and tracking starts again from there; a single step that breaks a bound
+    makes both frames keyframes. The first and last frames are always keyframes.
+    ``add`` each frame, then ``finish()``."""
+
+    def __init__(self, frames_total: int, bounds: OverlapBounds = OVERLAP_BOUNDS):
+        self.bounds = bounds
+        # a short clip keeps at least min_frames keyframes: the gap shrinks
+        room = max(1, (frames_total - 1) // max(1, bounds.min_frames - 1))
+        self.max_gap = max(1, min(bounds.max_gap, room))
+        self.keyframes: list[int] = []
+        self.overlaps: list[dict] = []
+        """Per keyframe after the first: what it shares with the one before it."""
+        self._index = -1
+        self._prev = None
+        self._prev_overlap = None
+
+    # tracks of the current keyframe: origin (where found), points (where now)
+    def _start(self, image: np.ndarray, index: int) -> None:
+        import cv2
+
+        self._key = index
+        min_distance = max(3, round(image.shape[1] / 80))
+        corners = cv2.goodFeaturesToTrack(image, maxCorners=300, qualityLevel=0.01,
+                                          minDistance=min_distance, blockSize=7)
+        corners = np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2)
+        self._origin, self._points = corners.copy(), corners.copy()
+        self._found = len(corners)
+
+    _LK_WINDOW, _LK_LEVELS = (15, 15), 3
+
+    def _track(self, prev: np.ndarray, image: np.ndarray) -> None:
+        """Move the tracks from ``prev`` to ``image``; keep those that track back to within
+        a pixel of where they started and stay inside the image."""
+        import cv2
+
+        if len(self._points) == 0:
+            return
+        lk = {"winSize": self._LK_WINDOW, "maxLevel": self._LK_LEVELS,
+              "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)}
+        p0 = self._points.reshape(-1, 1, 2)
+        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(prev, image, p0, None, **lk)
+        back, ok2, _ = cv2.calcOpticalFlowPyrLK(image, prev, p1, None, **lk)
+        h, w = image.shape[:2]
+        p1 = p1.reshape(-1, 2)
+        good = ((ok1.ravel() == 1) & (ok2.ravel() == 1)
+                & (np.linalg.norm(back.reshape(-1, 2) - self._points, axis=1) < 1.0)
+                & (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h))
+        self._origin, self._points = self._origin[good], p1[good]
+
+    def _overlap(self, shape) -> dict:
+        h, w = shape[:2]
+        tracked = len(self._points)
+        survival = tracked / self._found if self._found else 0.0
+        if tracked == 0:
+            return {"tracks": 0, "survival": 0.0, "flow": float("inf"), "rotation_deg": float("inf")}
+        flow = float(np.median(np.linalg.norm(self._points - self._origin, axis=1))) / w
+        # rotation that best maps the keyframe's bearings onto the current ones (Kabsch)
+        f = TRACK_FOCAL_FACTOR * w
+
+        def bearings(p):
+            b = np.c_[(p[:, 0] - w / 2) / f, (p[:, 1] - h / 2) / f, np.ones(len(p))]
+            return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+        U, _, Vt = np.linalg.svd(bearings(self._points).T @ bearings(self._origin))
+        R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        return {"tracks": tracked, "survival": round(survival, 4), "flow": round(flow, 4),
+                "rotation_deg": round(angle, 3)}
+
+    def _within(self, overlap: dict, gap: int) -> bool:
+        b = self.bounds
+        return (gap <= self.max_gap and overlap["tracks"] >= b.min_tracks
+                and overlap["survival"] >= b.min_survival and overlap["flow"] <= b.max_flow
+                and overlap["rotation_deg"] <= b.max_rotation_deg)
+
+    def _keep(self, index: int, overlap: dict | None) -> None:
+        self.keyframes.append(index)
+        if overlap is not None:
+            self.overlaps.append({"frame": index, "gap": index - (self.keyframes[-2] if len(self.keyframes) > 1 else 0),
+                                  **overlap})
+
+    def add(self, image: np.ndarray) -> None:
+        self._index += 1
+        i, prev = self._index, self._prev
+        if i == 0:
+            self._start(image, 0)
+            self._keep(0, None)
+        else:
+            self._track(prev, image)
+            overlap = self._overlap(image.shape)
+            if not self._within(overlap, i - self._key):
+                if i - 1 > self._key:  # the previous frame was still within bounds
+                    self._keep(i - 1, self._prev_overlap)
+                    self._start(prev, i - 1)
+                    self._track(prev, image)
+                    overlap = self._overlap(image.shape)
+                if not self._within(overlap, i - self._key):  # one step alone breaks a bound
+                    self._keep(i, overlap)
+                    self._start(image, i)
+                    overlap = None
+            self._prev_overlap = overlap
+        self._prev = image
+
+    def finish(self) -> tuple[list[int], list[dict]]:
+        if self._index >= 0 and self.keyframes[-1] != self._index:
+            self._keep(self._index, self._prev_overlap)
+        return self.keyframes, self.overlaps
+
+
+def select_keyframes(frames, bounds: OverlapBounds = OVERLAP_BOUNDS) -> tuple[list[int], list[dict]]:
+    """Indices of the keyframes among ``frames`` (grey images, one per 15-fps tick, a
+    sequence) and, per keyframe after the first, the overlap with its predecessor
+    (``tracks``, ``survival``, ``flow``, ``rotation_deg``, ``gap``). See ``KeyframeSelector``."""
+    frames = list(frames)
+    selector = KeyframeSelector(len(frames), bounds)
+    for image in frames:
+        selector.add(image)
+    return selector.finish()
+
+
+class ClipFrames:
+    """A clip's 15-fps frames, as JPEGs in ``scratch/images-<height>/``: every tick, decoded
+    in one pass per frame size a rung asks for (rungs of the same size share the files),
+    each frame converted straight to that size (``poses.video.frame_to_array``). The first
+    pass also chooses the keyframes when ``track`` (``KeyframeSelector``)."""
+
+    def __init__(self, video: str, ticks: np.ndarray, scratch: Path, track: bool):
+        self.video, self.ticks, self.scratch, self.track = video, ticks, scratch, track
+        self.records: list[dict] = []
+        """One per tick: ``frame``, ``t`` (the decoded frame's time), ``video_frame``, ``name``."""
+        self.keyframes: list[int] | None = None
+        self.overlaps: list[dict] = []
+        self.decode_s = self.decode_cpu_s = 0.0
+        self._dirs: dict[int, Path] = {}
+
+    def images(self, max_height: int) -> Path:
+        if max_height not in self._dirs:
+            self._decode(max_height)
+        return self._dirs[max_height]
+
+    def _decode(self, max_height: int) -> None:
+        import cv2
+
+        out = self.scratch / f"images-{max_height}"
+        out.mkdir(parents=True, exist_ok=True)
+        selector = KeyframeSelector(len(self.ticks)) if self.track and self.keyframes is None else None
+        records = []
+        wall, cpu = time.perf_counter(), time.process_time()
+        for k, t, frame, rate in iter_frames_at(self.video, self.ticks, hold_last=False,
+                                                skip_unneeded=True):
+            name = f"{k:05d}.jpg"
+            image = frame_to_array(frame, max_height)
+            cv2.imwrite(str(out / name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            if selector is not None:
+                grey = (cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.shape[0] <= TRACK_HEIGHT
+                        else frame_to_array(frame, TRACK_HEIGHT, "gray"))
+                selector.add(grey)
+            records.append({"frame": k, "t": t, "video_frame": int(round(t * rate)), "name": name})
+        self.decode_s += time.perf_counter() - wall
+        self.decode_cpu_s += time.process_time() - cpu
+        if selector is not None:
+            self.keyframes, self.overlaps = selector.finish()
+        if not self.records:
+            self.records = records
+        self._dirs[max_height] = out
+
+    def select(self, preset: Preset) -> list[int]:
+        """The ticks a rung reconstructs (indices into ``records``)."""
+        n = len(self.records)
+        if preset.frames == "all" or n == 0:
+            return list(range(n))
+        if preset.frames == "keyframes":
+            if self.keyframes is None:
+                raise RuntimeError("keyframes were not chosen: ClipFrames(track=True) is needed")
+            return list(self.keyframes)
+        step = preset.step_for(n)
+        return [k for k in range(n) if k % step == 0 or k == n - 1]
 
 
 # -- COLMAP (runs in the child process) ---------------------------------------------------
 def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
-               image_names: list[str] | None = None, step: int = 1) -> dict:
+               image_names: list[str] | None = None, step: float = 1) -> dict:
+    """Extract, match, (calibrate,) map; ``step``: 15-fps frames per reconstructed frame
+    (on average), so the matching window spans the same time whatever the subsampling."""
     import pycolmap
 
     # Fixed seeds: the same clip gives the same poses run after run (RANSAC and mappers
@@ -180,13 +429,21 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
     matching.guided_matching = preset.guided_matching
-    pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = max(3, -(-preset.overlap // step))
-    pairing.quadratic_overlap = preset.quadratic_overlap
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0
-    pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
-                              verification_options=verification, device=pycolmap.Device.cpu)
+    images = len(image_names) if image_names else len(os.listdir(image_dir))
+    if images < preset.exhaustive_below:
+        matcher = "exhaustive"
+        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
+    else:
+        matcher = "sequential"
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = max(3, math.ceil(preset.overlap / step))
+        pairing.quadratic_overlap = preset.quadratic_overlap
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
+    focal = calibrate_focal(db) if preset.calibrate_focal else None
     timings["match_cpu_s"] = time.process_time() - started - timings["extract_cpu_s"]
 
     def incremental(relaxed: bool, out: Path):
@@ -199,13 +456,16 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                 setattr(options.mapper, key, value)
         return pycolmap.incremental_mapping(db, image_dir, out, options=options)
 
-    def global_(out: Path):
+    def global_(out: Path, fixed_intrinsics: bool = False):
         options = pycolmap.GlobalPipelineOptions()
         options.num_threads = threads
         options.mapper.num_threads = threads
         options.random_seed = options.mapper.random_seed = 0
         options.mapper.ba_num_iterations = preset.global_ba_rounds
         options.mapper.skip_retriangulation = not preset.global_retriangulate
+        if fixed_intrinsics:
+            options.mapper.bundle_adjustment.refine_focal_length = False
+            options.mapper.bundle_adjustment.refine_extra_params = False
         return pycolmap.global_mapping(db, image_dir, out, options=options)
 
     out = work / "sparse"
@@ -216,7 +476,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     if not models:
         round_used, mapper_used = 2, "incremental-relaxed"
         models = dict(incremental(True, out))
-    result = {"models": len(models), "round": round_used, "mapper": mapper_used}
+    result = {"models": len(models), "round": round_used, "mapper": mapper_used,
+              "matcher": matcher, "focal_calibration": focal}
     if models:
         best = max(models.values(), key=lambda r: r.num_reg_images())
         result.update(summarise(best))
@@ -238,6 +499,23 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                         and check["registered"] >= CROSS_CHECK_MIN_REGISTERED * result["registered"]):
                     best, result["mapper"] = other, f"{other_name} (cross-check)"
                     result.update(check)
+        if preset.fixed_intrinsics_fallback and _intrinsics_suspect(suspect_reasons(result)):
+            # The mappers let focal length and distortion drift into a wrong basin (seen on
+            # real hovers: focal 0.16× the image): map the same matches once more with the
+            # lens held at the estimate or the prior and no distortion.
+            start = (focal or {}).get("estimate_px") if (focal or {}).get("used") else None
+            _set_camera(db, start or preset.focal_prior * max(result["width"], result["height"]))
+            fixed = dict(global_(work / "sparse-fixed", fixed_intrinsics=True))
+            if fixed:
+                other = max(fixed.values(), key=lambda r: r.num_reg_images())
+                check = summarise(other)
+                result["fixed_intrinsics"] = {"first_mapper": result["mapper"], "registered": check["registered"],
+                                              "focal_px": round(check["focal_px"], 2),
+                                              "suspect_reasons": suspect_reasons(check)}
+                if (not suspect_reasons(check)
+                        and check["registered"] >= CROSS_CHECK_MIN_REGISTERED * result["registered"]):
+                    best, result["mapper"] = other, "global (fixed intrinsics)"
+                    result.update(check)
         result["suspect_reasons"] = suspect_reasons(result)
         model_dir = work / "model"
         shutil.rmtree(model_dir, ignore_errors=True)
@@ -248,6 +526,94 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     timings["wall_s"] = time.perf_counter() - wall
     result["timings"] = timings
     return result
+
+
+FOCAL_SWEEP = (0.2, 2.5, 48)
+"""Focal lengths tried by ``focal_from_fundamentals``: 48 log-spaced, 0.2–2.5 × width."""
+FOCAL_SHARPNESS = 2.0
+"""The sweep's best focal length is used only if 1.5× either side scores this much worse."""
+FOCAL_MIN_PAIRS = 10
+"""Fewer uncalibrated verified pairs than this: too little to estimate from."""
+
+
+def focal_from_fundamentals(fundamentals, width: int, height: int) -> dict:
+    """The focal length (pixels; principal point at the centre) that makes the pairs'
+    fundamental matrices most nearly essential: for each candidate f, the median over
+    pairs of (σ1 − σ2) / (σ1 + σ2) of Kᵀ F K (an essential matrix has σ1 = σ2; Mendonça &
+    Cipolla 1999). ``sharp``: the minimum is interior and clearly lower than 1.5× either
+    side. Motions degenerate for it (forward translation without rotation, orbits whose
+    optical axes meet, pure rotation) give a flat curve: then it is not sharp and says
+    nothing. Returns ``estimate_px``, ``sharp``, ``pairs`` and the curve's ``contrast``."""
+    fundamentals = [np.asarray(F, float) for F in fundamentals]
+    if len(fundamentals) < FOCAL_MIN_PAIRS:
+        return {"estimate_px": None, "sharp": False, "pairs": len(fundamentals), "contrast": None}
+    low, high, count = FOCAL_SWEEP
+    grid = np.geomspace(low, high, count) * width
+    F = np.stack(fundamentals)
+
+    def score(f: float) -> float:
+        K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+        s = np.linalg.svd(K.T @ F @ K, compute_uv=False)
+        return float(np.median((s[:, 0] - s[:, 1]) / (s[:, 0] + s[:, 1])))
+
+    scores = np.array([score(f) for f in grid])
+    best = int(np.argmin(scores))
+    f = float(grid[best])
+    contrast = min(score(f / 1.5), score(f * 1.5)) / max(scores[best], 1e-12)
+    sharp = 0 < best < count - 1 and contrast >= FOCAL_SHARPNESS
+    return {"estimate_px": round(f, 2), "sharp": bool(sharp), "pairs": len(fundamentals),
+            "contrast": round(float(contrast), 2)}
+
+
+def _intrinsics_suspect(reasons: list[str]) -> bool:
+    """A suspect verdict that names the lens (focal length or radial distortion)."""
+    return any(r.startswith(("focal", "radial distortion")) for r in reasons)
+
+
+def _set_camera(db: Path, focal_px: float) -> None:
+    """The database's camera: this focal length, principal point at the centre, no distortion."""
+    import pycolmap
+
+    database = pycolmap.Database.open(db)
+    try:
+        camera = database.read_all_cameras()[0]
+        params = np.zeros(len(camera.params))
+        params[list(camera.focal_length_idxs())] = focal_px
+        params[list(camera.principal_point_idxs())] = [camera.width / 2, camera.height / 2]
+        camera.params = params
+        database.update_camera(camera)
+    finally:
+        database.close()
+
+
+def calibrate_focal(db: Path) -> dict:
+    """Estimate the focal length before mapping: a sweep over the verified pairs'
+    fundamental matrices (``focal_from_fundamentals``). When it is sharp and inside
+    ``FOCAL_RANGE``, the camera in the database starts from it (the mappers still refine
+    it); otherwise the prior stays. COLMAP's own view-graph calibration
+    (``pycolmap.calibrate_view_graph``) was tried first and measured: its answer depended
+    on where it started (FPV clip, true focal 107 px: 117, 225 or 102 px from priors of
+    128, 224 and 384 px), so it is not used (README "SfM presets")."""
+    import pycolmap
+
+    UNCALIBRATED = 3  # pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    database = pycolmap.Database.open(db)
+    try:
+        camera = database.read_all_cameras()[0]
+        prior = float(camera.mean_focal_length())
+        _, geometries = database.read_two_view_geometries()
+        fundamentals = [g.F for g in geometries if int(g.config) == UNCALIBRATED]
+        found = focal_from_fundamentals(fundamentals, camera.width, camera.height)
+        low, high = FOCAL_RANGE
+        used = found["sharp"] and low <= found["estimate_px"] / max(camera.width, camera.height) <= high
+        if used:
+            params = np.array(camera.params, float)
+            params[list(camera.focal_length_idxs())] = found["estimate_px"]
+            camera.params = params
+            database.update_camera(camera)
+    finally:
+        database.close()
+    return {"prior_px": round(prior, 2), **found, "used": bool(used)}
 
 
 def summarise(rec) -> dict:
@@ -266,7 +632,9 @@ def summarise(rec) -> dict:
             "track_length": float(rec.compute_mean_track_length()),
             "camera_model": camera.model_name, "camera_params": params,
             "width": camera.width, "height": camera.height,
-            "focal_px": float(camera.mean_focal_length()), "poses": poses}
+            "focal_px": float(camera.mean_focal_length()), "poses": poses,
+            # parallax and baseline: is the translation of this model observable at all?
+            "observability": observability.reconstruction_observability(rec)}
 
 
 def pose_disagreement(a: dict, b: dict) -> float | None:
@@ -303,7 +671,7 @@ def suspect_reasons(summary: dict) -> list[str]:
 
 def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int = 1,
                        timeout_s: float = 1800.0, image_names: list[str] | None = None,
-                       step: int = 1) -> dict:
+                       step: float = 1) -> dict:
     """Run COLMAP on a folder of images in a child process; raises TimeoutError."""
     work.mkdir(parents=True, exist_ok=True)
     spec = work / "spec.json"
@@ -332,8 +700,10 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset is code: editing one must re-run the clips it made.
-    code_version = "6-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
-                                       "relaxed": RELAXED})[:12]
+    code_version = "7-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+                                       "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
+                                       "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
+                                       "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
@@ -348,6 +718,10 @@ class Sfm(Stage):
         "suspect_reasons": pa.string(), "cross_check": pa.string(), "timings": pa.string(),
         "model_dir": pa.string(), "trajectory_path": pa.string(), "trajectory_sha256": pa.string(),
         "tum_path": pa.string(),
+        # the ladder: which rung's result this row is, and what every rung tried did
+        "sfm_rung": pa.string(), "rung_attempts": pa.string(),
+        "focal_prior_px": pa.float64(), "focal_estimate_px": pa.float64(),
+        **observability.row_columns(),  # translation_observable and the numbers behind it
     }
     unversioned = frozenset({"timings", "model_dir", "trajectory_path", "tum_path"})
 
@@ -355,35 +729,35 @@ class Sfm(Stage):
         import pyarrow.parquet as pq
         import pycolmap
 
-        if params.preset not in PRESETS:
-            return fail("ValueError", f"unknown sfm preset {params.preset!r}; choose {sorted(PRESETS)}")
-        preset = PRESETS[params.preset]
+        rungs = params.rungs()
         scratch = ctx.staging_dir() / "scratch" if params.keep_scratch else ctx.scratch_dir()
         started = time.perf_counter()
-        ticks = len(np.arange(row["start_s"], row["end_s"] - 1e-6, 1.0 / params.fps))
-        step = preset.step_for(ticks)
-        try:
-            records = extract_frames(row["video_path"], row["start_s"], row["end_s"], params.fps,
-                                     scratch / "images", preset.max_height, step)
-        except CorruptVideo as exc:
-            return fail("CorruptVideo", f"{row['clip_id']}: {exc}")
-        decode_s = time.perf_counter() - started
-        names = [r["name"] for r in records if r["written"]]
-        if len(names) < 3:
-            return fail("NoReconstruction", f"{row['clip_id']}: only {len(names)} frames decoded")
-        try:
-            result = reconstruct_images(scratch / "images", scratch, preset, params.threads,
-                                        params.timeout_s, names, step)
-        except TimeoutError as exc:
-            return fail("timeout", f"{row['clip_id']}: {exc}")
-        except RuntimeError as exc:
-            return fail("ColmapError", f"{row['clip_id']}: {exc}")
-        registered = len(result.get("poses", {}))
-        if not result["models"] or registered / len(names) < params.min_registered:
-            what = "no model" if not result["models"] else f"only {registered} of {len(names)} frames registered"
-            return fail("NoReconstruction",
-                        f"{row['clip_id']}: {what} after {result['round']} round(s) ({result['mapper']})")
-        table, gaps = trajectory_table(records, result["poses"], step)
+        ticks = np.arange(row["start_s"], row["end_s"] - 1e-6, 1.0 / params.fps)
+        frames = ClipFrames(row["video_path"], ticks, scratch,
+                            track=any(PRESETS[r].frames == "keyframes" for r in rungs))
+        ladder = run_ladder(rungs, frames, scratch, params, started)
+        if ladder.get("corrupt"):
+            return fail("CorruptVideo", f"{row['clip_id']}: {ladder['corrupt']}")
+        attempts, chosen = ladder["attempts"], ladder["chosen"]
+        timings = {"decode_s": frames.decode_s, "decode_cpu_s": frames.decode_cpu_s,
+                   "rung_cpu_s": {a["rung"]: a.pop("cpu_s") for a in attempts if "cpu_s" in a}}
+        base = {"preset": params.preset, "pycolmap_version": pycolmap.__version__,
+                "frames": len(frames.records), "rung_attempts": json.dumps(attempts)}
+        if chosen is None:
+            # no rung gave a usable model: a failed row that still says what each rung did
+            tried = "; ".join(f"{a['rung']}: {a['detail']}" for a in attempts)
+            if attempts and attempts[-1]["outcome"] == "timeout":
+                error = ("timeout", f"{row['clip_id']}: sfm did not finish within {params.timeout_s:g} s ({tried})")
+            elif attempts and all(a["outcome"] == "error" for a in attempts):
+                error = ("ColmapError", f"{row['clip_id']}: {tried}")
+            else:
+                error = ("NoReconstruction", f"{row['clip_id']}: no rung gave a reconstruction ({tried})")
+            return ok([failed({**base, "timings": json.dumps(_rounded(timings))}, *error)])
+        rung, selected, result = chosen["rung"], chosen["selected"], chosen["result"]
+        records = [{**r, "written": r["frame"] in set(selected)} for r in frames.records]
+        names = [frames.records[k]["name"] for k in selected]
+        registered = len(result["poses"])
+        table, gaps = trajectory_table(records, result["poses"])
         staging, out_dir = ctx.staging_dir(), ctx.output_dir
         pq.write_table(table, staging / "trajectory.parquet")
         has_pose = np.asarray(table["qw"].is_valid())
@@ -392,41 +766,129 @@ class Sfm(Stage):
         write_tum(staging / "trajectory.tum", arrays["t"], np.stack([arrays[c] for c in ("cx", "cy", "cz")], 1),
                   q_c2w, "camera→world; from COLMAP world→camera")
         shutil.move(result["model_dir"], staging / "model")
-        timings = {**result["timings"], "decode_s": decode_s}
-        payload = {"preset": preset.name, "pycolmap_version": pycolmap.__version__,
-                   "frames": len(records), "reconstructed": len(names), "registered": registered,
+        timings.update(result["timings"])
+        focal = result.get("focal_calibration") or {}
+        payload = {**base, "sfm_rung": rung,
+                   "reconstructed": len(names), "registered": registered,
                    "registered_fraction": round(registered / len(names), 4),
                    "frame_gaps": json.dumps(gaps), "models": result["models"],
                    "round": result["round"], "mapper": result["mapper"], "points": result["points"],
                    "reproj_error": result["reproj_error"], "track_length": result["track_length"],
                    "focal_px": result["focal_px"], "camera_model": result["camera_model"],
+                   "focal_prior_px": focal.get("prior_px"),
+                   "focal_estimate_px": focal.get("estimate_px") if focal.get("used") else None,
                    "camera_params": json.dumps(result["camera_params"]),
                    "suspect_reasons": json.dumps(result["suspect_reasons"]),
                    "cross_check": json.dumps(result.get("cross_check")),
-                   "timings": json.dumps({k: round(v, 3) for k, v in timings.items()}),
+                   "timings": json.dumps(_rounded(timings)),
                    "model_dir": str(out_dir / "model"),
                    "trajectory_path": str(out_dir / "trajectory.parquet"),
                    "trajectory_sha256": sha256_file(staging / "trajectory.parquet"),
-                   "tum_path": str(out_dir / "trajectory.tum")}
+                   "tum_path": str(out_dir / "trajectory.tum"),
+                   **observability.row_values(result.get("observability"))}
         if result["suspect_reasons"]:
             # kept for review (annotator, calibration), but not passed on as a good path
             return ok([dropped(payload, "suspect reconstruction: " + "; ".join(result["suspect_reasons"]))])
         return ok([payload])
 
 
-def trajectory_table(records: list[dict], poses: dict, step: int) -> tuple[pa.Table, list]:
-    """One row per 15-fps frame. Frames not reconstructed (subsampled) are interpolated
-    between registered neighbours at most ``step`` apart; anything else is a gap."""
+def _rounded(value):
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return round(value, 3) if isinstance(value, float) else value
+
+
+def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmParams,
+               started: float) -> dict:
+    """Try ``rungs`` in turn on the clip's frames until one gives a model that registers
+    ``min_registered`` of its frames and is not suspect. Returns ``attempts`` (one per rung
+    tried: ``rung``, ``outcome`` ok / suspect / failed / error / timeout, ``detail``,
+    frame counts, focal calibration, ``cpu_s``) and ``chosen``: that rung's result or, when
+    none was sound, the suspect one registering the largest share of its frames (kept for
+    review as a dropped row), else None. ``corrupt``: the video could not be decoded.
+    The clip's ``timeout_s`` is shared: each rung gets what the ones before left. A rung
+    that runs out of time ends the ladder with nothing chosen (a ``timeout`` failure, not
+    an earlier rung's suspect result): the time limit decides whether a row is computed,
+    never which result it holds, so it stays out of the item key."""
+    attempts, candidates = [], []
+    for rung in rungs:
+        preset = PRESETS[rung]
+        attempt = {"rung": rung}
+        attempts.append(attempt)
+        try:
+            image_dir = frames.images(preset.max_height)
+        except CorruptVideo as exc:
+            return {"corrupt": str(exc), "attempts": attempts, "chosen": None}
+        selected = frames.select(preset)
+        attempt["reconstructed"] = len(selected)
+        remaining = params.timeout_s - (time.perf_counter() - started)
+        if len(selected) < 3:
+            attempt.update(outcome="failed", detail=f"only {len(selected)} frames decoded")
+            break  # every rung sees the same frames
+        if remaining <= 0:
+            attempt.update(outcome="timeout", detail="no time left")
+            return {"attempts": attempts, "chosen": None}
+        cpu0 = _children_cpu_s()
+        names = [frames.records[k]["name"] for k in selected]
+        try:
+            result = reconstruct_images(image_dir, scratch / f"colmap-{rung}", preset, params.threads,
+                                        remaining, names, len(frames.records) / len(selected))
+        except TimeoutError as exc:
+            attempt.update(outcome="timeout", detail=str(exc), cpu_s=_children_cpu_s() - cpu0)
+            return {"attempts": attempts, "chosen": None}  # the clip's time is spent
+        except RuntimeError as exc:
+            attempt.update(outcome="error", detail=str(exc), cpu_s=_children_cpu_s() - cpu0)
+            continue
+        attempt["cpu_s"] = _children_cpu_s() - cpu0
+        registered = len(result.get("poses", {}))
+        attempt.update(registered=registered, mapper=result["mapper"], matcher=result.get("matcher"),
+                       focal_calibration=result.get("focal_calibration"))
+        if result.get("fixed_intrinsics"):
+            attempt["fixed_intrinsics"] = result["fixed_intrinsics"]
+        if not result["models"] or registered / len(selected) < params.min_registered:
+            what = "no model" if not result["models"] else f"only {registered} of {len(selected)} frames registered"
+            attempt.update(outcome="failed", detail=f"{what} after {result['round']} round(s) ({result['mapper']})")
+            continue
+        candidate = {"rung": rung, "selected": selected, "result": result}
+        if result["suspect_reasons"]:
+            attempt.update(outcome="suspect", detail="; ".join(result["suspect_reasons"]))
+            candidates.append(candidate)
+            continue
+        attempt.update(outcome="ok", detail=f"{registered} of {len(selected)} frames registered")
+        return {"attempts": attempts, "chosen": candidate}
+    best = max(candidates, key=lambda c: len(c["result"]["poses"]) / len(c["selected"]), default=None)
+    return {"attempts": attempts, "chosen": best}
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's finished children (the COLMAP child processes)."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def trajectory_table(records: list[dict], poses: dict, step: int | None = None) -> tuple[pa.Table, list]:
+    """One row per 15-fps frame. A frame not reconstructed (``written`` false: left out by
+    the stride or the keyframe choice) is interpolated between its registered neighbours
+    when no reconstructed frame between them failed to register (and, given ``step``,
+    they are at most that far apart); anything else is a gap."""
     known = [(r, poses[r["name"]]) for r in records if r["written"] and r["name"] in poses]
     t_known = np.array([r["t"] for r, _ in known])
     centers, q_c2w = camera_from_colmap(np.array([p["qvec"] for _, p in known]),
                                         np.array([p["tvec"] for _, p in known]))
     index_known = np.array([r["frame"] for r, _ in known])
+    index_written = np.array([r["frame"] for r in records if r["written"]])
     rows, gaps, gap_start = [], [], None
     for r in records:
         pos = np.searchsorted(index_known, r["frame"])
         exact = pos < len(index_known) and index_known[pos] == r["frame"]
-        inside = 0 < pos < len(index_known) and index_known[pos] - index_known[pos - 1] <= step
+        inside = False
+        if 0 < pos < len(index_known):
+            before, after = index_known[pos - 1], index_known[pos]
+            # reconstructed frames strictly between the two: any of them is unregistered
+            between = np.searchsorted(index_written, after) - np.searchsorted(index_written, before, side="right")
+            inside = between == 0 and (step is None or after - before <= step)
         if exact or inside:
             if exact:
                 c, q = centers[pos], q_c2w[pos]

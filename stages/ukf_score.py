@@ -19,6 +19,7 @@ from pipeline.stage import Context, Result, Stage, fail, ok
 from poses import FPS
 from poses.io import read_trajectory_table, write_path_table
 from poses.path import grid_segment
+from quality.observability import MEASURES as OBSERVABILITY_MEASURES
 from quality.rules import ScoreParams, measure_path
 
 
@@ -29,7 +30,8 @@ class UkfScore(Stage):
     Params = ScoreParams
     libraries = ("filterpy",)
     carry = ("video_id", "title", "video_path", "width", "height", "clip_id", "start_s",
-             "duration_s", "preset", "registered_fraction", "reproj_error", "focal_px")
+             "duration_s", "preset", "registered_fraction", "reproj_error", "focal_px",
+             *OBSERVABILITY_MEASURES)  # parallax numbers, for ukf-threshold's observability rule
     columns = {
         "segment_start": pa.int32(), "segment_frames": pa.int32(), "segment_duration_s": pa.float64(),
         "segment_path": pa.string(), "segment_sha256": pa.string(), "static": pa.bool_(),

@@ -80,12 +80,16 @@ def test_a_static_clip_is_a_failed_row_not_a_path(tmp_path):
                 out.mux(packet)
         for packet in stream.encode():
             out.mux(packet)
-    rows = run_sfm(tmp_path, [video])
+    # the two cheap rungs (the whole ladder would also try dense and paper: minutes here)
+    rows = run_sfm(tmp_path, [video], ladder=["keyframes", "fast"])
     assert len(rows) == 1
     [row] = rows
     assert row["status"] == "failed" and row["error_class"] == "NoReconstruction"
     assert "static.mp4" in row["clip_id"] or "static" in row["error_message"]
     assert row["trajectory_path"] is None
+    # the failed row still says what each rung tried
+    assert [a["rung"] for a in json.loads(row["rung_attempts"])] == ["keyframes", "fast"]
+    assert all(a["outcome"] == "failed" for a in json.loads(row["rung_attempts"]))
 
 
 def test_wall_time_limit_becomes_a_timeout_row(tmp_path, flight):

@@ -1,0 +1,140 @@
+"""The sfm stage's frame choice and escalation: decoding at the size SfM uses, keyframes by
+overlap, the focal-length sweep, the ladder of rungs, and its place in the item key."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.config import RunConfig, build_params
+from pipeline.runner import Pipeline
+from poses.video import frame_to_array, iter_frames_at
+from stages import default_stages
+from stages.sfm import (OVERLAP_BOUNDS, PRESETS, SfmParams, focal_from_fundamentals,
+                        select_keyframes, trajectory_table)
+from tests.conftest import shared
+
+
+# -- decoding ----------------------------------------------------------------------------
+def test_decoding_at_sfm_size_matches_full_decode_then_resize():
+    video = shared("real_drone", "shaky_hills.mp4")  # 1280x720 H.264 with B-frames, 29.97 fps
+    ticks = np.arange(0.0, 4.0, 1 / 15)
+    full = [(t, frame.to_ndarray(format="bgr24"), frame_to_array(frame, 360))
+            for _, t, frame, _ in iter_frames_at(video, ticks, hold_last=False)]
+    assert len(full) == len(ticks)
+    for _, image, scaled in full:
+        reference = cv2.resize(image, (640, 360), interpolation=cv2.INTER_AREA)
+        assert scaled.shape == reference.shape == (360, 640, 3)
+        diff = np.abs(scaled.astype(int) - reference.astype(int))
+        # one swscale call (YUV scaled, then converted) against RGB first, then resized:
+        # the same picture up to rounding and chroma siting
+        assert diff.mean() < 1.5 and np.percentile(diff, 99.9) <= 8, (diff.mean(), np.percentile(diff, 99.9))
+    # skipping the frames no tick needs gives exactly the frames of the full decode
+    skipped = [(t, frame_to_array(frame, 360))
+               for _, t, frame, _ in iter_frames_at(video, ticks, hold_last=False, skip_unneeded=True)]
+    assert [t for t, _ in skipped] == [t for t, _, _ in full]
+    assert all(np.array_equal(a, b) for (_, a), (_, _, b) in zip(skipped, full))
+
+
+# -- keyframes -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def stress_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("stress")
+
+
+def grey_ticks(video, seconds):
+    ticks = np.arange(0.0, seconds - 1e-6, 1 / 15)
+    return [frame_to_array(frame, 360, "gray") for _, _, frame, _ in iter_frames_at(video, ticks, hold_last=False)]
+
+
+def test_keyframes_follow_overlap_more_on_a_fast_pan_than_on_a_slow_forward_flight(stress_dir):
+    from sim.stress import render_stress_clip
+
+    kept = {}
+    for kind in ("pan120", "forward5"):
+        clip = render_stress_clip(kind, stress_dir, seconds=5.0, fps=15, size=(180, 320))
+        frames = grey_ticks(clip.video, clip.seconds)
+        keys, overlaps = select_keyframes(frames)
+        assert keys[0] == 0 and keys[-1] == len(frames) - 1 and keys == sorted(set(keys))
+        assert len(overlaps) == len(keys) - 1
+        for o in overlaps:  # every pair kept further apart than one step is within bounds
+            if o["gap"] > 1:
+                assert o["survival"] >= OVERLAP_BOUNDS.min_survival and o["flow"] <= OVERLAP_BOUNDS.max_flow, o
+                assert o["rotation_deg"] <= OVERLAP_BOUNDS.max_rotation_deg, o
+        kept[kind] = len(keys) / len(frames)
+    stride = 1 / PRESETS["fast"].step_for(75)  # what fast's fixed stride keeps of these 75 frames
+    # 120°/s is 8° per 15-fps step: nearly every frame; 5 m/s ahead: the gap bound decides
+    assert kept["pan120"] > 0.9 and kept["forward5"] < 0.25 < stride, (kept, stride)
+
+
+def test_trajectory_table_interpolates_across_uneven_keyframe_gaps():
+    records = [{"frame": k, "t": k / 15, "video_frame": k, "name": f"{k:05d}.jpg",
+                "written": k in (0, 1, 5, 6, 11, 12)} for k in range(13)]
+    # keyframes 0 1 5 6 11 12; 6 did not register: 7..10 (and 6) are a gap, 2..4 interpolated
+    poses = {f"{k:05d}.jpg": {"qvec": [1, 0, 0, 0], "tvec": [-float(k), 0, 0]} for k in (0, 1, 5, 11, 12)}
+    table, gaps = trajectory_table(records, poses)
+    rows = table.to_pylist()
+    assert [r["interpolated"] for r in rows] == [k in (2, 3, 4) for k in range(13)]
+    assert rows[3]["cx"] == pytest.approx(3.0)
+    assert gaps == [[6, 11]]
+
+
+# -- focal length ------------------------------------------------------------------------
+def fundamental(K, R, t):
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ tx @ R @ Kinv
+    return F / np.linalg.norm(F)
+
+
+def test_focal_sweep_finds_the_focal_length_where_the_motion_shows_it_and_abstains_elsewhere():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    width, height, focal = 640, 360, 213.0  # an FPV lens, far from the 0.7 × width prior
+    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    general = [fundamental(K, Rotation.from_rotvec(rng.normal(0, 0.15, 3)).as_matrix(), rng.normal(0, 1, 3))
+               for _ in range(30)]
+    found = focal_from_fundamentals(general, width, height)
+    assert found["sharp"] and found["estimate_px"] == pytest.approx(focal, rel=0.06), found
+    # straight ahead without turning: every focal length explains the pairs
+    forward = [fundamental(K, np.eye(3), np.array([0.01, 0.0, 1.0]) + rng.normal(0, 0.01, 3)) for _ in range(30)]
+    assert not focal_from_fundamentals(forward, width, height)["sharp"]
+    assert focal_from_fundamentals(general[:5], width, height)["estimate_px"] is None  # too few pairs
+
+
+# -- the ladder ----------------------------------------------------------------------------
+def test_ladder_and_preset_are_in_the_item_key_threads_are_not(tmp_path):
+    def key(**sfm):
+        pipe = Pipeline(default_stages(), RunConfig(workdir=str(tmp_path / "w"), stages={"sfm": sfm}))
+        return pipe.keyer(pipe.by_name["sfm"]).key("0" * 64)
+
+    default = key()
+    assert key(threads=4, timeout_s=60.0) == default
+    assert key(ladder=["keyframes", "fast", "dense", "paper"]) == default
+    others = {key(ladder=["fast", "paper"]), key(ladder=["keyframes", "paper"]), key(preset="fast"),
+              key(preset="paper")}
+    assert len(others) == 4 and default not in others
+    with pytest.raises(ValueError, match="ladder"):
+        build_params(SfmParams, {"ladder": []}, "sfm")
+    with pytest.raises(ValueError, match="ladder"):
+        build_params(SfmParams, {"ladder": ["fast", "slow"]}, "sfm")
+
+
+def test_a_pan_the_fixed_stride_loses_escalates_to_keyframes_and_records_the_rung(tmp_path):
+    from sim.stress import render_stress_clip
+
+    # 120°/s for 8 s: fast's stride of 4 makes 32° steps (its model comes out suspect);
+    # keyframes by overlap keep every 8° step
+    clip = render_stress_clip("pan120", tmp_path / "clips", seconds=8.0, fps=15, size=(180, 320))
+    config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(clip.video)], workers=1,
+                       stages={"sfm": {"threads": 1, "ladder": ["fast", "keyframes"]}})
+    pipe = Pipeline(default_stages(), config)
+    pipe.run(until="sfm", progress=False, log=lambda *a: None)
+    [row] = pipe.current_view("sfm").to_pylist()
+    attempts = json.loads(row["rung_attempts"])
+    assert [a["rung"] for a in attempts] == ["fast", "keyframes"], attempts
+    assert attempts[0]["outcome"] in ("failed", "suspect") and attempts[1]["outcome"] == "ok", attempts
+    assert row["status"] == "ok" and row["sfm_rung"] == "keyframes" and row["preset"] == "ladder"
+    assert row["reconstructed"] == attempts[1]["reconstructed"] > 100
+    assert set(json.loads(row["timings"])["rung_cpu_s"]) == {"fast", "keyframes"}
