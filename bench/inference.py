@@ -1,7 +1,8 @@
 """DVGFormer inference cost on CPU: the KV cache against full re-computation, and the
 frozen backbones per image. Writes bench/results/inference.json.
 
-- ``generate_10s_*``: a whole 10-s path (30 frames × 6 transformer calls) with the full
+- ``generate_10s_*``: a whole 10-s path (30 frames × 5 transformer calls: one prefill of pose,
+  image tokens and ``<BoA>``, then 4 single motion tokens) with the full
   config (12 layers, 384-d; random weights: the cost does not depend on them), features
   given, batch 1 — target: < 2 s of wall with the cache.
 - ``step_at_*``: one decoding call (the next motion token) when the context holds
@@ -9,7 +10,7 @@ frozen backbones per image. Writes bench/results/inference.json.
   whole sequence (up to 2 + 30 × 52 = 1562 tokens) runs again. Target: ≥ 10× at 10 s.
   ``--full-reference`` also times the whole 10-s path without the cache (minutes on 2
   cores); otherwise its total is the sum of the measured per-call costs, interpolated
-  over the 180 calls.
+  over the 150 calls.
 - ``backbones_per_image_s``: DINOv2-S/14 with registers and Depth-Anything-V2-Small at
   168×294 (the real architectures; random weights unless ``--pretrained``).
 """
@@ -106,10 +107,11 @@ def main() -> int:
             result[f"step_at_{frames}_frames"] = {"tokens": n + 1, "cached_s": round(with_cache, 5),
                                                   "recompute_s": round(without, 4),
                                                   "speedup": round(without / with_cache, 1)}
-        # the path without the cache: 180 calls at growing lengths, interpolated from the samples
+        # the path without the cache: 5 calls per frame (train.infer.DVGFormerDecoder.step) at growing
+        # lengths, interpolated from the samples
         xs = np.array(sorted(steps))
         per_call = np.interp(np.arange(1, 31), xs, [steps[x][1] for x in xs])
-        result["generate_10s_recompute_estimated_s"] = round(float(per_call.sum() * 6), 2)
+        result["generate_10s_recompute_estimated_s"] = round(float(per_call.sum() * config.motions_per_frame), 2)
         if args.full_reference:
             result["generate_10s_recompute_s"] = round(
                 wall(lambda: generate(model, norm, features, 30, noise, use_cache=False), 1), 2)
