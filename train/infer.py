@@ -36,6 +36,56 @@ CHUNK_STEP = 15
 """Frames dropped from the context when it is full (release: chunk 30, step 15)."""
 
 
+def _buffer_layer():
+    from transformers.cache_utils import DynamicLayer
+
+    class BufferLayer(DynamicLayer):
+        """A ``DynamicLayer`` whose keys and values are views of a buffer that grows by
+        doubling: an update writes the new tokens in place. ``DynamicLayer`` concatenates
+        the whole cache on every call — at 10 s of context that copy was more than half of
+        a decoding call's CPU time."""
+
+        def lazy_initialization(self, key_states, value_states):
+            super().lazy_initialization(key_states, value_states)
+            self.length = 0
+            self._k = self._v = None
+
+        def update(self, key_states, value_states, *args, **kwargs):
+            if not self.is_initialized:
+                self.lazy_initialization(key_states, value_states)
+            n = self.length + key_states.shape[-2]
+            if self._k is None or n > self._k.shape[-2]:
+                B, H, _, D = key_states.shape
+                size = max(n, 2 * (0 if self._k is None else self._k.shape[-2]), 64)
+                k, v = key_states.new_empty(B, H, size, D), value_states.new_empty(B, H, size, D)
+                if self.length:
+                    k[..., :self.length, :] = self._k[..., :self.length, :]
+                    v[..., :self.length, :] = self._v[..., :self.length, :]
+                self._k, self._v = k, v
+            self._k[..., self.length:n, :] = key_states
+            self._v[..., self.length:n, :] = value_states
+            self.length = n
+            self.keys, self.values = self._k[..., :n, :], self._v[..., :n, :]
+            return self.keys, self.values
+
+        def crop(self, tokens_to_remove: int) -> None:
+            super().crop(tokens_to_remove)
+            if self.is_initialized and self._k is not None:
+                self.length = self.keys.shape[-2]
+
+    return BufferLayer
+
+
+def new_cache():
+    """An empty KV cache for ``DVGFormer.run`` (one ``BufferLayer`` per GPT-2 block)."""
+    from transformers.cache_utils import Cache
+
+    return Cache(layer_class_to_replicate=_BUFFER_LAYER)
+
+
+_BUFFER_LAYER = _buffer_layer()
+
+
 class DVGFormerDecoder:
     """The decoding state of B paths of one DVGFormer: frames so far, the KV cache (or the
     token history when decoding without it), the chunk's first frame."""
@@ -55,7 +105,8 @@ class DVGFormerDecoder:
     def _feed(self, x: torch.Tensor) -> torch.Tensor:
         """Feed new tokens; the motion predicted by the last one (B, 6)."""
         if self.use_cache:
-            hidden, self.cache = self.model.run(x, self.cache, use_cache=True)
+            hidden, self.cache = self.model.run(x, self.cache if self.cache is not None else new_cache(),
+                                                use_cache=True)
         else:
             self.tokens = x if self.tokens is None else torch.cat([self.tokens, x], 1)
             hidden, _ = self.model.run(self.tokens)
@@ -77,7 +128,7 @@ class DVGFormerDecoder:
                        m.frame_tokens(pose, stack("dino"), stack("depth"), stack("motion")).flatten(1, 2)], 1)
         self.cache, self.tokens, self.pending = None, None, None
         if self.use_cache:
-            _, self.cache = m.run(x, None, use_cache=True)
+            _, self.cache = m.run(x, new_cache(), use_cache=True)
         else:
             self.tokens = x
         self.rebuilds += 1
