@@ -71,7 +71,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 # _quantiles: the export's own quantile summary, so the two stats.json agree exactly
-from manifests.dataset import EXPORT_VERSION, FRAME_SCHEMA, MOTION_COLUMNS, _quantiles, dataset_statistics
+from manifests.dataset import EXPORT_VERSION, FRAME_SCHEMA, MOTION_COLUMNS, _quantiles, dataset_statistics, publish_export
 from manifests.hashing import sha256_json
 from manifests.store import atomic_write_bytes
 from poses import FPS
@@ -446,25 +446,6 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
-def _publish(tmp: Path, workdir: Path, version: str) -> Path:
-    """Rename the finished export into ``.datasets/<version>`` and switch ``W/dataset`` to
-    it by one rename (as ``manifests.dataset.export_dataset``)."""
-    store, link = workdir / ".datasets", workdir / "dataset"
-    final = store / version
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    if link.exists() and not link.is_symlink():  # a folder from before exports were linked
-        os.replace(link, store / f"legacy-{uuid.uuid4().hex[:8]}")
-    new_link = workdir / f".dataset-link-{uuid.uuid4().hex[:8]}"
-    os.symlink(Path(".datasets") / version, new_link)
-    os.replace(new_link, link)  # the one step that switches readers to the new export
-    for old in store.iterdir():
-        if old.name != version:
-            shutil.rmtree(old, ignore_errors=True)
-    return link
-
-
 def import_release(h5_path: str | Path, workdir: str | Path, limit: int | None = None,
                    poses: str = "smoothed", log=print) -> dict:
     """Import the release's HDF5 into ``workdir/dataset``; returns a summary (counts,
@@ -557,7 +538,7 @@ def import_release(h5_path: str | Path, workdir: str | Path, limit: int | None =
         atomic_write_bytes(tmp / "VERSION", (version + "\n").encode())
         # outside the versioned folder too: a later export in W replaces .datasets/<version>
         atomic_write_bytes(workdir / "release-sources.txt", sources.encode())
-        _publish(tmp, workdir, version)
+        publish_export(tmp, workdir, version)
         shutil.rmtree(workdir / ".release-import", ignore_errors=True)  # its files live on as hard links
         log(f"dataset: {trajectories.num_rows} trajectories of {len(youtube_ids)} videos, {stats['hours']:.3f} h, "
             f"{errors} problem(s) → {link} (images missing: sources in {workdir / 'release-sources.txt'})")

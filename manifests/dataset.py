@@ -109,6 +109,16 @@ def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path:
     atomic_write_bytes(tmp / "stats.json", json.dumps(stats, indent=1).encode())
     atomic_write_bytes(tmp / "items.json", json.dumps({"normalize_items": items}).encode())
     atomic_write_bytes(tmp / "VERSION", (version + "\n").encode())
+    publish_export(tmp, workdir, version)
+    log(f"dataset: {len(records)} trajectories, {stats['hours']:.3f} h → {link}")
+    return link
+
+
+def publish_export(tmp: Path, workdir: Path, version: str) -> Path:
+    """Rename a finished export folder ``tmp`` (inside ``WORKDIR/.datasets``) to
+    ``.datasets/<version>`` and switch the ``WORKDIR/dataset`` link to it by one rename;
+    older versions are removed. Returns the link."""
+    link, store = workdir / "dataset", workdir / ".datasets"
     final = store / version
     if final.exists():
         shutil.rmtree(final)
@@ -121,7 +131,6 @@ def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path:
     for old in store.iterdir():
         if old.name != version:
             shutil.rmtree(old, ignore_errors=True)
-    log(f"dataset: {len(records)} trajectories, {stats['hours']:.3f} h → {link}")
     return link
 
 
