@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn as nn
 
-from train.model import ImageTokenizer, gpt2, masked_l1
+from train.model import ImageTokenizer, gpt2, loss_mask, masked_l1
 
 
 @dataclass
@@ -116,9 +116,10 @@ class RT1Baseline(nn.Module):
         dino, depth, valid = self.histories(batch, frames)
         pred = self.predict(dino, depth, valid).reshape(B, K, self.config.motions_per_frame, -1)
         b = torch.arange(B, device=frames.device)[:, None].expand_as(frames)
-        return masked_l1(pred, batch["motion"][b, frames], batch["motion_mask"][b, frames])
+        mask = loss_mask(batch, self.config.motion_dim)[b, frames]  # (B, K, 5, 6): as DVGFormer's
+        return masked_l1(pred, batch["motion"][b, frames], mask)
 
     def count_targets(self, batch: dict) -> torch.Tensor:
         frames = batch["targets"]
         b = torch.arange(frames.shape[0], device=frames.device)[:, None].expand_as(frames)
-        return batch["motion_mask"][b, frames].sum() * self.config.motion_dim
+        return loss_mask(batch, self.config.motion_dim)[b, frames].sum()

@@ -15,6 +15,12 @@ numbers as one uninterrupted process.
 
 Augmentation: the horizontal flip of ``poses.path.flip_horizontal`` on poses and
 motions, with the feature of the mirrored image (the feature cache holds both).
+
+Loss mask: ``loss_mask`` (B, T, 5, 6) says which motion *components* count in the L1.
+Padding counts nowhere (as ``motion_mask``); on a trajectory whose manifest row says
+``translation_observable = false`` (a pan or hover kept by ukf-threshold's
+``unobservable = "mark"``: rotations sound, positions SfM could not know) the translation
+components ``vx vy vz`` do not count and the rotation ones ``wx wy wz`` do.
 """
 from __future__ import annotations
 
@@ -24,6 +30,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
@@ -35,6 +42,10 @@ from poses.quaternion import qconj, qmul, to_matrix
 FPV_CODES = {False: 0, True: 1, None: 2}
 """Drone-type token: 0 non-FPV, 1 FPV, 2 unknown (the manifest's ``fpv`` is null when the
 title does not say FPV)."""
+
+TRANSLATION_COMPONENTS = np.isin(MOTION_COLUMNS, ("vx", "vy", "vz"))
+"""Which of a motion's 6 components are translation (v, camera frame); the rest are the
+rotation ω. A flip only negates components, so this split is the same after it."""
 
 
 @dataclass
@@ -52,6 +63,12 @@ class DataConfig:
     """Share of *videos* held out for validation (all clips of a video on one side)."""
     targets_per_window: int = 8
     """RT-1 baseline: frames per window used as training targets (each is one 2-s context)."""
+    mask_unobservable_translation: bool = True
+    """Leave the translation components (vx vy vz) of trajectories with
+    ``translation_observable = false`` out of the loss, keeping their rotations (ωx ωy ωz).
+    Such rows are pans/hovers kept by ukf-threshold ``unobservable = "mark"``: SfM could not
+    measure their positions, so their velocities are noise. Off: every real motion counts
+    in full, whatever the manifest says (the behaviour before the column existed)."""
 
 
 @dataclass
@@ -127,6 +144,7 @@ class Manifest:
         self.trajectory_id = trajectories["trajectory_id"].to_numpy(zero_copy_only=False)
         self.video_id = trajectories["video_id"].to_numpy(zero_copy_only=False)
         self.fpv = np.array([FPV_CODES[f] for f in trajectories["fpv"].to_pylist()], np.int64)
+        self.translation_observable = self._translation_observable(trajectories)
         first = np.searchsorted(ids, self.trajectory_id)
         self.offset = first.astype(np.int64)
         self.n_frames = (np.searchsorted(ids, self.trajectory_id, side="right") - first).astype(np.int64)
@@ -141,6 +159,17 @@ class Manifest:
         self.image_id = np.full(len(ids), -1, np.int64)
         self.image_id[has_image] = np.arange(has_image.sum())
         self.n_images = -(-self.n_frames // 5)
+
+    def _translation_observable(self, trajectories: pa.Table) -> np.ndarray:
+        """(N,) bool: false only where the manifest says ``translation_observable = false``;
+        null, true or no column (synthetic, release, older exports) mean usable."""
+        if "translation_observable" not in trajectories.column_names:
+            return np.ones(trajectories.num_rows, bool)
+        column = trajectories["translation_observable"]
+        if not (pa.types.is_boolean(column.type) or pa.types.is_null(column.type)):
+            raise ValueError(f"{self.dir / 'trajectories.parquet'}: column translation_observable is "
+                             f"{column.type}, expected bool (true, false or null)")
+        return pc.fill_null(column.cast(pa.bool_()), True).to_numpy(zero_copy_only=False).astype(bool)
 
     def __len__(self) -> int:
         return len(self.trajectory_id)
@@ -168,6 +197,11 @@ class WindowDataset:
             self.window_traj = np.repeat(trajectories, counts)
             self.window_start = (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)) * config.frames
         self.videos = sorted(set(manifest.video_id[trajectories]))
+        # trajectories of this split whose row says translation_observable = false, and of
+        # those the ones whose translation loss is masked (all of them, or none when off)
+        self.unobservable_trajectories = int((~manifest.translation_observable[trajectories]).sum())
+        self.translation_masked_trajectories = (self.unobservable_trajectories
+                                                if config.mask_unobservable_translation else 0)
 
     def __len__(self) -> int:
         return len(self.window_traj)
@@ -218,6 +252,11 @@ class WindowDataset:
         motion = np.concatenate([np.where(f3, fv, v), np.where(f3, fw, w)], -1)
 
         motion = np.where(motion_mask[..., None], self.norm.normalise_motions(np.nan_to_num(motion)), 0.0)
+        # which components count in the L1: real motions only, and no translation where SfM
+        # could not observe it (the flip above only negated components: the split still holds)
+        translation_counts = m.translation_observable[traj] | (not c.mask_unobservable_translation)  # (B,)
+        counted = ~TRANSLATION_COMPONENTS[None] | translation_counts[:, None]  # (B, 6)
+        loss_mask = motion_mask[..., None] & counted[:, None]  # (B, T·K, 6)
         pose = np.where(frame_mask[..., None], self.norm.pose_tokens(positions, quats), 0.0)
         image_id = np.where(frame_mask, m.image_id[image_row], -1)
 
@@ -230,6 +269,7 @@ class WindowDataset:
             "pose": torch.from_numpy(pose.astype(np.float32)),                       # (B, T, 7)
             "motion": torch.from_numpy(motion.reshape(B, T, K, 6).astype(np.float32)),  # (B, T, 5, 6)
             "motion_mask": torch.from_numpy(motion_mask.reshape(B, T, K)),          # (B, T, 5)
+            "loss_mask": torch.from_numpy(loss_mask.reshape(B, T, K, 6)),            # (B, T, 5, 6)
             "frame_mask": torch.from_numpy(frame_mask),                              # (B, T)
             "fpv": torch.from_numpy(m.fpv[traj]),                                    # (B,)
             "noise": torch.from_numpy(np.asarray(random["noise"], np.float32)),     # (B, d)

@@ -21,8 +21,9 @@ The sequence the GPT-2 backbone reads, for T ≤ 30 frames at 3 fps::
 - Positions: frame-level (30 × 192) and sub-frame-level (52 × 192) embeddings, interleaved
   (even channels frame, odd channels sub-frame) to 384 and added to the tokens; the two
   prefix tokens have their own learned embeddings. GPT-2's ``wpe`` is zeroed and frozen.
-- Loss: L1 on the normalised motions, averaged over the *real* motions only (the release
-  averaged over padding too).
+- Loss: L1 on the normalised motions, averaged over the motion components that count
+  (``batch["loss_mask"]``): real motions only (the release averaged over padding too), and
+  no translation on trajectories whose translation SfM could not observe (``train.data``).
 
 The frozen backbones are not part of this module: their pooled outputs come cached
 (``train.features``). Everything here is trained.
@@ -201,8 +202,9 @@ class DVGFormer(nn.Module):
     def forward(self, batch: dict) -> dict:
         """Teacher-forced predictions and the masked L1.
 
-        Returns ``pred`` (B, T, 5, 6), ``err_sum`` (Σ |pred − target| over real motions and
-        their 6 channels), ``count`` (real motions × 6) and ``loss`` = err_sum / count."""
+        Returns ``pred`` (B, T, 5, 6), ``err_sum`` (Σ |pred − target| over the components
+        that count: ``loss_mask``), ``count`` (how many components count: real motions × 6
+        less the masked translations) and ``loss`` = err_sum / count."""
         c = self.config
         B, T = batch["pose"].shape[:2]
         frames = self.frame_tokens(batch["pose"], batch["dino"], batch["depth"], batch["motion"])
@@ -211,18 +213,30 @@ class DVGFormer(nn.Module):
         hidden = hidden[:, PREFIX:].reshape(B, T, c.tokens_per_frame, -1)
         # <BoA> predicts a^0, a^k predicts a^{k+1}: the 5 outputs before the last token
         pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame]).float()
-        return masked_l1(pred, batch["motion"], batch["motion_mask"])
+        return masked_l1(pred, batch["motion"], loss_mask(batch, c.motion_dim))
 
     def count_targets(self, batch: dict) -> torch.Tensor:
         """What ``forward``'s ``count`` will be, without running it (loss normalisation
         across accumulation steps and processes)."""
-        return batch["motion_mask"].sum() * self.config.motion_dim
+        return loss_mask(batch, self.config.motion_dim).sum()
+
+
+def loss_mask(batch: dict, motion_dim: int) -> torch.Tensor:
+    """(…, 5, motion_dim) bool: which motion components count in the loss. A batch from
+    ``train.data`` carries it (``loss_mask``: padding and unobservable translation out); one
+    without it (built by hand) counts every component of its real motions."""
+    if "loss_mask" in batch:
+        return batch["loss_mask"]
+    mask = batch["motion_mask"]
+    return mask[..., None].expand(*mask.shape, motion_dim)
 
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> dict:
-    """L1 over the real motions only: padding adds nothing to the sum or the count."""
-    err = (pred - target.float()).abs() * mask[..., None]
-    err_sum, count = err.sum(), mask.sum() * pred.shape[-1]
+    """L1 over the components ``mask`` (shaped like ``pred``) lets count: the others (padding,
+    unobservable translation) add nothing to the sum or the count, whatever their target
+    holds (``where``, not a product, so that even a NaN target stays out)."""
+    err = torch.where(mask, (pred - target.float()).abs(), 0.0)
+    err_sum, count = err.sum(), mask.sum()
     return {"pred": pred, "err_sum": err_sum, "count": count, "loss": err_sum / count.clamp_min(1)}
 
 

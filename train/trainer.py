@@ -304,10 +304,18 @@ class Trainer:
                      f"{len(self.train_set)} train / {len(self.val_set)} val windows "
                      f"({len(self.train_set.videos)} / {len(self.val_set.videos)} videos); "
                      f"{self.total_steps} steps of {per_step * self.world} windows; device {self.device}, "
-                     f"{self.world} process(es)")
+                     f"{self.world} process(es); translation loss masked on "
+                     f"{self.train_set.translation_masked_trajectories} training trajectories "
+                     "(translation_observable = false: rotations only)")
+            if self.train_set.unobservable_trajectories and not cfg.data.mask_unobservable_translation:
+                self.log(f"data.mask_unobservable_translation is off: the translation of "
+                         f"{self.train_set.unobservable_trajectories} training trajectories with "
+                         "translation_observable = false is trained as if SfM had measured it")
 
     def _check_same_config(self, saved: dict) -> None:
         now = self.config.to_dict()
+        # checkpoints from before the translation mask trained every translation
+        saved = {**saved, "data": {"mask_unobservable_translation": False, **(saved.get("data") or {})}}
         diff = sorted(k for k in set(now) | set(saved) if k not in RUN_ONLY and now.get(k) != saved.get(k))
         if diff:
             raise ValueError(f"--resume with a different config ({', '.join(diff)}): an exact resume needs the "
