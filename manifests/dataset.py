@@ -59,6 +59,7 @@ TRAJECTORY_COLUMNS = [
     "num_frames", "num_images", "scale", "ukf_score", "max_speed_ratio", "fpv", "preset",
     "registered_fraction", "reproj_error", "focal_px", "width", "height",
     "source",  # optional: "synthetic" for `pipeline synth` flights; rows without it still export
+    "sfm_rung",  # optional: the ladder rung whose reconstruction this is (preset "ladder")
     # optional (older rows lack them; null = not measured): can SfM's translation be trusted?
     # (quality.observability; false only under ukf-threshold's unobservable = "mark")
     *OBSERVABILITY_COLUMNS,

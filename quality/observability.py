@@ -188,11 +188,12 @@ def observability(centers: np.ndarray, points: np.ndarray, track_point: np.ndarr
 
 def observable_verdict(measured: dict, min_derotated_parallax_deg: float = MIN_DEROTATED_PARALLAX_DEG) -> bool | None:
     """The verdict from a row's numbers (``observability``'s, or a manifest row's): None
-    when they are missing (a model made before they existed: unknown, not judged); a NaN
-    (no frame pair shared enough points) is unobservable."""
+    when all are missing (a model made before they existed: unknown, not judged); a NaN,
+    or a missing parallax beside other numbers that were measured (a row stores NaN as
+    null: no frame pair shared enough points), is unobservable."""
     value = measured.get("derotated_parallax_p90_deg")
     if value is None:
-        return None
+        return False if any(measured.get(c) is not None for c in MEASURES) else None
     return bool(np.isfinite(value) and value >= min_derotated_parallax_deg)
 
 

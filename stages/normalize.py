@@ -83,10 +83,10 @@ def normalized_path(centers: np.ndarray, quats: np.ndarray, scale: float):
 class Normalize(Stage):
     name = "normalize"
     upstream = "ukf-threshold"
-    code_version = "3"
+    code_version = "4"
     Params = NormalizeParams
     libraries = ("opencv-python-headless", "av")
-    carry = ("video_id", "clip_id", "width", "height", "preset", "registered_fraction",
+    carry = ("video_id", "clip_id", "width", "height", "preset", "sfm_rung", "registered_fraction",
              "reproj_error", "focal_px", "scale", "max_speed_ratio", "ukf_score",
              # ukf-threshold's verdict (false: positions unreliable, rotations kept) and the numbers behind it
              "translation_observable", *OBSERVABILITY_MEASURES)

@@ -50,7 +50,7 @@ from poses.io import trajectory_schema, write_tum
 from poses.path import interpolate
 from poses.quaternion import camera_from_colmap, colmap_from_camera, to_matrix
 from poses.video import CorruptVideo, frame_to_array, iter_frames_at
-from quality import observability
+from quality import consistency, observability
 
 
 @dataclass(frozen=True)
@@ -142,6 +142,10 @@ MAX_REPROJ_ERROR_PX = 2.0
 """Mean reprojection error above this (pixels)."""
 MIN_TRACK_LENGTH = 2.5
 """Mean observations per 3-D point below this."""
+MIN_OBSERVATIONS_PER_FRAME = 30.0
+"""Mean 3-D points seen per registered frame below this: poses held by a handful of points
+(a rendered hover registered 16 frames on 2 points, track length 15). Sound models of the
+stress clips: 120–660."""
 CROSS_CHECK_MIN_REGISTERED = 0.9
 """The other mapper's result replaces a suspect one only if it registers this share of its frames."""
 
@@ -633,6 +637,9 @@ def summarise(rec) -> dict:
             "camera_model": camera.model_name, "camera_params": params,
             "width": camera.width, "height": camera.height,
             "focal_px": float(camera.mean_focal_length()), "poses": poses,
+            "observations_per_frame": rec.compute_num_observations() / max(len(poses), 1),
+            # the model's rotations against each pair of neighbouring frames' own geometry
+            "rotation_disagreement": consistency.reconstruction_rotation_disagreement(rec),
             # parallax and baseline: is the translation of this model observable at all?
             "observability": observability.reconstruction_observability(rec)}
 
@@ -666,6 +673,13 @@ def suspect_reasons(summary: dict) -> list[str]:
         reasons.append(f"mean reprojection error {summary['reproj_error']:.2f} px > {MAX_REPROJ_ERROR_PX}")
     if summary["track_length"] < MIN_TRACK_LENGTH:
         reasons.append(f"mean track length {summary['track_length']:.1f} < {MIN_TRACK_LENGTH}")
+    seen = summary.get("observations_per_frame")
+    if seen is not None and seen < MIN_OBSERVATIONS_PER_FRAME:
+        reasons.append(f"{seen:.1f} 3-D points seen per frame < {MIN_OBSERVATIONS_PER_FRAME:g}")
+    disagreement = (summary.get("rotation_disagreement") or {}).get("median_deg")
+    if disagreement is not None and disagreement > consistency.MAX_ROTATION_DISAGREEMENT_DEG:
+        reasons.append(f"rotations disagree with the frames' two-view geometry by {disagreement:.2f}° "
+                       f"(median over neighbouring pairs) > {consistency.MAX_ROTATION_DISAGREEMENT_DEG}°")
     return reasons
 
 
@@ -700,7 +714,7 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset is code: editing one must re-run the clips it made.
-    code_version = "7-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+    code_version = "8-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
                                        "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
                                        "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS]})[:12]
@@ -721,6 +735,8 @@ class Sfm(Stage):
         # the ladder: which rung's result this row is, and what every rung tried did
         "sfm_rung": pa.string(), "rung_attempts": pa.string(),
         "focal_prior_px": pa.float64(), "focal_estimate_px": pa.float64(),
+        # consistency: 3-D points per frame, rotations against two-view geometry (quality.consistency)
+        "observations_per_frame": pa.float64(), "rotation_disagreement_deg": pa.float64(),
         **observability.row_columns(),  # translation_observable and the numbers behind it
     }
     unversioned = frozenset({"timings", "model_dir", "trajectory_path", "tum_path"})
@@ -778,6 +794,8 @@ class Sfm(Stage):
                    "focal_prior_px": focal.get("prior_px"),
                    "focal_estimate_px": focal.get("estimate_px") if focal.get("used") else None,
                    "camera_params": json.dumps(result["camera_params"]),
+                   "observations_per_frame": result.get("observations_per_frame"),
+                   "rotation_disagreement_deg": _finite((result.get("rotation_disagreement") or {}).get("median_deg")),
                    "suspect_reasons": json.dumps(result["suspect_reasons"]),
                    "cross_check": json.dumps(result.get("cross_check")),
                    "timings": json.dumps(_rounded(timings)),
@@ -790,6 +808,11 @@ class Sfm(Stage):
             # kept for review (annotator, calibration), but not passed on as a good path
             return ok([dropped(payload, "suspect reconstruction: " + "; ".join(result["suspect_reasons"]))])
         return ok([payload])
+
+
+def _finite(value):
+    """A float for a row, None for NaN or missing (no pair to compare: unknown)."""
+    return None if value is None or not math.isfinite(value) else float(value)
 
 
 def _rounded(value):

@@ -26,11 +26,11 @@ from quality.rules import ScoreParams, measure_path
 class UkfScore(Stage):
     name = "ukf-score"
     upstream = "sfm"
-    code_version = "1"
+    code_version = "2"
     Params = ScoreParams
     libraries = ("filterpy",)
     carry = ("video_id", "title", "video_path", "width", "height", "clip_id", "start_s",
-             "duration_s", "preset", "registered_fraction", "reproj_error", "focal_px",
+             "duration_s", "preset", "sfm_rung", "registered_fraction", "reproj_error", "focal_px",
              *OBSERVABILITY_MEASURES)  # parallax numbers, for ukf-threshold's observability rule
     columns = {
         "segment_start": pa.int32(), "segment_frames": pa.int32(), "segment_duration_s": pa.float64(),

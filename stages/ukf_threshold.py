@@ -20,10 +20,10 @@ from quality.rules import RuleParams, apply_rules
 class UkfThreshold(Stage):
     name = "ukf-threshold"
     upstream = "ukf-score"
-    code_version = "4"
+    code_version = "5"
     Params = RuleParams
     carry = ("video_id", "title", "video_path", "width", "height", "clip_id", "start_s",
-             "duration_s", "preset", "registered_fraction", "reproj_error", "focal_px",
+             "duration_s", "preset", "sfm_rung", "registered_fraction", "reproj_error", "focal_px",
              "segment_path", "segment_sha256", "segment_frames", "scale", "max_speed_ratio",
              "ukf_score", *OBSERVABILITY_MEASURES)
     columns = {"drop_rule": pa.string(), "translation_observable": pa.bool_()}

@@ -120,6 +120,9 @@ def test_unobservable_rule_drops_or_marks_and_leaves_unmeasured_paths_alone():
     assert old["verdict"] == "keep" and old["translation_observable"] is None
     assert observable_verdict({}) is None
     assert observable_verdict({"derotated_parallax_p90_deg": float("nan")}) is False
+    # a row keeps NaN as null: other numbers measured (a hover whose frames share too few
+    # points for the de-rotated parallax) is unobservable, not unknown
+    assert observable_verdict({c: None for c in MEASURES} | {"parallax_median_deg": 1.6}) is False
     assert apply_rules(measured_path(**pan), RuleParams(min_derotated_parallax_deg=0.4))["verdict"] == "keep"
     # the other rules still come first: a bad path is dropped for what is wrong with it
     burst = apply_rules({**measured_path(**pan), "max_speed_ratio": 5.0}, RuleParams(unobservable="mark"))
@@ -154,9 +157,16 @@ def test_stress_clip_is_deterministic_and_its_truth_files_round_trip(tmp_path):
     tiny = dict(seconds=1.0, fps=10, size=(48, 80))
     a = render_stress_clip("pan60", tmp_path / "a", seed=3, **tiny)
     b = render_stress_clip("pan60", tmp_path / "b", seed=3, reuse=False, **tiny)
-    assert a.video.read_bytes() == b.video.read_bytes()
     np.testing.assert_array_equal(a.poses.centers, b.poses.centers)
     np.testing.assert_array_equal(a.poses.quats, b.poses.quats)
+    import av
+    def frames(p):
+        with av.open(str(p)) as c:
+            return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
+    fa, fb = frames(a.video), frames(b.video)
+    diff = np.abs(fa.astype(int) - fb.astype(int))
+    assert diff.max() == 0, (diff.max(), (diff > 0).mean(axis=(1, 2, 3)))
+    assert a.video.read_bytes() == b.video.read_bytes()
     other = render_stress_clip("pan60", tmp_path / "a", seed=4, **tiny)
     assert not np.allclose(other.poses.centers, a.poses.centers)
     # the motion is what the kind says: 60°/s of yaw, 3 m/s of drift, frame i at i / fps
@@ -214,6 +224,10 @@ def test_sfm_flags_a_rendered_pan_and_not_a_rendered_forward_flight(tmp_path):
           f"{forward['derotated_parallax_p90_deg']:.2f}°")
     assert pan["translation_observable"] is False
     assert forward["translation_observable"] is True and forward_error["ate_pct"] < 1.0
+    # the consistency checks pass on both sound models (quality.consistency)
+    from quality.consistency import MAX_ROTATION_DISAGREEMENT_DEG
+    for row in (pan, forward):
+        assert row["rotation_disagreement_deg"] < MAX_ROTATION_DISAGREEMENT_DEG and row["observations_per_frame"] >= 30
     verdicts = {r["video_path"]: r for r in pipe.current_view("ukf-threshold").to_pylist()}
     pan_verdict, forward_verdict = (verdicts[str(clips[k].video)] for k in ("pan60", "forward10"))
     assert pan_verdict["status"] == "dropped" and pan_verdict["translation_observable"] is False
@@ -230,3 +244,4 @@ def test_sfm_flags_a_rendered_pan_and_not_a_rendered_forward_flight(tmp_path):
         assert by_video[pan["video_id"]]["translation_observable"] is False
     assert by_video[forward["video_id"]]["translation_observable"] is True
     assert by_video[forward["video_id"]]["derotated_parallax_p90_deg"] == pytest.approx(forward["derotated_parallax_p90_deg"])
+    assert by_video[forward["video_id"]]["sfm_rung"] == forward["sfm_rung"] == "keyframes"
