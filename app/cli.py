@@ -24,6 +24,7 @@ from pipeline.config import (
     params_help,
 )
 from pipeline.lock import LockedError, RunLock, unlock
+from pipeline.worker import joblib_workers_follow_this_process
 from poses import FPS
 
 
@@ -157,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         command = getattr(args, "func", None) or COMMANDS[args.command]
-        return command(args)
+        with joblib_workers_follow_this_process():
+            return command(args)
     except LockedError as exc:
         print(f"pipeline {args.command}: {exc}", file=sys.stderr)
         return 3

@@ -168,3 +168,14 @@ def watch_parent(run_pid: int, interval_s: float = 0.2) -> None:
         os._exit(70)
 
     threading.Thread(target=loop, name="watch-parent", daemon=True).start()
+
+
+def joblib_workers_follow_this_process():
+    """A ``joblib.parallel_config`` under which every ``Parallel`` on loky (joblib's
+    default, used by ``sim`` for scenes and episodes) starts its workers with
+    ``watch_parent`` on this process: a ``kill -9`` of the command leaves no worker
+    finishing a scene nobody will collect. The CLI wraps each command in it; ``sim``
+    itself does not know about it (it may not import ``pipeline``)."""
+    from joblib import parallel_config
+
+    return parallel_config(backend="loky", initializer=watch_parent, initargs=(os.getpid(),))

@@ -140,3 +140,35 @@ def test_pipeline_synth_via_pipeline_sends_rendered_videos_through_every_stage(t
     assert main(args) == 0
     assert (dataset / "VERSION").read_text() == version
     assert [(work / r["video"]).stat().st_mtime_ns for r in records] == mtimes
+
+
+def test_kill_9_of_pipeline_synth_leaves_no_scene_worker(tmp_path):
+    """`pipeline synth --jobs 2` renders scenes in joblib (loky) workers; the CLI starts
+    them watching the command (``pipeline.worker.joblib_workers_follow_this_process``), so
+    a kill -9 of the command mid-scene leaves none of them rendering on."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    import uuid
+    from pathlib import Path
+
+    from tests.test_resume import assert_gone, survivors
+
+    root = Path(__file__).resolve().parents[1]
+    marker = uuid.uuid4().hex
+    env = {**os.environ, "PYTHONPATH": str(root), "DRONEMOTION_TEST_RUN": marker}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "synth", "--flights", "40", "--per-scene", "1",
+                             "--seconds", "10", "--jobs", "2", "--no-progress", "--workdir", str(tmp_path / "w")],
+                            env=env, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    # the command, its two scene workers (and loky's resource tracker) all carry the marker
+    while proc.poll() is None and len(survivors(marker)) < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # inside a scene
+    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+    busy = survivors(marker)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert_gone(marker, f"pipeline synth killed with {len(busy)} processes")
