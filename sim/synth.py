@@ -494,21 +494,28 @@ def video_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir
     return out
 
 
+def _per_scene(fn, plan, config: SynthConfig, workdir: Path, ordered: bool):
+    """``fn(scene_id, flight_indices, config, workdir)`` for each scene of the plan: in
+    this process for one job, else in ``config.jobs`` joblib workers (results in plan
+    order when ``ordered``, else as they finish)."""
+    from joblib import Parallel, delayed
+
+    if config.jobs == 1:
+        return (fn(sid, idx, config, str(workdir)) for sid, idx in plan)
+    return Parallel(n_jobs=config.jobs, return_as="generator" if ordered else "generator_unordered")(
+        delayed(fn)(sid, idx, config, str(workdir)) for sid, idx in plan)
+
+
 def render_flight_videos(workdir: str | Path, config: SynthConfig, progress: bool = True, log=print) -> list[dict]:
     """The same flights as ``synthesize`` draws for this config, rendered as mp4s
     (``W/videos/<name>.mp4``, ``W/synth_truth/<name>.json`` and ``.tum``); one record per flight."""
-    from joblib import Parallel, delayed
     from tqdm import tqdm
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     plan = scene_plan(config)
     started = time.perf_counter()
-    if config.jobs == 1:
-        results = (video_scene(sid, idx, config, str(workdir)) for sid, idx in plan)
-    else:
-        results = Parallel(n_jobs=config.jobs, return_as="generator")(
-            delayed(video_scene)(sid, idx, config, str(workdir)) for sid, idx in plan)
+    results = _per_scene(video_scene, plan, config, workdir, ordered=True)
     flights = []
     with tqdm(total=config.flights, desc="videos", disable=not progress) as bar:
         for chunk in results:
@@ -521,7 +528,6 @@ def render_flight_videos(workdir: str | Path, config: SynthConfig, progress: boo
 
 def synthesize(workdir: str | Path, config: SynthConfig | None = None, progress: bool = True, log=print) -> Path:
     """Render the flights and export ``workdir/dataset``; returns the dataset path."""
-    from joblib import Parallel, delayed
     from tqdm import tqdm
 
     config = config or SynthConfig()
@@ -529,11 +535,7 @@ def synthesize(workdir: str | Path, config: SynthConfig | None = None, progress:
     workdir.mkdir(parents=True, exist_ok=True)
     plan = scene_plan(config)
     started = time.perf_counter()
-    if config.jobs == 1:
-        results = (synth_scene(sid, idx, config, str(workdir)) for sid, idx in plan)
-    else:
-        results = Parallel(n_jobs=config.jobs, return_as="generator_unordered")(
-            delayed(synth_scene)(sid, idx, config, str(workdir)) for sid, idx in plan)
+    results = _per_scene(synth_scene, plan, config, workdir, ordered=False)
     rows = []
     with tqdm(total=config.flights, desc="flights", disable=not progress) as bar:
         for chunk in results:
