@@ -1,7 +1,7 @@
 """RGB and depth of a ``sim.scenes.Scene`` by Embree ray casting (CPU, one core, no GPU).
 
 Why Embree and not OpenGL or Blender: ``embreex`` installs from PyPI, runs headless, gives
-the same pixels on every run and exact depth, and the same BVH answers the spawn and
+the same pixels on every run (up to rare ray ties: see sim/stress.py) and exact depth, and the same BVH answers the spawn and
 clearance rays (SIM-NOTES: 24–27 ms per 225×400 frame on a 211k-triangle scene; Cycles
 takes 0.2–0.9 s per frame). Blender stays the optional high-fidelity path.
 

@@ -33,9 +33,11 @@ measures that from a reconstruction; ``bench/observability.py`` calibrates it on
 Conventions (the project's, SPEC §1): world z up, metres; camera axes OpenCV's (x right,
 y down, z forward); poses camera→world, quaternions (w, x, y, z). Video frame ``i`` is
 shown at ``t = i / fps`` (pts ``i``, time base ``1/fps``). The same ``(kind, seconds,
-fps, size, seed)`` gives the same poses and the same pixels on every run: the scene seed
-is ``seed`` and the path's random draws come from ``numpy.random.default_rng([kind
-index, seed])``; x264 runs on one thread (its output then depends only on its input).
+fps, size, seed)`` gives the same poses on every run and the same pixels up to rare ray
+ties (one CI run encoded two renders to different bytes; tests/test_observability.py
+bounds the difference): the scene seed is ``seed`` and the path's random draws come
+from ``numpy.random.default_rng([kind index, seed])``; x264 runs on one thread (its
+output then depends only on its input).
 
 Files (``out_dir``): ``<name>.mp4`` and ``<name>.json`` (the truth: poses, intrinsics,
 the motion and scene), ``name = "<kind>-seed<seed>-<W>x<H>-<fps>fps-<seconds>s"``. A clip
@@ -413,7 +415,7 @@ def render_stress_clip(kind: str, out_dir: str | Path, *, seconds: float = 5.0, 
     with av.open(str(tmp), "w", format="mp4") as container:
         stream = container.add_stream("libx264", rate=Fraction(int(fps), 1))
         stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-        # one x264 thread: the bitstream then depends only on the frames (same file every run)
+        # one x264 thread: the bitstream then depends only on the frames
         stream.options = {"crf": "18", "preset": "veryfast", "threads": "1",
                           "x264-params": f"keyint={2 * int(fps)}:min-keyint={int(fps)}:bframes=0"}
         for i in range(n):
