@@ -12,7 +12,11 @@ rotation error per 15-fps step (degrees: the relative rotation between consecuti
 against the true one; a path's orientation drift does not count twice), the observability
 verdict (``translation_observable``, when the sfm rows have it), whole-item CPU-s.
 Summary: per preset, clips reconstructed and not suspect; per ladder rung, the clips it
-was tried on and reconstructed; whether the ladder covers the union of fast and paper.
+was tried on and reconstructed; whether the ladder covers the union of fast and paper;
+per kind and preset, whole-item CPU-s and paper's CPU over fast's and the ladder's
+(``per_kind``); issue 12's target on the forward flights (``targets_1080p``: CPU >= 10x
+below paper's with ATE <= 1.5x paper's, for fast and the ladder). The file also records
+the command line, the run's wall time and stages/sfm.py's sha256.
 
 ``--decode``: the cost of getting the 15-fps frames of a 1080p clip to 360p the old way
 (every frame decoded, full-size RGB, cv2.resize) and the new (frames no tick needs not
@@ -23,6 +27,11 @@ The run documented in README "SfM presets" (a few clips; CPU is scarce)::
     python bench/sfm.py --kinds pan60,orbit,forward10,hover,fpv_roll --seconds 4 --size 360x640 \\
         --presets fast,keyframes,paper,ladder --decode
 
+Issue 12's 1080p measurement (bench/results/sfm-1080p.json)::
+
+    nice -n 5 python bench/sfm.py --kinds forward5,forward10,forward20,pan60,orbit --seconds 5 --fps 30 \\
+        --size 1080x1920 --presets fast,paper,ladder --no-real --threads 1 --out bench/results/sfm-1080p.json
+
 The full run (every stress kind at 1080p; hours of CPU on 2 cores, paper alone minutes per clip)::
 
     python bench/sfm.py --kinds all --seconds 5 --size 1080x1920 --decode
@@ -32,6 +41,7 @@ Writes bench/results/sfm.json (or ``--out``).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import resource
 import sys
@@ -223,6 +233,75 @@ def summarise(rows: list[dict]) -> dict:
         cpu_paper = sum(by[(c, "paper")]["cpu_s"] for c in compared)
         out["cpu_ratio_paper_over"] = {p: round(cpu_paper / max(sum(by[(c, p)]["cpu_s"] for c in compared), 1e-9), 2)
                                        for p in ("fast", "ladder")}
+    out["per_kind"] = per_kind(rows)
+    out["targets_1080p"] = targets_1080p(out["per_kind"])
+    return out
+
+
+def per_kind(rows: list[dict]) -> dict:
+    """Per stress kind and preset: whole-item CPU-s (decode and every rung included; summed
+    when shot-split made several clips of one kind) and the worst clip's ATE; per kind,
+    paper's CPU-s over fast's and over the ladder's."""
+    out = {}
+    for kind in dict.fromkeys(r["kind"] for r in rows):
+        presets = {}
+        for preset in dict.fromkeys(r["preset"] for r in rows if r["kind"] == kind):
+            mine = [r for r in rows if r["kind"] == kind and r["preset"] == preset]
+            ates = [r.get("ate_pct") for r in mine]
+            presets[preset] = {
+                "clips": len(mine), "status": [r["status"] for r in mine], "rung": [r["rung"] for r in mine],
+                "cpu_s": round(sum(r["cpu_s"] for r in mine), 1),
+                # a clip with no model has no ATE: the kind then has none either
+                "ate_pct": None if None in ates else max(ates)}
+        entry = {"presets": presets}
+        if "paper" in presets:
+            entry["cpu_ratio_paper_over"] = {
+                p: round(presets["paper"]["cpu_s"] / max(presets[p]["cpu_s"], 1e-9), 2)
+                for p in ("fast", "ladder") if p in presets}
+        out[kind] = entry
+    return out
+
+
+FORWARD_KINDS = ("forward5", "forward10", "forward20")
+TARGET_CPU_RATIO = 10.0   # issue 12: whole-item CPU at least 10x below paper's at 1080p ...
+TARGET_ATE_RATIO = 1.5    # ... with ATE at most 1.5x paper's on the forward flights
+ATE_NOISE_FLOOR_PCT = 0.2  # below this share of the path, an ATE ratio compares noise
+
+
+def targets_1080p(kinds: dict) -> dict:
+    """Issue 12's target per forward-flight kind, for fast and for the ladder against paper:
+    CPU ratio >= 10 and ATE <= 1.5x paper's. When paper's ATE is under the noise floor the
+    ratio is not judged; the ATE must then itself be under the floor (said in ``ate_note``)."""
+    out = {}
+    for kind in FORWARD_KINDS:
+        presets = kinds.get(kind, {}).get("presets", {})
+        if "paper" not in presets:
+            continue
+        paper = presets["paper"]
+        for name in ("fast", "ladder"):
+            if name not in presets:
+                continue
+            mine = presets[name]
+            cpu_ratio = kinds[kind]["cpu_ratio_paper_over"][name]
+            result = {"cpu_s_paper": paper["cpu_s"], f"cpu_s_{name}": mine["cpu_s"], "cpu_ratio": cpu_ratio,
+                      "cpu_ok": cpu_ratio >= TARGET_CPU_RATIO,
+                      "ate_pct_paper": paper["ate_pct"], f"ate_pct_{name}": mine["ate_pct"],
+                      "status_paper": paper["status"], f"status_{name}": mine["status"]}
+            sound_here = all(s == "ok" for s in mine["status"])
+            if mine["ate_pct"] is None or paper["ate_pct"] is None:
+                result.update(ate_ratio=None, ate_ok=None, ate_note="no ATE (a clip has no model)")
+            else:
+                result["ate_ratio"] = round(mine["ate_pct"] / max(paper["ate_pct"], 1e-9), 2)
+                if paper["ate_pct"] < ATE_NOISE_FLOOR_PCT:
+                    result["ate_ok"] = mine["ate_pct"] <= max(TARGET_ATE_RATIO * paper["ate_pct"], ATE_NOISE_FLOOR_PCT)
+                    result["ate_note"] = (f"paper's ATE {paper['ate_pct']} % is under the {ATE_NOISE_FLOOR_PCT} % "
+                                          f"noise floor: judged as ATE <= {ATE_NOISE_FLOOR_PCT} %, not the ratio")
+                else:
+                    result["ate_ok"] = result["ate_ratio"] <= TARGET_ATE_RATIO
+            if not all(s == "ok" for s in paper["status"]):
+                result["paper_note"] = "paper's own result is not sound here"
+            result["met"] = bool(result["cpu_ok"] and result["ate_ok"] and sound_here)
+            out[f"{kind}:{name}"] = result
     return out
 
 
@@ -259,6 +338,7 @@ def main() -> int:
     kinds = (list(STRESS_KINDS) if args.kinds == "all" else [] if args.kinds == "none"
              else args.kinds.split(","))
     cache = ROOT / "bench" / "cache" / "sfm-stress"
+    run_started = time.perf_counter()
 
     clips = []
     for kind in kinds:
@@ -284,6 +364,10 @@ def main() -> int:
                     "rot_err_deg_per_step", "translation_observable", "cpu_s")}), flush=True)
 
     summary = {"size": args.size, "seconds": args.seconds, "fps": args.fps, "threads": args.threads,
+               "command": [Path(sys.executable).name, *sys.argv],
+               # which SfM code the numbers are of (stages/sfm.py changes often)
+               "stages_sfm_sha256": hashlib.sha256((ROOT / "stages" / "sfm.py").read_bytes()).hexdigest(),
+               "wall_s": round(time.perf_counter() - run_started, 1),
                "kinds": [k for k, _, _ in clips], "rows": rows, **summarise(rows)}
     if args.decode:
         video = upscaled_real_clip(ROOT / "bench" / "cache")
@@ -295,13 +379,14 @@ def main() -> int:
         merged = [r for r in earlier["rows"] if (r["kind"], r["preset"]) not in replaced] + rows
         summary = {**earlier, "rows": merged, **summarise(merged),
                    "merged": earlier.get("merged", []) + [{"kinds": sorted({k for k, _ in replaced}),
-                                                           "presets": presets, "argv": sys.argv[1:]}]}
+                                                           "presets": presets, "argv": sys.argv[1:],
+                                                           "stages_sfm_sha256": summary["stages_sfm_sha256"]}]}
         args.out = args.merge_into
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1))
     for key in ("sound_per_preset", "cpu_s_per_preset", "ladder_rungs",
-                "ladder_covers_union_of_fast_and_paper", "cpu_ratio_paper_over"):
+                "ladder_covers_union_of_fast_and_paper", "cpu_ratio_paper_over", "per_kind", "targets_1080p"):
         print(key, json.dumps(summary.get(key)))
     return 0
 
