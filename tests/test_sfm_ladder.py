@@ -125,8 +125,9 @@ def test_a_pan_the_fixed_stride_loses_escalates_to_keyframes_and_records_the_run
     from sim.stress import render_stress_clip
 
     # 120°/s for 8 s: fast's stride of 4 makes 32° steps (its model comes out suspect);
-    # keyframes by overlap keep every 8° step
-    clip = render_stress_clip("pan120", tmp_path / "clips", seconds=8.0, fps=15, size=(180, 320))
+    # keyframes by overlap keep every 8° step. 270×480: at 180×320 the keyframes model held
+    # only 7 points per frame (suspect, rightly: one step 18° off)
+    clip = render_stress_clip("pan120", tmp_path / "clips", seconds=8.0, fps=15, size=(270, 480))
     config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(clip.video)], workers=1,
                        stages={"sfm": {"threads": 1, "ladder": ["fast", "keyframes"]}})
     pipe = Pipeline(default_stages(), config)
@@ -138,3 +139,6 @@ def test_a_pan_the_fixed_stride_loses_escalates_to_keyframes_and_records_the_run
     assert row["status"] == "ok" and row["sfm_rung"] == "keyframes" and row["preset"] == "ladder"
     assert row["reconstructed"] == attempts[1]["reconstructed"] > 100
     assert set(json.loads(row["timings"])["rung_cpu_s"]) == {"fast", "keyframes"}
+    # the rung that took the clip got its rotations right (fast's suspect model: 5° off)
+    from sim.video import accuracy_against
+    assert accuracy_against(row["trajectory_path"], clip.truth())["rot_err_deg"] < 1.5
