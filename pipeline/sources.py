@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import stat
 import sys
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -74,15 +75,20 @@ def _expand(source: Any, out: list[str], warn: Callable[[str], Any], lists: froz
     if SCHEME.match(source):
         out.append(source)
         return
-    path = Path(source).expanduser() if source.startswith("~") else Path(source)
-    if path.is_dir():
+    path = Path(source).expanduser() if source.startswith("~") else source
+    # one os.stat instead of pathlib's is_dir/is_file: a 100k-item resume expands every
+    # source (README "Benchmarks": the no-op resume)
+    kind = _file_kind(path)
+    if kind == "dir":
+        path = Path(path)
         videos = [str(p) for p in sorted(path.iterdir())
                   if p.suffix.lower() in VIDEO_SUFFIXES and p.is_file()]
         if not videos:
             warn(f"{where}{source}: folder has no video files "
                  f"({', '.join(sorted(VIDEO_SUFFIXES))}); it adds no items")
         out.extend(videos)
-    elif path.is_file() and path.suffix.lower() == LIST_SUFFIX:
+    elif kind == "file" and os.path.splitext(path)[1].lower() == LIST_SUFFIX:
+        path = Path(path)
         resolved = path.resolve()
         if resolved in lists:
             raise ValueError(f"{where}{source}: list file includes itself")
@@ -90,19 +96,34 @@ def _expand(source: Any, out: list[str], warn: Callable[[str], Any], lists: froz
             line = line.split("#", 1)[0].strip()
             if line:
                 _expand(line, out, warn, lists | {resolved}, f"{source}:{number}: ")
-    elif path.is_file():
+    elif kind == "file":
         out.append(str(path) if source.startswith("~") else source)
     else:
         out.append(source)  # a missing local path (a failed row) or a YouTube search
 
 
+def _stat(path) -> os.stat_result | None:
+    try:
+        return os.stat(path)
+    except (OSError, ValueError):  # missing, unreadable, or not a path at all (NUL byte)
+        return None
+
+
+def _file_kind(path) -> str | None:
+    """"dir", "file" (a regular file, symlinks followed) or None, like pathlib's
+    ``is_dir`` / ``is_file`` but with one system call."""
+    st = _stat(path)
+    if st is None:
+        return None
+    return "dir" if stat.S_ISDIR(st.st_mode) else "file" if stat.S_ISREG(st.st_mode) else None
+
+
 def source_version(source: str) -> str:
     """A local file's version follows its size and mtime (cheap); the scrape stage hashes
     its content, and downstream keys follow that content hash."""
-    path = Path(source)
-    if path.is_file():
-        st = path.stat()
-        return sha256_json({"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+    st = _stat(source)
+    if st is not None and stat.S_ISREG(st.st_mode):
+        return sha256_json({"path": str(Path(source).resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns})
     return sha256_text(source)
 
 
