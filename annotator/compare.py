@@ -61,7 +61,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from annotator.labels import LabelStore
 from manifests.store import atomic_write_bytes
@@ -211,22 +210,14 @@ class JudgementStore(LabelStore):
     on ``<file>.lock``, read, append one row, write a temporary file and rename it over),
     with the judgement schema above instead of the reconstruction labels'."""
 
-    def read(self) -> pa.Table:
-        if not self.path.exists():
-            return SCHEMA.empty_table()
-        return pq.read_table(self.path).cast(SCHEMA)
+    schema = SCHEMA
 
     def append(self, row: dict) -> dict:
         if row.get("choice") not in CHOICES:
             raise ValueError(f"choice must be one of {CHOICES}, got {row.get('choice')!r}")
         if not row.get("annotator"):
             raise ValueError("an annotator name is required")
-        with self._locked():
-            table = pa.concat_tables([self.read(), pa.Table.from_pylist([row], schema=SCHEMA)])
-            sink = pa.BufferOutputStream()
-            pq.write_table(table, sink)
-            atomic_write_bytes(self.path, sink.getvalue().to_pybytes())
-        return row
+        return self._append_row(row)
 
     def latest(self) -> dict[tuple[str, str], dict]:
         """(trial id, annotator) → that annotator's latest judgement of the trial."""
@@ -401,22 +392,14 @@ def create_compare_app(session: CompareSession, host: str = "127.0.0.1"):
     ``annotator.server.create_app`` for what each check stops)."""
     from starlette.applications import Starlette
     from starlette.requests import Request
-    from starlette.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, Response
+    from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, Response
     from starlette.routing import Route
 
     from annotator import security
+    from annotator.server import page_handlers
 
     csrf_token = security.new_token()
-
-    async def index(request: Request):
-        html = (STATIC / "compare.html").read_text().replace(security.CSRF_PLACEHOLDER, csrf_token)
-        return HTMLResponse(html, headers={"cache-control": "no-store"})
-
-    async def static(request: Request):
-        name = request.path_params["name"]
-        if name not in STATIC_FILES:
-            return PlainTextResponse("not found", 404)
-        return FileResponse(STATIC / name, media_type=STATIC_FILES[name])
+    index, static = page_handlers("compare.html", STATIC_FILES, csrf_token)
 
     async def queue(request: Request):
         return JSONResponse(session.summary())

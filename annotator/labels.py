@@ -28,6 +28,9 @@ LABELS = ("correct", "incorrect", "skip")
 
 
 class LabelStore:
+    schema = SCHEMA
+    """The file's columns (a subclass with other rows sets its own)."""
+
     def __init__(self, path: str | Path):
         self.path = Path(path)
 
@@ -43,8 +46,17 @@ class LabelStore:
 
     def read(self) -> pa.Table:
         if not self.path.exists():
-            return SCHEMA.empty_table()
-        return pq.read_table(self.path).cast(SCHEMA)
+            return self.schema.empty_table()
+        return pq.read_table(self.path).cast(self.schema)
+
+    def _append_row(self, row: dict) -> dict:
+        """Under the lock: read, add ``row``, write a temporary file and rename it over."""
+        with self._locked():
+            table = pa.concat_tables([self.read(), pa.Table.from_pylist([row], schema=self.schema)])
+            sink = pa.BufferOutputStream()
+            pq.write_table(table, sink)
+            atomic_write_bytes(self.path, sink.getvalue().to_pybytes())
+        return row
 
     def append(self, reconstruction_id: str, label: str, annotator: str, clip_id: str | None = None,
                ukf_score: float | None = None) -> dict:
@@ -55,12 +67,7 @@ class LabelStore:
         row = {"reconstruction_id": reconstruction_id, "clip_id": clip_id, "label": label,
                "annotator": annotator, "ukf_score": ukf_score,
                "labeled_at": datetime.now(UTC).isoformat(timespec="milliseconds")}
-        with self._locked():
-            table = pa.concat_tables([self.read(), pa.Table.from_pylist([row], schema=SCHEMA)])
-            sink = pa.BufferOutputStream()
-            pq.write_table(table, sink)
-            atomic_write_bytes(self.path, sink.getvalue().to_pybytes())
-        return row
+        return self._append_row(row)
 
     def labeled_ids(self) -> set[str]:
         return set(self.read()["reconstruction_id"].to_pylist())

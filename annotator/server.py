@@ -142,6 +142,28 @@ class Session:
                 "labels_file": str(self.labels.path)}
 
 
+def page_handlers(page: str, static_files: dict[str, str], csrf_token: str):
+    """The two routes every annotator page has: the page (``static/<page>``) with this
+    server's CSRF token written in, and its static files (only those named, with their
+    media types)."""
+    from starlette.responses import FileResponse, HTMLResponse, PlainTextResponse
+
+    from annotator import security
+
+    async def index(request):
+        # no-store: a cached page would carry a past session's token
+        html = (STATIC / page).read_text().replace(security.CSRF_PLACEHOLDER, csrf_token)
+        return HTMLResponse(html, headers={"cache-control": "no-store"})
+
+    async def static(request):
+        name = request.path_params["name"]
+        if name not in static_files:
+            return PlainTextResponse("not found", 404)
+        return FileResponse(STATIC / name, media_type=static_files[name])
+
+    return index, static
+
+
 def create_app(session: Session, host: str = "127.0.0.1"):
     """The Starlette app for one session, bound (or to be bound) at ``host``.
 
@@ -155,23 +177,13 @@ def create_app(session: Session, host: str = "127.0.0.1"):
     """
     from starlette.applications import Starlette
     from starlette.requests import Request
-    from starlette.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, Response
+    from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, Response
     from starlette.routing import Route
 
     from annotator import security
 
     csrf_token = security.new_token()
-
-    async def index(request: Request):
-        # no-store: a cached page would carry a past session's token
-        html = (STATIC / "index.html").read_text().replace(security.CSRF_PLACEHOLDER, csrf_token)
-        return HTMLResponse(html, headers={"cache-control": "no-store"})
-
-    async def static(request: Request):
-        name = request.path_params["name"]
-        if name not in STATIC_FILES:
-            return PlainTextResponse("not found", 404)
-        return FileResponse(STATIC / name, media_type=STATIC_FILES[name])
+    index, static = page_handlers("index.html", STATIC_FILES, csrf_token)
 
     async def queue(request: Request):
         return JSONResponse(session.summary())
