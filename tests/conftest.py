@@ -1,6 +1,9 @@
 from __future__ import annotations
 
+import http.client
+import re
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -9,6 +12,39 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
+
+
+class AnnotateServer:
+    """``pipeline annotate ARGS`` (the labeling tool, or ``--compare``) in a subprocess, on a
+    free port; the URL is read from what it prints."""
+
+    def __init__(self, *args):
+        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "annotate", "--port", "0",
+                                      "--annotator", "tester", *map(str, args)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines = []
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            if line.startswith("open "):
+                self.url = line.split()[1]
+                break
+        else:
+            raise AssertionError(f"annotate {' '.join(map(str, args))} did not start: " + "".join(self.lines))
+        m = re.match(r"http://(\[?[^\]/]+\]?):(\d+)/", self.url)
+        self.host, self.port = m.group(1).strip("[]"), int(m.group(2))
+
+    def request(self, method, path, body=None, headers=None, host=None):
+        conn = http.client.HTTPConnection(host or self.host, self.port, timeout=10)
+        conn.request(method, path, body, headers or {})  # sent as is: no client-side path normalisation
+        response = conn.getresponse()
+        return response.status, response.read()
+
+    def get(self, path, host=None):
+        return self.request("GET", path, host=host)
+
+    def close(self):
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
 
 
 def shared(*parts: str) -> Path:

@@ -1,9 +1,7 @@
 """The annotator: a real server, real headless Chromium, real labels file."""
-import http.client
 import json
 import multiprocessing
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -17,6 +15,7 @@ from annotator.server import sample_queue
 from pipeline.config import RunConfig
 from pipeline.runner import Pipeline
 from stages import default_stages
+from tests.conftest import AnnotateServer
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -45,33 +44,9 @@ def three_clips(tmp_path_factory):
     return pipe.workdir
 
 
-class Server:
-    """``pipeline annotate`` in a subprocess; the URL is read from what it prints."""
-
-    def __init__(self, workdir, *args):
-        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "annotate", "--workdir", str(workdir),
-                                      "--port", "0", "--annotator", "tester", *map(str, args)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.lines = []
-        for line in self.proc.stdout:
-            self.lines.append(line)
-            if line.startswith("open "):
-                self.url = line.split()[1]
-                break
-        else:
-            raise AssertionError("annotate did not start: " + "".join(self.lines))
-        m = re.match(r"http://(\[?[^\]/]+\]?):(\d+)/", self.url)
-        self.host, self.port = m.group(1).strip("[]"), int(m.group(2))
-
-    def get(self, path, host=None):
-        conn = http.client.HTTPConnection(host or self.host, self.port, timeout=10)
-        conn.request("GET", path)  # sent as is: no client-side path normalisation
-        response = conn.getresponse()
-        return response.status, response.read()
-
-    def close(self):
-        self.proc.terminate()
-        self.proc.wait(timeout=10)
+def Server(workdir, *args) -> AnnotateServer:
+    """``pipeline annotate --workdir WORKDIR …`` in a subprocess (``tests.conftest.AnnotateServer``)."""
+    return AnnotateServer("--workdir", workdir, *args)
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium not installed (Debian package chromium; "

@@ -1,13 +1,10 @@
 """The preference study (annotator/compare.py): a real `pipeline evaluate --video` report,
 the real server in a subprocess, real headless Chromium, the real labels file."""
 import hashlib
-import http.client
 import json
 import math
 import re
 import shutil
-import subprocess
-import sys
 import zlib
 from pathlib import Path
 from urllib.parse import urlparse
@@ -17,6 +14,7 @@ import pytest
 from scipy.stats import binomtest
 
 from annotator.compare import build_compare_session, policy_pairs, tally, wilson_interval
+from tests.conftest import AnnotateServer
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -47,33 +45,9 @@ def wilson(successes, n, z=Z):
     return (centre - half) / (1 + z * z / n), (centre + half) / (1 + z * z / n)
 
 
-class Server:
-    """``pipeline annotate --compare`` in a subprocess; the URL is read from what it prints."""
-
-    def __init__(self, report, *args):
-        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "annotate", "--compare", str(report),
-                                      "--port", "0", "--annotator", "tester", *map(str, args)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.lines = []
-        for line in self.proc.stdout:
-            self.lines.append(line)
-            if line.startswith("open "):
-                self.url = line.split()[1]
-                break
-        else:
-            raise AssertionError("annotate --compare did not start: " + "".join(self.lines))
-        m = re.match(r"http://([^/:]+):(\d+)/", self.url)
-        self.host, self.port = m.group(1), int(m.group(2))
-
-    def request(self, method, path, body=None, headers=None):
-        conn = http.client.HTTPConnection(self.host, self.port, timeout=10)
-        conn.request(method, path, body, headers or {})  # sent as is: no client-side path normalisation
-        response = conn.getresponse()
-        return response.status, response.read()
-
-    def close(self):
-        self.proc.terminate()
-        self.proc.wait(timeout=10)
+def Server(report, *args) -> AnnotateServer:
+    """``pipeline annotate --compare REPORT …`` in a subprocess (``tests.conftest.AnnotateServer``)."""
+    return AnnotateServer("--compare", report, *args)
 
 
 def test_wilson_interval_and_the_tally_with_ties_counted_half():
