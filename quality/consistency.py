@@ -89,11 +89,9 @@ def rotation_disagreement(rotations: np.ndarray, bearings: np.ndarray, track_poi
     return {"pairs": len(angles), "median_deg": float(np.median(angles)), "max_deg": float(np.max(angles))}
 
 
-def reconstruction_rotation_disagreement(rec) -> dict:
+def reconstruction_rotation_disagreement(rec, arrays: dict | None = None) -> dict:
     """``rotation_disagreement`` of a pycolmap ``Reconstruction`` (registered images in
-    name order, which is time order for the sfm stage's zero-padded frame names)."""
-    a = reconstruction_arrays(rec)
-    images = sorted((img for img in rec.images.values() if img.has_pose), key=lambda img: img.name)
-    rotations = np.array([img.cam_from_world().rotation.matrix() for img in images], float).reshape(-1, 3, 3)
-    focal = float(next(iter(rec.cameras.values())).mean_focal_length()) if rec.cameras else 1.0
-    return rotation_disagreement(rotations, a["bearings"], a["track_point"], a["track_camera"], focal)
+    name order, which is time order for the sfm stage's zero-padded frame names);
+    ``arrays``: its ``reconstruction_arrays`` when the caller has them already."""
+    a = arrays if arrays is not None else reconstruction_arrays(rec)
+    return rotation_disagreement(a["rotations"], a["bearings"], a["track_point"], a["track_camera"], a["focal_px"])

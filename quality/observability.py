@@ -208,9 +208,10 @@ def verdict_reason(measured: dict, min_derotated_parallax_deg: float = MIN_DEROT
 
 def reconstruction_arrays(rec) -> dict:
     """From a pycolmap ``Reconstruction``: registered image names sorted (frame names are
-    zero-padded indices, so this is time order) and their camera centres, the 3-D points,
-    and per observation by a registered image its (point, camera) indices and the unit
-    bearing of its keypoint in the camera's frame (undistorted by the camera model)."""
+    zero-padded indices, so this is time order), their camera centres and world→camera
+    rotations, the 3-D points, the first camera's mean focal length, and per observation
+    by a registered image its (point, camera) indices and the unit bearing of its keypoint
+    in the camera's frame (undistorted by the camera model)."""
     images = sorted((img for img in rec.images.values() if img.has_pose), key=lambda img: img.name)
     point_index = {pid: k for k, pid in enumerate(rec.points3D)}
     points = np.array([p.xyz for p in rec.points3D.values()], float).reshape(-1, 3)
@@ -227,14 +228,18 @@ def reconstruction_arrays(rec) -> dict:
         track_camera += [k] * len(observed)
     return {"names": [img.name for img in images],
             "centers": np.array([img.projection_center() for img in images], float).reshape(-1, 3),
+            "rotations": np.array([img.cam_from_world().rotation.matrix() for img in images],
+                                  float).reshape(-1, 3, 3),
+            "focal_px": float(next(iter(rec.cameras.values())).mean_focal_length()) if rec.cameras else 1.0,
             "points": points, "track_point": np.array(track_point, np.int64),
             "track_camera": np.array(track_camera, np.int64),
             "bearings": np.concatenate(bearings) if bearings else np.zeros((0, 3))}
 
 
-def reconstruction_observability(rec, **limits) -> dict:
-    """``observability`` of a pycolmap ``Reconstruction`` (keypoint bearings included)."""
-    a = reconstruction_arrays(rec)
+def reconstruction_observability(rec, arrays: dict | None = None, **limits) -> dict:
+    """``observability`` of a pycolmap ``Reconstruction`` (keypoint bearings included);
+    ``arrays``: its ``reconstruction_arrays`` when the caller has them already."""
+    a = arrays if arrays is not None else reconstruction_arrays(rec)
     return observability(a["centers"], a["points"], a["track_point"], a["track_camera"], a["bearings"], **limits)
 
 

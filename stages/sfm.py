@@ -631,6 +631,7 @@ def summarise(rec) -> dict:
                              "tvec": [float(v) for v in pose.translation]}
     camera = next(iter(rec.cameras.values()))
     params = [float(p) for p in camera.params]
+    arrays = observability.reconstruction_arrays(rec)  # read once for both checks below
     return {"registered": len(poses), "points": rec.num_points3D(),
             "reproj_error": float(rec.compute_mean_reprojection_error()),
             "track_length": float(rec.compute_mean_track_length()),
@@ -639,9 +640,9 @@ def summarise(rec) -> dict:
             "focal_px": float(camera.mean_focal_length()), "poses": poses,
             "observations_per_frame": rec.compute_num_observations() / max(len(poses), 1),
             # the model's rotations against each pair of neighbouring frames' own geometry
-            "rotation_disagreement": consistency.reconstruction_rotation_disagreement(rec),
+            "rotation_disagreement": consistency.reconstruction_rotation_disagreement(rec, arrays),
             # parallax and baseline: is the translation of this model observable at all?
-            "observability": observability.reconstruction_observability(rec)}
+            "observability": observability.reconstruction_observability(rec, arrays)}
 
 
 def pose_disagreement(a: dict, b: dict) -> float | None:
