@@ -83,6 +83,15 @@ def test_resume_after_a_kill_continues_exactly(dataset, tmp_path, monkeypatch):
     assert [r["val_loss"] != "" for r in rows] == [s % 4 == 0 or s == 10 for s in range(1, 11)]
     with pytest.raises(ValueError, match="different config"):
         Trainer(dataset, tmp_path / "cut", load_config(None, common + ["lr=0.5"]), resume=True).setup()
+    # a checkpoint from before the translation mask trained every translation: resuming it
+    # names the field and its two values, and resumes once the old behaviour is asked for
+    saved = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=False)
+    del saved["train_config"]["data"]["mask_unobservable_translation"]
+    torch.save(saved, tmp_path / "cut" / "checkpoint.pt")
+    with pytest.raises(ValueError, match="data.mask_unobservable_translation: checkpoint False, now True"):
+        Trainer(dataset, tmp_path / "cut", load_config(None, common), resume=True).setup()
+    old = common + ["data.mask_unobservable_translation=false"]
+    Trainer(dataset, tmp_path / "cut", load_config(None, old), resume=True, log=lambda *a: None).setup()
 
 
 def free_port() -> int:

@@ -316,10 +316,19 @@ class Trainer:
         now = self.config.to_dict()
         # checkpoints from before the translation mask trained every translation
         saved = {**saved, "data": {"mask_unobservable_translation": False, **(saved.get("data") or {})}}
-        diff = sorted(k for k in set(now) | set(saved) if k not in RUN_ONLY and now.get(k) != saved.get(k))
+        diff = []
+        for k in sorted(set(now) | set(saved)):
+            a, b = saved.get(k), now.get(k)
+            if k in RUN_ONLY or a == b:
+                continue
+            if isinstance(a, dict) and isinstance(b, dict):  # name the fields, with both values
+                diff += [f"{k}.{f}: checkpoint {a.get(f)!r}, now {b.get(f)!r}"
+                         for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f)]
+            else:
+                diff.append(k)
         if diff:
-            raise ValueError(f"--resume with a different config ({', '.join(diff)}): an exact resume needs the "
-                             f"checkpoint's; see {self.out / 'config.json'}")
+            raise ValueError(f"--resume with a different config ({'; '.join(diff)}): an exact resume needs the "
+                             f"checkpoint's (--set SECTION.FIELD=VALUE); see {self.out / 'config.json'}")
 
     def _restore(self, saved: dict) -> None:
         self.model.load_state_dict(saved["model"])
