@@ -714,11 +714,16 @@ def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int
 class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
-    # A preset is code: editing one must re-run the clips it made.
+    # A preset (or a suspect threshold) is code: editing one must re-run the clips it made.
     code_version = "8-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
                                        "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
-                                       "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS]})[:12]
+                                       "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS],
+                                       # what counts as suspect decides which rung a row holds
+                                       "suspect": [MAX_ABS_K1, FOCAL_RANGE, MAX_REPROJ_ERROR_PX, MIN_TRACK_LENGTH,
+                                                   MIN_OBSERVATIONS_PER_FRAME, CROSS_CHECK_MIN_REGISTERED,
+                                                   consistency.MAX_ROTATION_DISAGREEMENT_DEG,
+                                                   consistency.MIN_SHARED_POINTS]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
