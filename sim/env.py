@@ -40,7 +40,7 @@ from sim.collision import DRONE_RADIUS_M, SweptSphereCollider
 from sim.paths import look_rotation
 from sim.policy import MOTIONS_PER_FRAME
 from sim.render import ShadingConfig, SceneRenderer, make_camera
-from sim.scenes import SCENE_TYPES, Scene, SceneConfig, SceneId, make_scene, scene_ids
+from sim.scenes import SCENE_TYPE_IDS, SCENE_TYPES, Scene, SceneConfig, SceneId, make_scene, scene_ids
 
 IMAGE_FPS = 3
 """Images per second (5 motions per image)."""
@@ -197,7 +197,7 @@ def sample_start(world: World, rng: np.random.Generator, config: StartConfig | N
 
 def start_rng(scene_id: SceneId, start: int, fpv: bool) -> np.random.Generator:
     """The generator of start #``start`` on a scene: a pure function of its arguments."""
-    kind = SCENE_TYPES.index(scene_id.kind) if scene_id.kind in SCENE_TYPES else 97
+    kind = SCENE_TYPE_IDS.get(scene_id.kind, 97)  # fixed per type: a new type changes no other's starts
     return np.random.default_rng([scene_id.seed, kind, int(start), int(bool(fpv)), 0x5EED])
 
 

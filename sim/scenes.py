@@ -32,6 +32,24 @@ NATURAL_TYPES = ("arctic", "canyon", "cliff", "coast", "desert", "forest", "moun
 """The paper's ten InfiniGen scene types (supplementary: "Experiment Details")."""
 SCENE_TYPES = NATURAL_TYPES + ("city",)
 """Every scene kind ``make_scene`` builds."""
+SCENE_TYPE_IDS = {"arctic": 0, "canyon": 1, "cliff": 2, "coast": 3, "desert": 4, "forest": 5, "mountain": 6,
+                  "plain": 7, "river": 8, "snowy_mountain": 9, "city": 10}
+"""A fixed number per scene type, mixed into its scene seeds and start seeds. Written out
+once (the values are the types' positions in ``SCENE_TYPES`` when this table was made, so
+every scene and start made before it stays the same) and never recomputed: a new type
+gets the next unused number here, wherever it goes in ``SCENE_TYPES``, and every
+existing type keeps its scenes and starts (before, the seed was the type's position in
+``SCENE_TYPES``: a type added in alphabetical order renumbered every later one)."""
+
+
+def scene_type_id(kind: str) -> int:
+    """The fixed id of a scene type (``SCENE_TYPE_IDS``); an unknown type is an error naming it."""
+    try:
+        return SCENE_TYPE_IDS[kind]
+    except KeyError:
+        raise ValueError(f"scene type {kind!r} has no id in sim.scenes.SCENE_TYPE_IDS (give a new type the "
+                         f"next unused number there: {max(SCENE_TYPE_IDS.values()) + 1})") from None
+
 
 TRAIN_SEED_BASE = 0
 EVAL_SEED_BASE = 1_000_000
@@ -472,7 +490,7 @@ def _add_rocks(mb: _MeshBuilder, rng, x, y, z, sizes, color, material=ROCK):
 
 def _natural(kind: str, seed: int, config: SceneConfig) -> Scene:
     style = STYLES[kind]
-    rng = np.random.default_rng([SCENE_TYPES.index(kind), seed])
+    rng = np.random.default_rng([scene_type_id(kind), seed])
     grid = _Grid(config.size_m, config.cell_m)
     grid.H, water = _heights(kind, grid, rng)
     H, X, Y = grid.H, grid.X, grid.Y
@@ -578,7 +596,7 @@ def _bars(a: np.ndarray, b: np.ndarray, width: float) -> np.ndarray:
 
 
 def _city(seed: int, config: SceneConfig, style: CityStyle = CityStyle()) -> Scene:
-    rng = np.random.default_rng([SCENE_TYPES.index("city"), seed])
+    rng = np.random.default_rng([scene_type_id("city"), seed])
     half = config.size_m / 2
     mb = _MeshBuilder()
     quad = np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], float)
