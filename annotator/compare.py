@@ -14,7 +14,19 @@ are tied (keys ← → ↓, or the buttons).
   learned), or the pairs given (``--pair A B``).
 - Blind: the page only sees a trial id, the scene and the start; the videos come as
   ``/video/<trial>/left`` and ``/right``. The server alone knows which policy is on which
-  side and writes it into the labels with the choice.
+  side and writes it into the labels with the choice. Nothing else the page can fetch
+  depends on the sides while the study is open for its annotator:
+
+  * the tally (``/api/tally``) is refused (403) until this annotator has judged every
+    trial of the study (then it is *closed* for them: nothing they learn can change a
+    judgement); before, it is the command line's (``--tally``). A tally that moved after
+    a judgement would say which policy was on the chosen side;
+  * a judgement cannot be replaced: a second one of the same trial by the same
+    annotator is refused (409) under the labels file's lock, so peeking and re-judging
+    gains nothing and nothing stored is lost;
+  * a video is served without validators (no ``ETag``, no ``Last-Modified``; ``no-store``):
+    with three policies the anchor's video is a side of two trials of one start, and a
+    validator that matched across them would say where the anchor is.
 - Sides are counterbalanced per pair: half the trials show the pair's first policy on the
   left (the odd one by a coin), which ones drawn from the seed; the presentation order is
   shuffled by the same seed. The seed (default: from the annotator's name) is stored with
@@ -23,10 +35,11 @@ are tied (keys ← → ↓, or the buttons).
   study (same or another seed) continues with the trials this annotator has not judged,
   and a re-rendered video is a new trial.
 - Labels: one Parquet file (default ``REPORT/preferences.parquet``) with the labeling
-  tool's discipline (``annotator.labels``: a lock, read, append, atomic rename). A trial
-  judged again by the same annotator counts once, the latest judgement.
+  tool's discipline (``annotator.labels``: a lock, read, append, atomic rename). One
+  judgement per trial and annotator (files written before replacement was refused may
+  hold more: the first one, made blind, counts).
 
-The tally (``tally``), per pair (A, B), over the latest judgement of each annotator on
+The tally (``tally``), per pair (A, B), over the first judgement of each annotator on
 each trial::
 
     n = wins_A + wins_B + ties
@@ -205,10 +218,15 @@ def make_trials(report: dict, report_dir: Path, pairs: list[tuple[str, str]], se
 
 # ---------------------------------------------------------------- the labels file
 
+class AlreadyJudgedError(Exception):
+    """A second judgement of one trial by one annotator (the first stands)."""
+
+
 class JudgementStore(LabelStore):
     """The preference labels: the labeling tool's file discipline (``LabelStore``: a lock
     on ``<file>.lock``, read, append one row, write a temporary file and rename it over),
-    with the judgement schema above instead of the reconstruction labels'."""
+    with the judgement schema above instead of the reconstruction labels', and at most
+    one judgement per trial and annotator."""
 
     schema = SCHEMA
 
@@ -217,11 +235,25 @@ class JudgementStore(LabelStore):
             raise ValueError(f"choice must be one of {CHOICES}, got {row.get('choice')!r}")
         if not row.get("annotator"):
             raise ValueError("an annotator name is required")
-        return self._append_row(row)
 
-    def latest(self) -> dict[tuple[str, str], dict]:
-        """(trial id, annotator) → that annotator's latest judgement of the trial."""
-        return {(r["trial_id"], r["annotator"]): r for r in self.read().to_pylist()}
+        def not_judged_yet(stored):
+            # checked under the file's lock: two servers of one annotator cannot both pass
+            for r in stored.select(["trial_id", "annotator", "choice", "judged_at"]).to_pylist():
+                if (r["trial_id"], r["annotator"]) == (row["trial_id"], row["annotator"]):
+                    raise AlreadyJudgedError(
+                        f"trial {row['trial_id']} was already judged by {row['annotator']!r} "
+                        f"({r['choice']} at {r['judged_at']}, in {self.path}): a judgement cannot be replaced")
+
+        return self._append_row(row, check=not_judged_yet)
+
+    def judgements(self) -> dict[tuple[str, str], dict]:
+        """(trial id, annotator) → that annotator's judgement of the trial: the first one
+        (a file from before replacements were refused may hold later ones, made after the
+        annotator could have learned the sides)."""
+        first: dict[tuple[str, str], dict] = {}
+        for r in self.read().to_pylist():
+            first.setdefault((r["trial_id"], r["annotator"]), r)
+        return first
 
     def labeled_ids(self) -> set[str]:
         return set(self.read()["trial_id"].to_pylist())
@@ -260,7 +292,7 @@ def _rate(successes: float, n: int) -> dict:
 def tally(rows: list[dict], pairs: list[tuple[str, str]] | None = None) -> list[dict]:
     """Per policy pair: wins, ties, each policy's preference rate with its Wilson interval,
     and how often the left video won. ``rows``: the judgements (one per trial and annotator,
-    see ``JudgementStore.latest``). Pairs come in the order of ``pairs`` (with that
+    see ``JudgementStore.judgements``). Pairs come in the order of ``pairs`` (with that
     orientation, even at zero judgements), then any other pair met in ``rows``."""
     order = list(pairs or [])
     for r in rows:
@@ -285,7 +317,7 @@ def tally(rows: list[dict], pairs: list[tuple[str, str]] | None = None) -> list[
     return out
 
 
-FORMULA = ("preference(A) = (wins_A + ties/2) / n over the latest judgement of each annotator on each trial; "
+FORMULA = ("preference(A) = (wins_A + ties/2) / n over the first judgement of each annotator on each trial; "
            "95 % Wilson score interval, z = 1.959964: centre = (p + z²/2n)/(1 + z²/n), "
            "half = z·sqrt(p(1−p)/n + z²/4n²)/(1 + z²/n); preference(B) = 1 − preference(A)")
 
@@ -348,15 +380,16 @@ class CompareSession:
 
     def summary(self) -> dict:
         """What the page sees: trials without their sides, this annotator's choices."""
-        mine = {tid: r["choice"] for (tid, who), r in self.store.latest().items() if who == self.annotator}
+        mine = {tid: r["choice"] for (tid, who), r in self.store.judgements().items() if who == self.annotator}
         items = [{"id": t.id, "scene": t.scene, "kind": t.kind, "start": t.start, "choice": mine.get(t.id)}
                  for t in self.trials]
+        judged = sum(1 for i in items if i["choice"])
         return {"annotator": self.annotator, "report": str(self.report_dir), "labels_file": str(self.store.path),
                 "pairs": [list(p) for p in self.pairs], "items": items,
-                "judged": sum(1 for i in items if i["choice"]), "total": len(items)}
+                "judged": judged, "total": len(items), "closed": judged == len(items)}
 
     def tally(self) -> dict:
-        rows = [r for r in self.store.latest().values() if r["trial_id"] in self.report_trials]
+        rows = [r for r in self.store.judgements().values() if r["trial_id"] in self.report_trials]
         return {"report": str(self.report_dir), "labels": str(self.store.path), "formula": FORMULA, "z": Z_95,
                 "pairs": tally(rows, self.pairs)}
 
@@ -398,6 +431,14 @@ def create_compare_app(session: CompareSession, host: str = "127.0.0.1"):
     from annotator import security
     from annotator.server import page_handlers
 
+    class VideoResponse(FileResponse):
+        """A file with its length but no validators: Starlette's ETag and Last-Modified
+        come from the file's mtime and size, the same for one video shown in two trials
+        (byte ranges still work: seeking needs no validator)."""
+
+        def set_stat_headers(self, stat_result):
+            self.headers.setdefault("content-length", str(stat_result.st_size))
+
     csrf_token = security.new_token()
     index, static = page_handlers("compare.html", STATIC_FILES, csrf_token)
 
@@ -405,6 +446,13 @@ def create_compare_app(session: CompareSession, host: str = "127.0.0.1"):
         return JSONResponse(session.summary())
 
     async def tally_route(request: Request):
+        # closed until this annotator has judged every trial: a tally that moves after a
+        # judgement says which policy was on the chosen side
+        left = (summary := session.summary())["total"] - summary["judged"]
+        if left:
+            return JSONResponse({"error": f"the tally opens when every trial of this study is judged ({left} of "
+                                          f"{summary['total']} left); the command line has it now: pipeline "
+                                          f"annotate --compare {session.report_dir} --tally"}, 403)
         return JSONResponse(finite(session.tally()))
 
     async def video(request: Request):
@@ -416,7 +464,7 @@ def create_compare_app(session: CompareSession, host: str = "127.0.0.1"):
         if not path.is_file():
             return PlainTextResponse("not found", 404)
         # no-store: /video/<trial>/left is another policy's video under another seed
-        return FileResponse(path, media_type="video/mp4", headers={"cache-control": "no-store"})
+        return VideoResponse(path, media_type="video/mp4", headers={"cache-control": "no-store"})
 
     async def judge(request: Request):
         body = security.parse_json_object(await request.body(), ("id", "choice"))
@@ -427,6 +475,8 @@ def create_compare_app(session: CompareSession, host: str = "127.0.0.1"):
             return JSONResponse({"error": "no such trial in this study"}, 404)
         try:
             row = session.judge(trial, body["choice"])
+        except AlreadyJudgedError as exc:
+            return JSONResponse({"error": str(exc)}, 409)
         except ValueError as exc:
             return JSONResponse({"error": str(exc)}, 400)
         # blind: the answer names no policy

@@ -49,10 +49,15 @@ class LabelStore:
             return self.schema.empty_table()
         return pq.read_table(self.path).cast(self.schema)
 
-    def _append_row(self, row: dict) -> dict:
-        """Under the lock: read, add ``row``, write a temporary file and rename it over."""
+    def _append_row(self, row: dict, check=None) -> dict:
+        """Under the lock: read, add ``row``, write a temporary file and rename it over.
+        ``check(table)``, called under the lock on what is stored, may raise to refuse the
+        row (so a check and the append cannot be split by another writer)."""
         with self._locked():
-            table = pa.concat_tables([self.read(), pa.Table.from_pylist([row], schema=self.schema)])
+            stored = self.read()
+            if check is not None:
+                check(stored)
+            table = pa.concat_tables([stored, pa.Table.from_pylist([row], schema=self.schema)])
             sink = pa.BufferOutputStream()
             pq.write_table(table, sink)
             atomic_write_bytes(self.path, sink.getvalue().to_pybytes())

@@ -83,24 +83,31 @@ function nextUnjudged() {
 
 async function judge(choice) {
   if (state.busy || !state.items.length) return;
-  state.busy = true;
   const item = state.items[state.index];
+  if (item.choice) {  // the server refuses it too (409): a judgement made after peeking is not blind
+    $("status").textContent = `trial ${state.index + 1} is already judged (${item.choice}): a judgement cannot be replaced`;
+    return;
+  }
+  state.busy = true;
   try {
     await api("/api/judge", { method: "POST", headers: { "content-type": "application/json", "x-annotator-csrf": CSRF },
                               body: JSON.stringify({ id: item.id, choice }) });
     item.choice = choice;
     $("status").textContent = `saved: trial ${state.index + 1} → ${choice}`;
     progress();
-    await showTally();
     const next = nextUnjudged();
     if (next >= 0) await show(next);
-    else { $("status").textContent = "every trial is judged: the preference is below"; $("results").open = true; }
+    else {
+      await showTally();  // the server opens it only now: before, it would tell the sides
+      $("status").textContent = "every trial is judged: the preference is below"; $("results").open = true;
+    }
   } catch (err) {
     $("status").textContent = `not saved: ${err.message}`;
   } finally { state.busy = false; }
 }
 
-// -- the tally (computed by the server from the labels file) -------------------------------
+// -- the tally (computed by the server from the labels file; served once this annotator has
+// judged every trial) ---------------------------------------------------------------------
 function percent(stat) {
   if (stat.rate === null) return "–";
   return `${(100 * stat.rate).toFixed(1)} % [${(100 * stat.low).toFixed(1)}, ${(100 * stat.high).toFixed(1)}]`;
@@ -150,6 +157,6 @@ $("replay").onclick = replay;
     `labels: ${queue.labels_file}`;
   const first = state.items.findIndex((it) => !it.choice);  // resume where it stopped
   await show(first >= 0 ? first : 0);
-  await showTally();
+  if (queue.closed) await showTally();
   document.body.dataset.ready = "1";
 })().catch((err) => { $("status").textContent = err.message; });
