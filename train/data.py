@@ -125,6 +125,11 @@ def video_split(video_ids: list[str], val_fraction: float) -> set[str]:
     return val
 
 
+POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+TRAJECTORY_NEEDS = ("trajectory_id", "video_id", "fpv")
+FRAME_NEEDS = ("trajectory_id", "frame", *POSE_COLUMNS, *MOTION_COLUMNS, "image_sha256", "image_path")
+
+
 class Manifest:
     """The final manifest's frames and trajectories as flat arrays (one row per frame).
 
@@ -136,10 +141,16 @@ class Manifest:
         if not (self.dir / "trajectories.parquet").is_file():
             raise FileNotFoundError(f"{self.dir} is not a final manifest (no trajectories.parquet): "
                                     "run the pipeline to normalize first (README 'Final manifest')")
-        self.stats = json.loads((self.dir / "stats.json").read_text())
-        trajectories = pq.read_table(self.dir / "trajectories.parquet").sort_by("trajectory_id")
-        frames = pq.read_table(self.dir / "frames").sort_by([("trajectory_id", "ascending"),
-                                                             ("frame", "ascending")])
+        self.stats = self._read_stats()
+        version = self.dir / "VERSION"
+        self.version = version.read_text().strip() if version.is_file() else None
+        trajectories = self._read_table(self.dir / "trajectories.parquet", TRAJECTORY_NEEDS).sort_by("trajectory_id")
+        if not trajectories.num_rows:
+            raise ValueError(f"{self.dir / 'trajectories.parquet'}: no trajectories (an empty export): nothing to train on")
+        frames = self._read_table(self.dir / "frames", FRAME_NEEDS).sort_by([("trajectory_id", "ascending"),
+                                                                             ("frame", "ascending")])
+        self._check_finite(frames)
+        self._check_images(frames)
         ids = frames["trajectory_id"].to_numpy(zero_copy_only=False)
         self.trajectory_id = trajectories["trajectory_id"].to_numpy(zero_copy_only=False)
         self.video_id = trajectories["video_id"].to_numpy(zero_copy_only=False)
@@ -159,6 +170,58 @@ class Manifest:
         self.image_id = np.full(len(ids), -1, np.int64)
         self.image_id[has_image] = np.arange(has_image.sum())
         self.n_images = -(-self.n_frames // 5)
+
+    def _read_stats(self) -> dict:
+        path = self.dir / "stats.json"
+        try:
+            stats = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{path}: missing (every export writes it: re-run normalize / synth)") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not readable JSON ({exc})") from None
+        if not isinstance(stats, dict):
+            raise ValueError(f"{path}: expected a JSON object, got {type(stats).__name__}")
+        for key in ("motion_mean", "motion_std"):
+            value = stats.get(key)
+            if (not isinstance(value, list) or len(value) != len(MOTION_COLUMNS)
+                    or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in value)):
+                raise ValueError(f"{path}: {key} must be {len(MOTION_COLUMNS)} finite numbers, got {value!r}")
+        return stats
+
+    def _read_table(self, path: Path, needs: tuple[str, ...]) -> pa.Table:
+        if not path.exists():
+            raise ValueError(f"{path}: missing (the export is incomplete: re-run normalize / synth)")
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise ValueError(f"{path}: not readable Parquet ({exc})") from None
+        missing = [c for c in needs if c not in table.column_names]
+        if missing:
+            raise ValueError(f"{path}: missing columns {missing}")
+        return table
+
+    def _check_finite(self, frames: pa.Table) -> None:
+        """NaN or inf in a pose (or a non-null motion) would train NaN weights that then
+        fly "safely" in the simulator: refused, naming trajectory and frame."""
+        for c in POSE_COLUMNS + MOTION_COLUMNS:
+            values = frames[c].to_numpy(zero_copy_only=False).astype(np.float64)
+            bad = ~np.isfinite(values) if c in POSE_COLUMNS else np.isinf(values)
+            if c in POSE_COLUMNS:
+                bad |= pc.is_null(frames[c]).to_numpy(zero_copy_only=False)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"{self.dir / 'frames'}: column {c} is {values[i]} at trajectory "
+                                 f"{frames['trajectory_id'][i].as_py()} frame {frames['frame'][i].as_py()} "
+                                 f"({int(bad.sum())} such values): not a usable pose/motion")
+
+    def _check_images(self, frames: pa.Table) -> None:
+        if self.stats.get("images_missing"):
+            return  # an imported release manifest: the trainer says what to do
+        paths = [p for p in frames["image_path"].to_pylist() if p]
+        missing = [p for p in paths if not (self.dir / p).is_file()]
+        if missing:
+            raise ValueError(f"{self.dir}: {len(missing)} of {len(paths)} images are missing (e.g. {missing[0]}): "
+                             "re-run the export")
 
     def _translation_observable(self, trajectories: pa.Table) -> np.ndarray:
         """(N,) bool: false only where the manifest says ``translation_observable = false``;

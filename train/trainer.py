@@ -12,9 +12,16 @@ NCCL on GPUs, gloo on CPU). What makes it exact and restartable:
 - **The loss is normalised by the global count** of real motions in the step (all
   accumulation micro-batches, all processes), so accumulation and DDP's gradient
   averaging give the gradient of the one global masked mean.
-- **Checkpoints** (``OUT/checkpoint.pt``) hold model, optimizer, schedule, step and every
-  process's torch RNG state, written to a temp file and renamed. ``--resume`` continues
-  from the step after it; the metrics CSV is cut back to that step.
+- **Checkpoints** (``OUT/checkpoint/``: safetensors + JSON, ``train.checkpoint``) hold
+  model, optimizer, schedule, step, every process's RNG state, the normaliser and the
+  dataset version, built in a staging folder and swapped in whole. ``--resume`` continues
+  from the step after it (refused on another dataset or normaliser); the metrics CSV is
+  cut back to that step. A run folder is never silently overwritten: without
+  ``--resume`` an existing run needs ``--force``; ``OUT/run.lock`` keeps two trainings out
+  of one folder.
+- **Non-finite values stop the run.** The manifest is checked for NaN/inf poses and
+  motions before anything trains (``train.data.Manifest``); a NaN/inf loss stops training
+  with an error, keeping the last good checkpoint.
 
 Frozen features are computed first (once, by rank 0) into the feature cache
 (``train.features``); training then reads them from memory. bf16 autocast on CUDA, fp32
@@ -31,7 +38,6 @@ import os
 import random
 import time
 import tomllib
-import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,10 +45,14 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from train.baseline import RT1Baseline, RT1Config
+from pipeline.lock import RunLock
+from train.baseline import RT1Config
+from train.checkpoint import (MARKER, WEIGHTS, flatten_optimizer, load_weights, read_checkpoint, restore_rng,
+                              rng_parts, unflatten_optimizer, write_checkpoint)
 from train.data import DataConfig, Manifest, Normalizer, WindowDataset
 from train.features import DEPTH_REPO, DINO_REPO, FeatureExtractor, features_for
-from train.model import DVGFormer, DVGFormerConfig, parameter_count
+from train.model import DVGFormerConfig, parameter_count
+from train.registry import model_entry
 
 
 @dataclass
@@ -164,19 +174,39 @@ def lr_factor(step: int, total: int, warmup_fraction: float) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
 
 
-def atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+class TrainingDiverged(ValueError):
+    """The loss became NaN or inf; the last good checkpoint is kept."""
+
+
+RUN_FILES = ("checkpoint", "checkpoint.pt", "metrics.csv")
+"""What makes a folder a training run that a new run must not silently overwrite."""
+
+
+def check_out_folder(out: Path, resume: bool, force: bool) -> None:
+    """Refuse an ``--out`` that is a file, cannot be written, or holds a run that neither
+    ``--resume`` (continue it) nor ``--force`` (start over) was given for."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot create it ({exc.strerror})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: not writable")
+    existing = [name for name in RUN_FILES if (out / name).exists()]
+    if existing and not resume and not force:
+        raise ValueError(f"--out {out} already holds a training run ({', '.join(existing)}): continue it with "
+                         "--resume, or start over with --force (its checkpoint and metrics are replaced)")
 
 
 class Trainer:
-    """``Trainer(dataset, out, config).run()``; ``resume=True`` continues ``out``'s checkpoint."""
+    """``Trainer(dataset, out, config).run()``; ``resume=True`` continues ``out``'s checkpoint;
+    ``force=True`` starts over in a folder that holds a run."""
 
     def __init__(self, dataset: str | Path, out: str | Path, config: TrainConfig | None = None,
-                 resume: bool = False, log=print):
+                 resume: bool = False, log=print, force: bool = False):
         self.dataset, self.out = Path(dataset), Path(out)
-        self.config, self.resume, self.log = config or TrainConfig(), resume, log
+        self.config, self.resume, self.log, self.force = config or TrainConfig(), resume, log, force
         self.history: list[tuple[int, float]] = []  # (step, train loss) of every step run here
 
     # -- set-up ------------------------------------------------------------------------------
@@ -235,26 +265,29 @@ class Trainer:
         self.prepare_features(Manifest(self.dataset))
 
     def build_model(self, dino_dim: int):
+        """The registered model ``config.model`` (``train.registry``), its config the
+        ``[MODEL]`` table with what the data fixes filled in."""
         cfg = self.config
-        if cfg.model == "dvgformer":
-            mc = dataclasses.replace(cfg.dvgformer, dino_dim=dino_dim, max_frames=cfg.data.frames,
-                                     motions_per_frame=cfg.data.motions_per_frame)
-            return DVGFormer(mc)
-        if cfg.model == "rt1":
-            return RT1Baseline(dataclasses.replace(cfg.rt1, dino_dim=dino_dim,
-                                                   motions_per_frame=cfg.data.motions_per_frame))
-        raise ValueError(f"model = {cfg.model!r}: dvgformer or rt1")
+        entry = model_entry(cfg.model)
+        model_config = getattr(cfg, cfg.model, None) or entry.config_class()
+        given = {"dino_dim": dino_dim, "max_frames": cfg.data.frames, "motions_per_frame": cfg.data.motions_per_frame}
+        names = {f.name for f in dataclasses.fields(model_config)}
+        return entry.model_class(dataclasses.replace(model_config, **{k: v for k, v in given.items() if k in names}))
 
     def setup(self) -> None:
         cfg = self.config
         self._distributed()
-        self.ckpt_path = self.out / "checkpoint.pt"
+        self.ckpt_path = self.out / "checkpoint"
         saved = None
+        if self.rank == 0:
+            check_out_folder(self.out, self.resume, self.force)
         if self.resume:
-            if not self.ckpt_path.is_file():
+            if not (self.ckpt_path / MARKER).is_file() and not (self.out / "checkpoint.pt").is_file():
                 raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
-            saved = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
-            self._check_same_config(saved["train_config"])
+            saved = read_checkpoint(self.out, training_state=True)
+            if "train_config" not in saved.meta or "rng" not in saved.meta:
+                raise ValueError(f"--resume: {saved.path} holds weights only (an export), not a training state")
+            self._check_same_config(saved.meta["train_config"])
         random.seed(cfg.seed)
         np.random.seed(cfg.seed)
         torch.manual_seed(cfg.seed)
@@ -265,6 +298,9 @@ class Trainer:
                              "release manifest: fetch the videos with `pipeline run --source "
                              "W/release-sources.txt` through normalize first, docs/TRAINING.md)")
         self.normalizer = Normalizer.from_stats(manifest.stats, cfg.data.position_scale)
+        self.dataset_version = manifest.version
+        if saved is not None:
+            self._check_same_data(saved.meta)
         self.feature_extractor, features = self.prepare_features(manifest)
         model = self.build_model(self.feature_extractor.dino_dim)
         d = model.config.hidden_size
@@ -313,7 +349,7 @@ class Trainer:
                          "translation_observable = false is trained as if SfM had measured it")
 
     def _check_same_config(self, saved: dict) -> None:
-        now = self.config.to_dict()
+        now = json.loads(json.dumps(self.config.to_dict()))  # as the checkpoint stores it (tuples are lists)
         # checkpoints from before the translation mask trained every translation
         saved = {**saved, "data": {"mask_unobservable_translation": False, **(saved.get("data") or {})}}
         diff = []
@@ -330,12 +366,23 @@ class Trainer:
             raise ValueError(f"--resume with a different config ({'; '.join(diff)}): an exact resume needs the "
                              f"checkpoint's (--set SECTION.FIELD=VALUE); see {self.out / 'config.json'}")
 
-    def _restore(self, saved: dict) -> None:
-        self.model.load_state_dict(saved["model"])
-        self.optimizer.load_state_dict(saved["optimizer"])
-        self.scheduler.load_state_dict(saved["scheduler"])
-        self.start_step = saved["step"]
-        rng = saved["rng"]
+    def _check_same_data(self, meta: dict) -> None:
+        """An exact resume trains on the data and normalisation it started with."""
+        where = self.ckpt_path / MARKER
+        if meta.get("dataset_version") != self.dataset_version:
+            raise ValueError(f"--resume on another dataset: {where} was trained on dataset version "
+                             f"{meta.get('dataset_version')}, {self.dataset} is {self.dataset_version}; "
+                             "start a new run (another --out) for this data")
+        if meta["normalizer"] != self.normalizer.to_dict():
+            raise ValueError(f"--resume with another normalisation: {where} holds {meta['normalizer']}, "
+                             f"{self.dataset}/stats.json gives {self.normalizer.to_dict()}")
+
+    def _restore(self, saved) -> None:
+        load_weights(self.model, saved.weights, saved.path / WEIGHTS)
+        self.optimizer.load_state_dict(unflatten_optimizer(saved.training, saved.meta["optimizer"]))
+        self.scheduler.load_state_dict(saved.meta["scheduler"])
+        self.start_step = saved.meta["step"]
+        rng = restore_rng(saved.training, saved.meta["rng"])
         random.setstate(rng["python"])
         np.random.set_state(rng["numpy"])
         if len(rng["torch"]) == self.world:
@@ -419,19 +466,33 @@ class Trainer:
             torch_states = [g[0] for g in gathered]
             cuda_states = [g[1] for g in gathered] if cuda_states else []
         if self.rank == 0:
-            atomic_torch_save({
-                "step": step, "model_kind": self.model.kind, "model_config": self.model.config.to_dict(),
-                "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(), "normalizer": self.normalizer.to_dict(),
-                "backbones": self.backbone_spec(), "backbone_revision": self.revision,
-                "train_config": self.config.to_dict(), "world_size": self.world,
-                "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
-                        "torch": torch_states, "cuda": cuda_states},
-            }, self.ckpt_path)
+            optimizer_tensors, optimizer_meta = flatten_optimizer(self.optimizer.state_dict())
+            rng_tensors, rng_meta = rng_parts(random.getstate(), np.random.get_state(), torch_states, cuda_states)
+            meta = {"step": step, "model_kind": self.model.kind, "model_config": self.model.config.to_dict(),
+                    "normalizer": self.normalizer.to_dict(), "dataset": str(self.dataset),
+                    "dataset_version": self.dataset_version, "backbones": self.backbone_spec(),
+                    "backbone_revision": self.revision, "train_config": self.config.to_dict(),
+                    "world_size": self.world, "optimizer": optimizer_meta,
+                    "scheduler": self.scheduler.state_dict(), "rng": rng_meta}
+            write_checkpoint(self.ckpt_path, meta, self.model.state_dict(), {**optimizer_tensors, **rng_tensors})
         self._barrier()
 
     def run(self, stop_after: int | None = None) -> dict:
         """Train to the end (or until step ``stop_after`` is done: an interruption, for tests)."""
+        lock = RunLock(self.out) if int(os.environ.get("RANK", "0")) == 0 else None
+        if lock is not None:
+            try:
+                self.out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"--out {self.out}: cannot create it ({exc.strerror})") from None
+            lock.acquire()
+        try:
+            return self._run(stop_after)
+        finally:
+            if lock is not None:
+                lock.release()
+
+    def _run(self, stop_after: int | None) -> dict:
         self.setup()
         cfg = self.config
         metrics = MetricsLog(self.out / "metrics.csv", self.start_step, enabled=self.rank == 0)
@@ -456,6 +517,7 @@ class Trainer:
             if done % cfg.eval_every == 0 or last:
                 val = self.validate() if self.rank == 0 else None
                 self._barrier()
+            self._check_finite(done, loss, val)
             if done % cfg.log_every == 0 or last or val is not None or done == end:
                 now = time.time()
                 rate = windows * (done - last_step) / max(now - last_t, 1e-9)
@@ -480,6 +542,16 @@ class Trainer:
             board.close()
         return {"out": str(self.out), "steps": end, "loss": loss, "val_loss": val,
                 "checkpoint": str(self.ckpt_path), "parameters": parameter_count(self.model)}
+
+
+    def _check_finite(self, step: int, loss: float, val: float | None) -> None:
+        bad = [f"{name} {value}" for name, value in (("training loss", loss), ("validation L1", val))
+               if value is not None and not math.isfinite(value)]
+        if bad:
+            kept = (f"the last good checkpoint, {self.ckpt_path}, is kept" if (self.ckpt_path / MARKER).is_file()
+                    else "no checkpoint was written")
+            raise TrainingDiverged(f"step {step}: {' and '.join(bad)}: training stopped ({kept}); lower lr, "
+                                   "check the dataset, or resume from the checkpoint with other settings")
 
 
 class MetricsLog:
