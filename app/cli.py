@@ -43,7 +43,8 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
                         help="Override a stage parameter (see `pipeline params`).")
 
 
-def _config(args, use_last_run: bool = True) -> RunConfig:
+def _config(args, use_last_run: bool = True, running: dict | None = None) -> RunConfig:
+    """``running``: the lock record's ``run`` of a live run, described instead of the last one."""
     config = load_config(args.config)
     if args.workdir:
         config.workdir = args.workdir
@@ -51,9 +52,9 @@ def _config(args, use_last_run: bool = True) -> RunConfig:
         config.sources = list(args.source)
     from pipeline.runner import Pipeline
     last = Path(config.workdir) / Pipeline.LAST_RUN
-    if use_last_run and not args.config and not args.source and last.exists():
+    if use_last_run and not args.config and not args.source and (running or last.exists()):
         # status/show with no sources given: describe what the last run of this workdir ran
-        saved = json.loads(last.read_text())
+        saved = running or json.loads(last.read_text())
         config.sources, config.stages = saved["sources"], saved["stages"]
     apply_overrides(config, args.set)
     for name in ("executor", "workers", "scheduler"):
@@ -199,14 +200,25 @@ def print_plan(pipe, until, retry_failed) -> None:
 
 
 def cmd_status(args) -> int:
+    import contextlib
+
     from manifests.dataset import export_state
 
-    pipe = _pipeline(_config(args))
-    holder = RunLock(pipe.workdir).holder()
-    if holder:
-        print(f"locked by pid {holder['pid']} on {holder['host']}")
-    for plan in pipe.plan():
-        view = pipe.view(plan.stage, plan.keys)
+    config = _config(args)
+    running = _print_holder(Path(config.workdir), explicit=bool(args.config or args.source))
+    pipe = _pipeline(_config(args, running=running) if running else config)
+    # a run's relative sources are relative to its folder: plan them from there (status
+    # only reads: committed manifest parts, the sources' stat)
+    cwd = None
+    last = pipe.workdir / pipe.LAST_RUN
+    if running:
+        cwd = running.get("cwd")
+    elif not (args.config or args.source) and last.exists():
+        cwd = json.loads(last.read_text()).get("cwd")
+    with contextlib.chdir(cwd) if cwd and Path(cwd).is_dir() else contextlib.nullcontext():
+        plans = pipe.plan()
+    for plan in plans:
+        view = plan.view
         rows = Counter(view["status"].to_pylist())
         items_done = len(set(view["item_key"].to_pylist()))
         pending = " (upstream not finished)" if plan.waiting else ""
@@ -222,6 +234,40 @@ def cmd_status(args) -> int:
         if plan.stage.name == "normalize" and plan.cached and (problem := export_state(pipe.workdir)):
             print(f"    export: {problem}")
     return 0
+
+
+def _print_holder(workdir: Path, explicit: bool) -> dict | None:
+    """Print who holds the workdir's lock and, for a pipeline run that recorded it, what it
+    runs; return that record (``Pipeline.running_record``) unless ``explicit`` sources or
+    a config were given, or None. Reads the lock only: safe beside the running run."""
+    import time
+
+    lock = RunLock(workdir)
+    holder = lock.holder()
+    if not holder:
+        return None
+    alive = lock.holder_alive(holder)
+    since = holder.get("since")
+    since = time.ctime(since) if isinstance(since, (int, float)) else "an unknown time"
+    state = {True: "running", False: "not running: a killed run's lock, which the next run takes over",
+             None: "on another host, which this one cannot check"}[alive]
+    print(f"locked by pid {holder['pid']} on {holder['host']} since {since} ({state})")
+    running = holder.get("run")
+    if not isinstance(running, dict) or not isinstance(running.get("sources"), list):
+        print("    (its lock does not say what it runs: the counts below are for the last finished run's sources)")
+        return None
+    covers = (f"only {running['only']}" if running.get("only") else
+              f"up to {running['until']}" if running.get("until") else "every stage")
+    sources = running["sources"]
+    shown = ", ".join(sources[:5]) + (f", … ({len(sources) - 5} more)" if len(sources) > 5 else "")
+    print(f"    pipeline run ({covers}{', retrying failed items' if running.get('retry_failed') else ''}) "
+          f"in {running.get('cwd', '?')}")
+    print(f"    sources ({len(sources)}): {shown}")
+    if explicit:
+        print("    the counts below are for the sources/config given here, not that run's")
+        return None
+    print("    what its committed manifest parts say so far (items in flight are not counted yet):")
+    return running
 
 
 def _clean(value):

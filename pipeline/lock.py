@@ -1,4 +1,6 @@
-"""One run per workdir. The lock file ``run.lock`` says who holds it (pid, host, since when).
+"""One run per workdir. The lock file ``run.lock`` says who holds it (pid, host, since when)
+and, for a pipeline run, what that run runs (``run``: its sources and stage params, see
+``Pipeline.run``), so that ``pipeline status`` beside a live run can describe it.
 
 Two runs in one workdir would interleave their manifest writes (and each would record the
 other's in-flight items as failed), so the lock must never be won twice, and must never be
@@ -87,8 +89,12 @@ def _since(record: dict) -> str:
 
 
 class RunLock:
-    def __init__(self, workdir: Path):
-        self.path = Path(workdir) / "run.lock"
+    def __init__(self, workdir: Path, run: dict | None = None, name: str = "run.lock"):
+        """``run``: what the holder runs, written into the record (JSON values only).
+        ``name``: another lock file in ``workdir`` (``pipeline evaluate --out R`` locks
+        ``.R.lock`` beside R, since R itself is swapped)."""
+        self.run = run
+        self.path = Path(workdir) / name
         self.guard_path = self.path.with_name(self.path.name + ".guard")
         self.taken_over: dict | None = None
         self._mine: dict | None = None  # the exact record we linked, so release removes only it
@@ -120,6 +126,11 @@ class RunLock:
             raise self._garbage_error(held)
         return held
 
+    def holder_alive(self, record: dict) -> bool | None:
+        """Whether the holder of ``record`` runs: None when it is on another host (this host
+        cannot tell)."""
+        return _alive(record["pid"]) if record["host"] == socket.gethostname() else None
+
     # -- the guard -----------------------------------------------------------------------
     @contextlib.contextmanager
     def _guarded(self):
@@ -147,6 +158,9 @@ class RunLock:
         no lock record."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}
+        if self.run is not None:
+            # as it reads back: release compares the record it reads with this one
+            me["run"] = json.loads(json.dumps(self.run))
         self.taken_over = None
         tmp = self.path.with_name(f".{self.path.name}.{me['pid']}.{uuid.uuid4().hex}.tmp")
         fd = os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)

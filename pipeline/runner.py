@@ -11,6 +11,7 @@ with and without running.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 import time
@@ -199,8 +200,17 @@ class Pipeline:
     def remember(self) -> None:
         """Record sources and params so `status`/`show` without them describe this run."""
         self.workdir.mkdir(parents=True, exist_ok=True)
-        doc = {"sources": self.config.sources, "stages": self.config.stages}
+        # cwd: what relative sources are relative to (status may run from elsewhere)
+        doc = {"sources": self.config.sources, "stages": self.config.stages, "cwd": os.getcwd()}
         atomic_write_bytes(self.workdir / self.LAST_RUN, json.dumps(doc, indent=1).encode())
+
+    def running_record(self, until: str | None, only: str | None, retry_failed: bool) -> dict:
+        """What this run runs, written into its lock record (``RunLock(run=…)``) when it takes
+        the lock, so ``pipeline status`` beside the live run can plan the same items: the
+        sources as given, the folder they are relative to, the stage params and the stages
+        covered. Part of the lock's one atomic creation, and gone with the lock."""
+        return {"sources": list(self.config.sources), "cwd": os.getcwd(), "stages": self.config.stages,
+                "until": until, "only": only, "retry_failed": retry_failed}
 
     # -- running -------------------------------------------------------------------------
     def run(self, until: str | None = None, only: str | None = None, retry_failed: bool = False,
@@ -231,7 +241,7 @@ class Pipeline:
             summaries.append(summary)
             log(summary.line())
 
-        with RunLock(self.workdir) as lock:
+        with RunLock(self.workdir, run=self.running_record(until, only, retry_failed)) as lock:
             if lock.taken_over:
                 log(f"note: took over a stale lock of pid {lock.taken_over.get('pid')} "
                     f"on {lock.taken_over.get('host')}")
@@ -264,11 +274,7 @@ class Pipeline:
                       unversioned=self.unversioned[stage.name],
                       max_attempts=self.config.max_attempts, backoff_s=self.config.retry_backoff_s)
                  for i, row in zip(plan.todo, todo_rows))
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=len(plan.todo), desc=stage.name, unit="item", file=sys.stderr,
-                       leave=False, disable=None)
+        bar = StageProgress(stage.name, len(plan.todo)) if progress else None
         buffer: list[dict] = []
         buffered_items = count = failed = 0
         last_flush = time.monotonic()
@@ -278,7 +284,7 @@ class Pipeline:
             buffered_items += 1
             count += 1
             if bar is not None:
-                bar.update(1)
+                bar.update(failed)
             if (buffered_items >= self.config.part_items
                     or time.monotonic() - last_flush > self.config.flush_interval_s):
                 store.append(buffer)
@@ -287,3 +293,50 @@ class Pipeline:
         if bar is not None:
             bar.close()
         return count, failed
+
+
+class StageProgress:
+    """One stage's progress with an estimate of the time left, on stderr.
+
+    On a terminal a tqdm bar (``sfm  40%|████  | 4/10 [00:12<00:18, 3.02s/item, failed=1]``:
+    elapsed < left, at the mean rate so far). Elsewhere (a log file, a pipe: tqdm would
+    write carriage returns) one plain line after the first item, then at most every
+    ``every_s`` seconds, and one at the end."""
+
+    def __init__(self, name: str, total: int, every_s: float = 30.0, file=None):
+        self.name, self.total, self.every_s = name, total, every_s
+        self.file = file or sys.stderr
+        self.done = self.failed = 0
+        self.started = self.last_line = time.monotonic()
+        self.bar = None
+        if self.file.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, desc=name, unit="item", file=self.file, leave=False)
+
+    def update(self, failed: int) -> None:
+        """One more item done; ``failed``: the failed rows so far."""
+        self.done += 1
+        changed, self.failed = failed != self.failed, failed
+        if self.bar is not None:
+            if changed:
+                self.bar.set_postfix(failed=failed, refresh=False)
+            self.bar.update(1)
+            return
+        now = time.monotonic()
+        if self.done == 1 or self.done == self.total or now - self.last_line >= self.every_s:
+            self.last_line = now
+            print(self.line(now - self.started), file=self.file, flush=True)
+
+    def line(self, elapsed: float) -> str:
+        left = elapsed / self.done * (self.total - self.done)
+        return (f"{self.name}: {self.done}/{self.total} items ({self.failed} failed rows), "
+                f"{_clock(elapsed)} elapsed, about {_clock(left)} left")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _clock(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
