@@ -92,7 +92,7 @@ def train_and_fly(dataset: Path, runs: Path, steps: int = 60) -> Path:
     from sim.scenes import SceneConfig
     from train.trainer import Trainer, load_config
 
-    from app.sim_commands import learned_factory
+    from app.sim_commands import checkpoint_motion_mean, learned_factory
 
     settings = {"model": "dvgformer", "backbones": "tiny", "batch_size": 2, "grad_accum": 1,
                 "max_steps": steps, "lr": 1e-3, "progress": "false", "log_every": 10,
@@ -102,7 +102,7 @@ def train_and_fly(dataset: Path, runs: Path, steps: int = 60) -> Path:
     Trainer(dataset, runs / "dvgformer", load_config(None, [f"{k}={v}" for k, v in settings.items()]),
             log=lambda *a: None).run()
     checkpoint = runs / "dvgformer" / "checkpoint.pt"
-    register_policy("dvgformer", learned_factory)
+    register_policy("dvgformer", learned_factory, motion_mean=checkpoint_motion_mean)
     config = EvalConfig(scenes=2, starts=1, seconds=4.0, kinds=("plain", "city"), resolution="168x294",
                         jobs=1, bootstrap=200, scene=SceneConfig(size_m=240.0))
     out = runs / "evaluate"

@@ -25,12 +25,20 @@ def learned_factory(arg: str | None):
     return LearnedPolicy.from_checkpoint(arg)
 
 
+def checkpoint_motion_mean(arg: str) -> tuple:
+    """The mean motion of the data a checkpoint was trained on (its normaliser statistics):
+    what the report's ``constant`` row flies beside it."""
+    from train.infer import load_checkpoint
+
+    return tuple(float(x) for x in load_checkpoint(arg)[1].motion_mean)
+
+
 def add_parsers(sub) -> None:
     from sim.evaluate import register_policy
 
     # the app is where the simulator meets the model half (neither imports the other)
-    register_policy("dvgformer", learned_factory)
-    register_policy("rt1", learned_factory)
+    register_policy("dvgformer", learned_factory, motion_mean=checkpoint_motion_mean)
+    register_policy("rt1", learned_factory, motion_mean=checkpoint_motion_mean)
     s = sub.add_parser("synth", help="render synthetic cinematic flights as a final manifest (WORKDIR/dataset)",
                        description="Cinematic flights (flyover, orbit, reveal, pan, follow-terrain, FPV dive) "
                                    "through training-only procedural scenes, written as the final manifest "
@@ -60,8 +68,17 @@ def add_parsers(sub) -> None:
                        description="Closed-loop evaluation over procedural evaluation scenes (10 natural types "
                                    "and a city): collision rate, Δv, Δω, flight time, distance, with bootstrap "
                                    "intervals; a plot per start, optionally an mp4 per episode.")
-    e.add_argument("--policy", action="append", required=True, metavar="NAME[:ARG]",
-                   help="a registered policy (repeatable; comma-separated lists too): straight[:SPEED], orbit[:RADIUS]")
+    e.add_argument("--policy", action="append", required=True, metavar="[LABEL=]NAME[:ARG]",
+                   help="a registered policy (repeatable; comma-separated lists too): straight[:SPEED], orbit[:RADIUS], "
+                        "constant[:STATS.json], dvgformer:CKPT; LABEL= names its row (default: the checkpoint's run "
+                        "folder)")
+    e.add_argument("--start-set", choices=["training", "obstacle-ahead"], default="training",
+                   help="training: the training flights' start distribution (default); obstacle-ahead: the same "
+                        "starts with a block 10-40 m ahead")
+    e.add_argument("--constant-stats", metavar="STATS", default=None,
+                   help="a dataset's stats.json (or its folder) for the constant row's mean motion (default: the "
+                        "first learned policy's checkpoint statistics)")
+    e.add_argument("--no-constant", action="store_true", help="no constant row (the training set's mean motion)")
     e.add_argument("--scenes", type=int, default=11, help="evaluation scenes, kinds in turn (default 11: one of each)")
     e.add_argument("--starts", type=int, default=3, help="starts per scene (default 3)")
     e.add_argument("--seconds", type=float, default=10.0, help="episode length (default 10)")
@@ -172,12 +189,16 @@ def cmd_evaluate(args) -> int:
             return 2
     config = EvalConfig(scenes=args.scenes, starts=args.starts, seconds=args.seconds, kinds=kinds, fpv=args.fpv,
                         resolution=args.resolution, jobs=args.jobs, plots=not args.no_plots, video=args.video,
-                        backend=args.backend, blender_samples=args.samples, scene=_scene_config(args.scene_size))
+                        backend=args.backend, blender_samples=args.samples, scene=_scene_config(args.scene_size),
+                        start_set=args.start_set, constant=not args.no_constant, constant_stats=args.constant_stats)
     command = "pipeline " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["evaluate"] else None
     try:
         report = evaluate(specs, config, args.out, progress=not args.no_progress, command=command,
                           executor=args.executor, scheduler=args.scheduler)
     except ConnectionError as exc:  # --scheduler unreachable, or a cluster without workers
+        print(f"pipeline evaluate: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # two policies with one label, a bad label or constant stats file
         print(f"pipeline evaluate: {exc}", file=sys.stderr)
         return 2
     for spec, stats in report["summary"]["policies"].items():

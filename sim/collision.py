@@ -132,3 +132,19 @@ class SweptSphereCollider:
         result = fcl.DistanceResult()
         d = fcl.distance(obj, self.mesh_object, fcl.DistanceRequest(), result)
         return max(float(d), 0.0) + 1e-6 if d >= 0 else 0.0
+
+
+class CombinedCollider(SweptSphereCollider):
+    """A scene's collider plus a few more triangles (an obstacle placed for one start): a
+    query hits when it hits either. The scene's BVH is reused as it is (rebuilding it with
+    the obstacle in would cost 0.4–1.4 s per start); the obstacle's own BVH is tiny."""
+
+    def __init__(self, base: SweptSphereCollider, vertices: np.ndarray, faces: np.ndarray):
+        super().__init__(vertices, faces, base.radius)
+        self.base = base
+
+    def _collide(self, geometry, R: np.ndarray, t: np.ndarray) -> bool:
+        return self.base._collide(geometry, R, t) or super()._collide(geometry, R, t)
+
+    def distance(self, center) -> float:
+        return min(self.base.distance(center), super().distance(center))

@@ -54,8 +54,12 @@ class StartConfig:
 
     altitude_m: tuple = (4.0, 35.0)
     """Height above whatever is below (ground, water, roof, tree top), metres."""
-    pitch_deg: tuple = (-20.0, 0.0)
-    """Camera pitch at the start (negative: looking down); roll is 0, yaw uniform."""
+    pitch_deg: tuple = (-40.0, -10.0)
+    """Camera pitch at the start (negative: looking down); roll is 0, yaw uniform. The
+    training flights' range (``pipeline synth`` starts every flight from this same
+    sampler; its cameras look ≈ 25° down): an evaluation start looks like a training
+    flight's first frame. Before issue 19 it was 0–20° down (the committed eval110 report),
+    from where the training set's mean motion climbed away from everything."""
     clear_ahead_m: float = 20.0
     """Free distance along the optical axis and 15° to either side of it."""
     clear_side_m: float = 4.0
@@ -254,7 +258,9 @@ class DroneEnv(gym.Env):
         if scene is None:
             pool = scene_ids(self.config.split, self.config.scenes, self.config.kinds)
             scene = pool[int(self.np_random.integers(len(pool)))]
-        if isinstance(scene, Scene):  # a given mesh (a loaded scene file, a test wall)
+        if isinstance(scene, World):  # a prepared world (a scene with an obstacle placed: sim.starts)
+            self.world, scene = scene, scene.scene.id
+        elif isinstance(scene, Scene):  # a given mesh (a loaded scene file, a test wall)
             given, scene = scene, scene.id
             self.world = World(given, SceneRenderer(given, shading=self.config.shading),
                                SweptSphereCollider(given.vertices, given.faces, self.config.radius_m))

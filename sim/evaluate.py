@@ -19,14 +19,27 @@ Metrics per episode (docs/SIMULATOR.md states them with the paper's Table 2):
   consecutive 15-fps steps (``smoothness``).
 
 Policies come from a registry of factories, ``name[:arg]`` → Policy: ``straight``,
-``straight:1.5``, ``orbit``, ``orbit:25``; learned policies register themselves by name
-(``register_policy("dvgformer", factory)``, the factory taking the text after the colon,
-e.g. a checkpoint path) from ``app/``, which may import ``train/``.
+``straight:1.5``, ``orbit``, ``orbit:25``, ``constant[:stats.json]``; learned policies
+register themselves by name (``register_policy("dvgformer", factory, motion_mean=…)``, the
+factory taking the text after the colon, e.g. a checkpoint path) from ``app/``, which may
+import ``train/``. ``LABEL=name[:arg]`` names a policy's row in the report, plots and
+videos (default: the checkpoint's run folder, ``runs/dvg/checkpoint.pt`` → ``dvg``); no
+report holds an absolute path.
+
+Every report has a ``constant`` row (``EvalConfig.constant``): the training set's mean
+motion, flown blind — from the first learned policy's checkpoint statistics, or from
+``EvalConfig.constant_stats`` (a dataset's ``stats.json``), else
+``sim.heuristics.SYNTH_MEAN_MOTION``. Start sets (``sim.starts``): ``training`` (the
+training flights' start distribution) and ``obstacle-ahead`` (the same starts with a block
+10–40 m ahead). Every pair of policies gets paired differences (same starts) with
+bootstrap intervals.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
+import re
 import time
 import uuid
 from dataclasses import asdict, dataclass, field
@@ -38,10 +51,11 @@ import numpy as np
 from poses import FPS
 from poses.path import motions
 from sim.env import DroneEnv, EnvConfig, StartConfig, json_safe, load_world
-from sim.heuristics import OrbitPolicy, StraightPolicy
+from sim.heuristics import SYNTH_MEAN_MOTION, ConstantPolicy, OrbitPolicy, StraightPolicy, mean_motion_of
 from sim.policy import Policy
 from sim.render import ShadingConfig
 from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
+from sim.starts import START_SETS, episode_start
 
 # ---------------------------------------------------------------- policy registry
 
@@ -49,32 +63,102 @@ PolicyFactory = Callable[[str | None], Policy]
 POLICIES: dict[str, PolicyFactory] = {}
 """name → factory(arg or None) → Policy. Factories must be importable module-level
 functions: joblib sends them to worker processes by reference."""
+MOTION_MEANS: dict[str, Callable[[str], tuple]] = {}
+"""name → reader(arg) → the six mean motions of the data the policy was trained on (a
+learned policy's checkpoint statistics): what the report's ``constant`` row flies."""
 
 
-def register_policy(name: str, factory: PolicyFactory) -> None:
-    if ":" in name:
-        raise ValueError("a policy name has no ':' (the text after it is the factory's argument)")
+def register_policy(name: str, factory: PolicyFactory, motion_mean: Callable[[str], tuple] | None = None) -> None:
+    if ":" in name or "=" in name:
+        raise ValueError("a policy name has no ':' or '=' (LABEL=name:arg)")
     POLICIES[name] = factory
+    if motion_mean is not None:
+        MOTION_MEANS[name] = motion_mean
+
+
+def positive_number(arg: str, what: str, limit: float) -> float:
+    """A policy argument that must be a finite number in (0, limit]."""
+    try:
+        value = float(arg)
+    except ValueError:
+        raise ValueError(f"{what} must be a number, got {arg!r}") from None
+    if not (math.isfinite(value) and 0 < value <= limit):
+        raise ValueError(f"{what} must be a finite number > 0 and ≤ {limit:g}, got {arg!r}")
+    return value
 
 
 def straight_factory(arg: str | None) -> Policy:
     """``straight[:SPEED]``: constant motion along the optical axis (units per step)."""
-    return StraightPolicy(speed=float(arg) if arg else 1.0)
+    return StraightPolicy(speed=positive_number(arg, "straight:SPEED", 100.0) if arg else 1.0)
 
 
 def orbit_factory(arg: str | None) -> Policy:
     """``orbit[:RADIUS]``: circle a point RADIUS units ahead (default 40 units: 20 m non-FPV)."""
-    return OrbitPolicy(radius=float(arg) if arg else 40.0)
+    return OrbitPolicy(radius=positive_number(arg, "orbit:RADIUS", 1e5) if arg else 40.0)
+
+
+def constant_factory(arg: str | None) -> Policy:
+    """``constant[:SOURCE]``: the mean motion of a dataset (SOURCE: its ``stats.json`` or
+    folder, or six comma-separated numbers; default ``SYNTH_MEAN_MOTION``), every step."""
+    return ConstantPolicy(mean_motion_of(arg) if arg else SYNTH_MEAN_MOTION)
 
 
 register_policy("straight", straight_factory)
 register_policy("orbit", orbit_factory)
-HEURISTIC_FACTORIES = (straight_factory, orbit_factory)
+register_policy("constant", constant_factory)
+HEURISTIC_FACTORIES = (straight_factory, orbit_factory, constant_factory)
 """The built-in non-learned policies; every other factory counts as learned in the report
 (``report["learned"]``, which the preference study pairs against by default)."""
 
+_LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
+
+
+def parse_policy(text: str) -> tuple[str, str]:
+    """``LABEL=name[:arg]`` or ``name[:arg]`` → (label, spec). The default label is the
+    spec, except that a checkpoint (an argument that is a path) is named by its run folder
+    (``dvgformer:runs/dvg/checkpoint.pt`` → ``dvg``) and ``constant`` by its name."""
+    head, eq, rest = text.partition("=")
+    if eq and head and ":" not in head and "/" not in head:
+        if not _LABEL.match(head):
+            raise ValueError(f"policy label {head!r}: letters, digits and _ . + - only")
+        return head, rest
+    name, _, arg = text.partition(":")
+    if name == "constant":
+        return "constant", text
+    if arg and _is_path(arg):
+        p = Path(arg)
+        folder = p.parent if (p.suffix or p.name.startswith("checkpoint")) else p
+        label = folder.name or name
+        return (label if _LABEL.match(label) else _safe(label)), text
+    return text, text
+
+
+def _is_path(arg: str) -> bool:
+    return "/" in arg or os.sep in arg or arg.endswith((".pt", ".safetensors", ".json")) or Path(arg).exists()
+
+
+def public_path(path: str) -> str:
+    """A path as a report may show it: relative to the working directory when under it,
+    else its last two parts (``…/dvg/checkpoint.pt``): never the machine's absolute path."""
+    p = Path(path)
+    if not p.is_absolute():
+        return str(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return "…/" + "/".join(p.parts[-2:])
+
+
+_ABSOLUTE = re.compile(r"(?:(?<=^)|(?<=[\s:=,'\"]))/[^\s:=,'\"]+")
+
+
+def public_text(text: str) -> str:
+    """``text`` with every absolute path in it replaced by ``public_path``'s form."""
+    return _ABSOLUTE.sub(lambda m: public_path(m.group(0)), text)
+
 
 def resolve_policy(spec: str) -> tuple[PolicyFactory, str | None]:
+    spec = parse_policy(spec)[1]
     name, _, arg = spec.partition(":")
     if name not in POLICIES:
         raise KeyError(f"unknown policy {name!r}; registered: {', '.join(sorted(POLICIES))}")
@@ -153,6 +237,15 @@ class EvalConfig:
     backend: str = "embree"
     """RGB renderer of the observations: "embree" or "blender" (``sim.blender``)."""
     blender_samples: int = 1
+    start_set: str = "training"
+    """Named start set (``sim.starts.START_SETS``): ``training`` (the training flights'
+    start distribution) or ``obstacle-ahead`` (the same starts with a block 10–40 m ahead)."""
+    constant: bool = True
+    """Add the ``constant`` row (the training set's mean motion, flown blind) when the
+    policies do not name it."""
+    constant_stats: str | None = None
+    """A dataset's ``stats.json`` (or its folder) for ``constant``'s mean motion; None: the
+    first learned policy's checkpoint statistics, else ``SYNTH_MEAN_MOTION``."""
     scene: SceneConfig = field(default_factory=SceneConfig)
     start: StartConfig = field(default_factory=StartConfig)
     shading: ShadingConfig = field(default_factory=ShadingConfig)
@@ -208,11 +301,12 @@ def run_episode(env: DroneEnv, policy: Policy, scene, start: int, pose=None) -> 
 _POLICY_CACHE: dict = {}
 
 
-def _policy(spec: str, factory: PolicyFactory, arg: str | None) -> Policy:
-    """One instance per spec per worker process (a learned policy loads its checkpoint once)."""
-    if spec not in _POLICY_CACHE:
-        _POLICY_CACHE[spec] = factory(arg)
-    return _POLICY_CACHE[spec]
+def _policy(label: str, factory: PolicyFactory, arg: str | None) -> Policy:
+    """One instance per policy per worker process (a learned policy loads its checkpoint once)."""
+    key = (label, factory, arg)
+    if key not in _POLICY_CACHE:
+        _POLICY_CACHE[key] = factory(arg)
+    return _POLICY_CACHE[key]
 
 
 def _safe(text: str) -> str:
@@ -221,18 +315,24 @@ def _safe(text: str) -> str:
 
 def run_start(policies: list[tuple[str, PolicyFactory, str | None]], scene: SceneId, start: int,
               config: EvalConfig, out_dir: str | None) -> list[dict]:
-    """Every policy from one start (one joblib task), with its plot and videos."""
+    """Every policy (``(label, factory, arg)``) from one start (one joblib task), with its
+    plot and videos. The start (and, for ``obstacle-ahead``, its obstacle) is built once
+    and flown by every policy."""
     env = DroneEnv(config.env_config())
     t = time.perf_counter()  # the scene once per worker (cached): reported apart from the episodes
-    load_world(scene, env.config.scene, env.config.shading, env.config.radius_m)
+    world = load_world(scene, env.config.scene, env.config.shading, env.config.radius_m)
+    world, pose, placed = episode_start(world, scene, start, env.config.fpv, config.start_set, env.config.start)
     scene_load_s = time.perf_counter() - t
     records = []
-    for spec, factory, arg in policies:
-        record = run_episode(env, _policy(spec, factory, arg), scene, start)
-        record["policy"] = spec
+    for label, factory, arg in policies:
+        record = run_episode(env, _policy(label, factory, arg), world, start, pose=pose)
+        record["policy"] = label
         record["scene_load_s"] = scene_load_s
+        record["start_set"] = config.start_set
+        if placed:
+            record.update(placed)
         if out_dir and config.video:
-            path = Path(out_dir) / "episodes" / str(scene) / f"start{start}-{_safe(spec)}.mp4"
+            path = Path(out_dir) / "episodes" / str(scene) / f"start{start}-{_safe(label)}.mp4"
             write_video(env, record["path"], path)
             record["video"] = str(path.relative_to(out_dir))
         records.append(record)
@@ -348,6 +448,33 @@ def summarize(records: list[dict], samples: int = 2000, seed: int = 0) -> dict:
         diff = [100.0 * (float(a) - float(b)) for a, b in pairs]
         m, lo, hi = bootstrap_ci(diff, samples, seed)
         out["paired"][p] = {"against": base, "collision_difference": {"mean": m, "low": lo, "high": hi}, "pairs": len(pairs)}
+    out["pairs"] = paired_differences(records, policies, samples, seed)
+    return out
+
+
+PAIRED_METRICS = (("collided", 100.0), ("dv", 100.0), ("dw", 100.0), ("flight_time_s", 1.0))
+"""(record field, factor) of the paired differences: collision, Δv, Δω in percentage points, seconds."""
+
+
+def paired_differences(records: list[dict], policies: list[str], samples: int = 2000, seed: int = 0) -> list[dict]:
+    """For every pair (a, b) of policies, a before b in ``policies``: per metric the mean of
+    a − b over the starts both flew (a start where either value is NaN is left out of that
+    metric), with a 95 % bootstrap interval that resamples starts (a paired bootstrap:
+    the starts' difficulty cancels). An interval that excludes 0 is a difference."""
+    index = {(r["policy"], r["scene"], r["start"]): r for r in records}
+    starts = list(dict.fromkeys((r["scene"], r["start"]) for r in records))
+    out = []
+    for i, a in enumerate(policies):
+        for b in policies[i + 1:]:
+            both = [(index[(a, *k)], index[(b, *k)]) for k in starts if (a, *k) in index and (b, *k) in index]
+            row = {"a": a, "b": b, "starts": len(both)}
+            for key, factor in PAIRED_METRICS:
+                diff = [factor * (float(ra[key]) - float(rb[key])) for ra, rb in both
+                        if ra[key] is not None and rb[key] is not None
+                        and np.isfinite(float(ra[key])) and np.isfinite(float(rb[key]))]
+                m, lo, hi = bootstrap_ci(diff, samples, seed)
+                row[key] = {"mean": m, "low": lo, "high": hi, "n": len(diff)}
+            out.append(row)
     return out
 
 
@@ -357,14 +484,21 @@ def _cell(stat: dict, digits: int = 1) -> str:
     return f"{stat['mean']:.{digits}f} [{stat['low']:.{digits}f}, {stat['high']:.{digits}f}]"
 
 
-def markdown_report(summary: dict, config: EvalConfig, command: str | None, timing: dict) -> str:
+def markdown_report(summary: dict, config: EvalConfig, command: str | None, timing: dict,
+                    specs: dict | None = None, constant: dict | None = None) -> str:
     lines = ["# Closed-loop evaluation", ""]
     if command:
-        lines += ["```", command, "```", ""]
-    lines += [f"{config.scenes} evaluation scenes × {config.starts} starts, {config.seconds:g} s episodes "
+        lines += ["```", public_text(command), "```", ""]
+    lines += [f"{config.scenes} evaluation scenes × {config.starts} starts (start set `{config.start_set}`), "
+              f"{config.seconds:g} s episodes "
               f"({'FPV, 1.0' if config.fpv else 'non-FPV, 0.5'} m per unit), {config.resolution}, drone radius "
               f"{config.env_config().radius_m} m; the same starts for every policy. Means with 95 % bootstrap "
               f"intervals ({config.bootstrap} resamples) over episodes.", ""]
+    if specs and any(label != spec for label, spec in specs.items()):
+        lines += ["Policies: " + "; ".join(f"`{label}` = `{spec}`" for label, spec in specs.items()), ""]
+    if constant:
+        lines += [f"`constant` flies the mean motion {constant['motion_text']} every step, blind "
+                  f"(from {constant['source']}).", ""]
     header = "| policy | episodes | " + " | ".join(f"{name} ({unit})" for _, name, _, unit in METRICS) + " |"
     lines += [header, "|" + "---|" * (2 + len(METRICS))]
     for p, stats in summary["policies"].items():
@@ -372,10 +506,18 @@ def markdown_report(summary: dict, config: EvalConfig, command: str | None, timi
         lines.append(f"| {p} | {stats['episodes']} | " + " | ".join(cells) + " |")
     for name, row in PAPER_TABLE_2.items():
         lines.append(f"| {name} | 184 | {row['collision']} | {row['dv']} | {row['dw']} | – | – | – |")
-    if summary["paired"]:
-        lines += ["", "Paired difference in collision rate (same scene and start), percentage points:", ""]
-        for p, d in summary["paired"].items():
-            lines.append(f"- {p} − {d['against']}: {_cell(d['collision_difference'])} over {d['pairs']} starts")
+    if summary.get("pairs"):
+        lines += ["", "Paired differences a − b over the same starts (collision, Δv, Δω in percentage points, "
+                  "flight time in s), mean [95 % paired bootstrap interval]; ✱ where the interval excludes 0:", "",
+                  "| a − b | starts | collision | Δv | Δω | flight time |", "|---|---|---|---|---|---|"]
+
+        def marked(stat, digits):
+            sig = np.isfinite(stat["low"]) and (stat["low"] > 1e-9 or stat["high"] < -1e-9)  # not float dust
+            return _cell(stat, digits) + (" ✱" if sig else "")
+
+        for d in summary["pairs"]:
+            lines.append(f"| {d['a']} − {d['b']} | {d['starts']} | {marked(d['collided'], 1)} | "
+                         f"{marked(d['dv'], 2)} | {marked(d['dw'], 2)} | {marked(d['flight_time_s'], 2)} |")
     kinds = list(dict.fromkeys(k for per in summary["by_kind"].values() for k in per))
     if kinds:
         lines += ["", "Collision rate (%) by scene type:", "",
@@ -436,6 +578,43 @@ def dask_run_starts(policies, episodes, config: EvalConfig, out_dir: str | None,
             cluster.close()
 
 
+def with_constant(labelled: list[tuple[str, str]], config: EvalConfig) -> tuple[list[tuple[str, str]], dict | None]:
+    """The (label, spec) list with the ``constant`` row resolved (added last when absent and
+    ``config.constant``), and what it flies: its mean motion comes from
+    ``config.constant_stats``, else the first learned policy whose name has a registered
+    ``motion_mean`` reader (its checkpoint's statistics), else ``SYNTH_MEAN_MOTION``. A
+    ``constant:SOURCE`` the user gave is kept as given. Labels must be unique."""
+    seen: dict[str, str] = {}
+    for label, spec in labelled:
+        if label in seen:
+            raise ValueError(f"two policies are labelled {label!r} ({seen[label]} and {spec}): name them, "
+                             f"e.g. --policy NAME={spec}")
+        seen[label] = spec
+    bare = [i for i, (_, spec) in enumerate(labelled) if spec == "constant"]
+    if not bare and (any(spec.startswith("constant:") for _, spec in labelled) or not config.constant):
+        return labelled, None
+    if config.constant_stats:
+        motion, source = mean_motion_of(config.constant_stats), f"{public_path(config.constant_stats)}"
+    else:
+        motion, source = tuple(SYNTH_MEAN_MOTION), "sim.heuristics.SYNTH_MEAN_MOTION, the mean of a synthetic set"
+        for label, spec in labelled:
+            name, _, arg = spec.partition(":")
+            if name in MOTION_MEANS and arg:
+                motion, source = tuple(float(x) for x in MOTION_MEANS[name](arg)), f"the statistics of {label}'s checkpoint"
+                break
+    spec = "constant:" + ",".join(repr(float(x)) for x in motion)
+    labelled = list(labelled)
+    if bare:
+        for i in bare:
+            labelled[i] = (labelled[i][0], spec)
+    else:
+        if "constant" in seen:
+            raise ValueError("a policy other than constant is labelled 'constant'")
+        labelled.append(("constant", spec))
+    text = "(" + ", ".join(f"{c} {x:+.3f}" for c, x in zip(("vx", "vy", "vz", "wx", "wy", "wz"), motion)) + ")"
+    return labelled, {"motion": list(map(float, motion)), "source": source, "motion_text": text}
+
+
 def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir: str | Path | None = None,
              progress: bool = True, command: str | None = None, executor: str = "local",
              scheduler: str | None = None) -> dict:
@@ -453,7 +632,13 @@ def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir:
     if scheduler and executor != "dask":
         raise ValueError("a dask scheduler address needs executor='dask'")
     config = config or EvalConfig()
-    policies = [(spec, *resolve_policy(spec)) for spec in policy_specs]
+    if config.start_set not in START_SETS:
+        raise ValueError(f"unknown start set {config.start_set!r}; one of {', '.join(START_SETS)}")
+    labelled, constant = with_constant([parse_policy(text) for text in policy_specs], config)
+    policies = [(label, *resolve_policy(spec)) for label, spec in labelled]
+    specs = {label: public_text(spec) for label, spec in labelled}
+    if constant:
+        specs["constant"] = f"constant ({constant['source']})"
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -471,20 +656,24 @@ def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir:
     records = []
     for chunk in tqdm(results, total=len(episodes), desc="starts", disable=not progress):
         records.extend(chunk)
-    order = {spec: i for i, (spec, *_) in enumerate(policies)}
+    order = {label: i for i, (label, *_) in enumerate(policies)}
     records.sort(key=lambda r: (order[r["policy"]], r["scene"], r["start"]))
     wall = time.perf_counter() - started
     summary = summarize(records, config.bootstrap)
     timing = {"wall_s": wall, "episodes": len(records),
               "episode_s_mean": float(np.mean([r["episode_s"] for r in records])) if records else float("nan"),
               "episode_cpu_s_mean": float(np.mean([r["episode_cpu_s"] for r in records])) if records else float("nan"),
-              "scene_load_s_total": float(sum(r["scene_load_s"] for r in records if r["policy"] == policy_specs[0]))}
+              "scene_load_s_total": float(sum(r["scene_load_s"] for r in records if r["policy"] == policies[0][0]))}
     if executor == "dask":  # only then: a joblib run's report stays as it was
         timing["executor"] = {"kind": "dask", **cluster_info}
-    learned = [spec for spec, factory, _ in policies if factory not in HEURISTIC_FACTORIES]
-    report = {"config": json_safe(asdict(config)), "policies": policy_specs, "learned": learned, "summary": summary,
+    learned = [label for label, factory, _ in policies if factory not in HEURISTIC_FACTORIES]
+    public_config = json_safe(asdict(config))
+    if public_config.get("constant_stats"):
+        public_config["constant_stats"] = public_path(public_config["constant_stats"])
+    report = {"config": public_config, "policies": [label for label, *_ in policies], "policy_specs": specs,
+              "learned": learned, "constant": constant, "summary": summary,
               "paper_table_2": PAPER_TABLE_2, "timing": timing, "episodes": records}
     if out_dir is not None:
         (out_dir / "report.json").write_text(json.dumps(json_safe(report), indent=1, allow_nan=False))
-        (out_dir / "report.md").write_text(markdown_report(summary, config, command, timing))
+        (out_dir / "report.md").write_text(markdown_report(summary, config, command, timing, specs, constant))
     return report

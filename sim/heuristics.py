@@ -48,3 +48,54 @@ class OrbitPolicy:
         action[:, 0] = -self.direction * self.speed
         action[:, 4] = self.direction * self.speed / self.radius
         return action
+
+
+MOTION_COLUMNS = ("vx", "vy", "vz", "wx", "wy", "wz")
+
+SYNTH_MEAN_MOTION = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+"""The mean local motion (``vx vy vz wx wy wz``, normalised units) of a ``pipeline synth
+--flights 200 --seed 0`` set: what ``constant`` flies when neither a learned policy's
+checkpoint nor a dataset's ``stats.json`` says otherwise (docs/SIMULATOR.md)."""
+
+
+@dataclass
+class ConstantPolicy:
+    """Fly the training set's mean motion every step, whatever the scene: the trivial
+    predictor a learned policy must beat with its eyes (issue 19: the mean motion of
+    cameras that look ≈ 25° down while flying level climbs away from everything). The
+    motion is in the current camera's frame, so its mean rotation turns the path too."""
+
+    motion: tuple = SYNTH_MEAN_MOTION
+
+    def reset(self, observation: dict, fpv: bool | None = None) -> None:
+        pass
+
+    def select_action(self, observation: dict) -> np.ndarray:
+        return np.tile(np.asarray(self.motion, float), (MOTIONS_PER_FRAME, 1))
+
+
+def mean_motion_of(source: str) -> tuple[float, ...]:
+    """The six mean motions of ``source``: a dataset's ``stats.json`` (or its folder), or six
+    comma-separated numbers. A file without them is an error naming it and the field."""
+    import json
+    from pathlib import Path
+
+    text = str(source)
+    if text.count(",") == 5 and not Path(text).exists():
+        try:
+            return tuple(float(x) for x in text.split(","))
+        except ValueError:
+            raise ValueError(f"constant:{text}: six numbers (vx,vy,vz,wx,wy,wz) or a stats.json") from None
+    path = Path(text)
+    if path.is_dir():
+        path = path / "stats.json"
+    if not path.is_file():
+        raise ValueError(f"constant: {path} is neither a stats.json nor a dataset folder holding one")
+    stats = json.loads(path.read_text())
+    mean = stats.get("motion_mean")
+    if mean is None or len(mean) != 6:
+        raise ValueError(f"{path}: field 'motion_mean' must hold the 6 mean motions {MOTION_COLUMNS}, got {mean!r}")
+    columns = stats.get("motion_columns", list(MOTION_COLUMNS))
+    if list(columns) != list(MOTION_COLUMNS):
+        raise ValueError(f"{path}: field 'motion_columns' is {columns}, expected {list(MOTION_COLUMNS)}")
+    return tuple(float(x) for x in mean)

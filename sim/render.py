@@ -239,3 +239,55 @@ class SceneRenderer:
             col = corners[:, 0] * (1 - u - v) + corners[:, 1] * u + corners[:, 2] * v
             image[hits.hit] = np.clip(col * 255, 0, 255).astype(np.uint8)
         return image.reshape(pixels, pixels, 3), (cx - half_m, cx + half_m, cy - half_m, cy + half_m)
+
+
+class CombinedRenderer(SceneRenderer):
+    """A scene's renderer plus a few more triangles (an obstacle placed for one start) in a
+    second Embree scene: each ray takes the nearer of the two hits. The scene's Embree
+    BVH and baked lighting are reused (building them again costs ≈ 0.7 s per start); the
+    added triangles are lit the same way, with shadows cast by the scene onto them.
+    ``scene`` is the whole scene (base mesh + the added triangles, in that order)."""
+
+    def __init__(self, base: SceneRenderer, scene: Scene):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.base, self.scene, self.camera, self.shading = base, scene, base.camera, base.shading
+        self._offset = len(base._faces)
+        self._vertices = np.ascontiguousarray(scene.vertices[len(base._vertices):], np.float32)
+        self._faces = np.ascontiguousarray(scene.faces[self._offset:] - len(base._vertices), np.int32)
+        self._embree = rtcore_scene.EmbreeScene()
+        TriangleMesh(self._embree, self._vertices, self._faces)
+        self._sun = base._sun
+        extra = scene.colors[len(base._vertices):]
+        self._face_rgb = np.concatenate([base._face_rgb, self._bake_added(extra)[self._faces]])
+        self._materials = scene.materials
+        self._rays = base._rays
+
+    def _bake_added(self, colors: np.ndarray) -> np.ndarray:
+        n = vertex_normals(self._vertices, self._faces)
+        lambert = np.clip(n @ self._sun, 0, 1)
+        light = np.ones(len(n))
+        if self.shading.shadows:
+            origins = self._vertices + 0.05 * n.astype(np.float32)
+            hits = self.base.cast(origins, np.broadcast_to(self._sun.astype(np.float32), origins.shape), 3000.0)
+            light[hits.hit] = 0.0
+        shade = self.shading.ambient + (1 - self.shading.ambient) * lambert * light
+        return (colors * shade[:, None]).astype(np.float32)
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, max_dist=None) -> RayHits:
+        a = self.base.cast(origins, dirs, max_dist)
+        o = np.ascontiguousarray(np.broadcast_to(origins, np.shape(dirs)), np.float32)
+        d = np.ascontiguousarray(dirs, np.float32)
+        if max_dist is None:
+            r = self._embree.run(o, d, output=1)
+        else:
+            r = self._embree.run(o, d, dists=np.ascontiguousarray(np.broadcast_to(max_dist, (len(d),)), np.float32),
+                                 output=1)
+        t = np.where(r["primID"] >= 0, r["tfar"], np.inf)
+        near = t < a.t
+        if not near.any():
+            return a
+        return RayHits(np.where(near, t, a.t), np.where(near, r["primID"] + self._offset, a.prim),
+                       np.where(near, r["u"], a.u), np.where(near, r["v"], a.v),
+                       np.where(near[:, None], r["Ng"], a.normal))

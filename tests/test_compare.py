@@ -30,7 +30,7 @@ def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare") / "report"
     assert main(["evaluate", "--policy", "straight,orbit", "--scenes", "2", "--starts", "2", "--seconds", "2",
                  "--out", str(out), "--scene-size", "120", "--kinds", "forest,city", "--resolution", "96x160",
-                 "--jobs", "1", "--no-progress", "--no-plots", "--video"]) == 0
+                 "--jobs", "1", "--no-progress", "--no-plots", "--video", "--no-constant"]) == 0
     return out
 
 

@@ -14,7 +14,8 @@ def test_a_manifest_trains_a_model_that_flies_beside_the_heuristics(tmp_path):
     assert report.is_file() and "straight" in report.read_text()
     data = json.loads((report.parent / "report.json").read_text())
     policies = data["summary"]["policies"]
-    assert len(policies) == 3 and all(p["episodes"] == 2 for p in policies.values())
+    assert len(policies) == 4 and all(p["episodes"] == 2 for p in policies.values())
+    assert "constant" in policies and data["constant"]["source"] == "the statistics of dvgformer's checkpoint"
     starts = {}
     for r in data["episodes"]:
         starts.setdefault((r["scene"], r["start"]), set()).add(tuple(r["start_center"]))

@@ -126,13 +126,15 @@ def test_pipeline_evaluate_flies_the_same_starts_for_every_policy(tmp_path):
     assert rc == 0
     report = json.loads((out / "report.json").read_text())
     episodes = report["episodes"]
-    assert len(episodes) == 8 and {e["policy"] for e in episodes} == {"straight", "orbit"}
+    # every report has the constant row (the training set's mean motion) beside the asked-for policies
+    assert len(episodes) == 12 and {e["policy"] for e in episodes} == {"straight", "orbit", "constant"}
     by_start = {}
     for e in episodes:
         by_start.setdefault((e["scene"], e["start"]), []).append(e)
     assert len(by_start) == 4 and {e["kind"] for e in episodes} == {"forest", "city"}
-    for pair in by_start.values():
-        assert pair[0]["start_center"] == pair[1]["start_center"] and pair[0]["start_quat"] == pair[1]["start_quat"]
+    for flown in by_start.values():
+        assert all(e["start_center"] == flown[0]["start_center"] and e["start_quat"] == flown[0]["start_quat"]
+                   for e in flown)
     for e in episodes:
         assert (out / e["plot"]).is_file() and (out / e["video"]).stat().st_size > 1000
         assert 0 < e["flight_time_s"] <= 2.0 and e["distance_m"] > 0
@@ -148,7 +150,7 @@ TIMINGS = {"episode_s", "episode_cpu_s", "policy_s", "scene_load_s"}
 
 
 def test_pipeline_evaluate_on_a_dask_cluster_flies_the_same_episodes_as_joblib(tmp_path):
-    """4 episodes (2 scenes × 1 start × 2 policies) on a real dask.distributed scheduler with
+    """6 episodes (2 scenes × 1 start × straight, orbit, constant) on a real dask.distributed scheduler with
     2 worker processes on 127.0.0.1, against the joblib run: the same records, bit for bit."""
     import sys
 
@@ -167,7 +169,7 @@ def test_pipeline_evaluate_on_a_dask_cluster_flies_the_same_episodes_as_joblib(t
         built = client.run(lambda: [f"{k[0]}-{k[1]}" for k in getattr(sys.modules.get("sim.env"), "_WORLDS", {})])
     local, dask = (json.loads((tmp_path / name / "report.json").read_text()) for name in ("joblib", "dask"))
     assert {s for scenes in built.values() for s in scenes} == {e["scene"] for e in local["episodes"]}
-    assert len(local["episodes"]) == len(dask["episodes"]) == 4
+    assert len(local["episodes"]) == len(dask["episodes"]) == 6  # straight, orbit, constant
 
     def flights(report):
         return [{k: v for k, v in e.items() if k not in TIMINGS} for e in report["episodes"]]

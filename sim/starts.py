@@ -1,0 +1,118 @@
+"""Named evaluation start sets: where each episode starts, and what stands in its way.
+
+- ``training``: ``sim.env.sample_start`` with ``StartConfig``'s defaults, the same start
+  distribution that ``pipeline synth`` draws its flights from (pitch 10–40° down, 4–35 m
+  above whatever is below, 20 m free ahead), so an evaluation start looks like the first
+  frame of a training flight.
+- ``obstacle-ahead``: the same start (start k of a scene is the ``training`` start k),
+  with an obstacle placed 10–40 m along its view direction — a wall-like block across the
+  line of flight, from below the ground up to where the training set's mean motion
+  (which climbs ≈ 25° above a camera pitched 25° down) would pass it. A policy that flies
+  blind (``straight``, ``constant``) hits it; one that looks can turn or climb away.
+
+The obstacle is real geometry for that episode only: the renderer and the collider get
+it as extra triangles beside the scene's own (``CombinedRenderer``, ``CombinedCollider``),
+so what the policy sees is what it can hit, and the scene's BVHs are not rebuilt.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.collision import CombinedCollider
+from sim.env import StartConfig, World, sample_start, start_rng
+from sim.render import CombinedRenderer
+from sim.scenes import BOX, BUILDING, ROCK, SCENE_TYPE_IDS, STYLES, Scene, SceneId, _instances, _yaw_scale
+
+START_SETS = ("training", "obstacle-ahead")
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """The block ``obstacle-ahead`` puts in front of each start."""
+
+    distance_m: tuple = (10.0, 40.0)
+    """Horizontal distance from the start to the block's near face, along the view direction."""
+    width_m: tuple = (10.0, 22.0)
+    """Across the line of flight (a 20-m block at 25 m: a ≈ 25° turn clears it)."""
+    thickness_m: tuple = (2.0, 5.0)
+    climb_deg: float = 40.0
+    """The block's top is this angle above the start's level, seen from the start (≥ the
+    mean motion's climb, so ``constant`` cannot pass over it), plus ``top_margin_m``."""
+    top_margin_m: float = 4.0
+    below_m: float = 6.0
+    """How far the block reaches below the ground under the start's line (it stands on the
+    terrain, never floats)."""
+
+
+def obstacle_rng(scene_id: SceneId, start: int, fpv: bool) -> np.random.Generator:
+    """The draws of start #``start``'s obstacle (a pure function, separate from the start's own)."""
+    kind = SCENE_TYPE_IDS.get(scene_id.kind, 97)
+    return np.random.default_rng([scene_id.seed, kind, int(start), int(bool(fpv)), 0x0B57AC1E])
+
+
+def obstacle_triangles(center: np.ndarray, forward: np.ndarray, ground, rng: np.random.Generator,
+                       config: ObstacleConfig = ObstacleConfig()) -> tuple[np.ndarray, dict]:
+    """(T, 3, 3) triangles of a block across the line of view from ``center`` (``forward``:
+    the camera's optical axis in the world) and a description of it. ``ground(xy)`` gives
+    the surface height under (N, 2) points (the block reaches below the lowest of them)."""
+    f = np.asarray(forward, float)
+    yaw = float(np.arctan2(f[1], f[0]))
+    d = float(rng.uniform(*config.distance_m))
+    width = float(rng.uniform(*config.width_m))
+    thick = float(rng.uniform(*config.thickness_m))
+    heading = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    base = np.asarray(center, float) + heading * (d + thick / 2)
+    top = float(center[2]) + np.tan(np.radians(config.climb_deg)) * (d + thick) + config.top_margin_m
+    side = np.array([-heading[1], heading[0], 0.0])
+    corners = np.array([base + a * heading * thick / 2 + b * side * width / 2 for a in (-1, 1) for b in (-1, 0, 1)])
+    below = ground(corners[:, :2])
+    below = below[np.isfinite(below)]
+    lowest = float(below.min()) if len(below) else float(center[2]) - 40.0
+    bottom = min(lowest, float(center[2]) - 2.0) - config.below_m
+    A = _yaw_scale(np.array([yaw]), np.array([[thick, width, top - bottom]]))
+    tris = _instances(BOX, A, np.array([[base[0], base[1], bottom]]))
+    return tris, {"distance_m": d, "width_m": width, "thickness_m": thick, "top_m": top, "bottom_m": bottom,
+                  "center": [float(base[0]), float(base[1])], "yaw_rad": yaw}
+
+
+def with_obstacle(world: World, tris: np.ndarray, color) -> World:
+    """The world with these triangles added (rendered and collided; the scene's BVHs reused)."""
+    scene = world.scene
+    material = BUILDING if scene.kind == "city" else ROCK
+    V = tris.reshape(-1, 3).astype(np.float32)
+    F = np.arange(len(V), dtype=np.int32).reshape(-1, 3)
+    shade = np.repeat(np.asarray(color, np.float32)[None], len(V), 0)
+    shade = shade * np.repeat(np.linspace(0.9, 1.05, len(tris)), 3)[:, None].astype(np.float32)
+    combined = Scene(scene.kind, scene.seed, np.concatenate([scene.vertices, V]),
+                     np.concatenate([scene.faces, F + len(scene.vertices)]).astype(np.int32),
+                     np.concatenate([scene.colors, shade]),
+                     np.concatenate([scene.materials, np.full(len(F), material, np.uint8)]),
+                     scene.size_m, scene.water_level, scene.sky, scene.haze_m,
+                     {**scene.counts, "obstacles": scene.counts.get("obstacles", 0) + 1})
+    return World(combined, CombinedRenderer(world.renderer, combined), CombinedCollider(world.collider, V, F))
+
+
+def episode_start(world: World, scene_id: SceneId, start: int, fpv: bool, start_set: str = "training",
+                  start_config: StartConfig | None = None,
+                  obstacle: ObstacleConfig = ObstacleConfig()) -> tuple[World, tuple[np.ndarray, np.ndarray], dict]:
+    """(world to fly, (centre, camera→world quat), what was placed) of start #``start`` in a
+    start set. The pose is the ``training`` set's start #``start`` in every set."""
+    if start_set not in START_SETS:
+        raise ValueError(f"unknown start set {start_set!r}; one of {', '.join(START_SETS)}")
+    from poses.quaternion import to_matrix
+
+    center, quat, _ = sample_start(world, start_rng(scene_id, start, fpv), start_config)
+    if start_set == "training":
+        return world, (center, quat), {}
+    top = float(world.scene.vertices[:, 2].max()) + 10.0
+
+    def ground(xy):
+        origins = np.c_[xy, np.full(len(xy), top)].astype(np.float32)
+        hits = world.renderer.cast(origins, np.broadcast_to(np.array([0, 0, -1.0], np.float32), origins.shape))
+        return np.where(hits.hit, top - hits.t, np.nan)
+
+    tris, info = obstacle_triangles(center, to_matrix(quat)[:, 2], ground, obstacle_rng(scene_id, start, fpv), obstacle)
+    color = (0.62, 0.60, 0.58) if scene_id.kind == "city" else STYLES.get(scene_id.kind, STYLES["plain"]).rock
+    return with_obstacle(world, tris, color), (center, quat), {"obstacle": info}
