@@ -88,26 +88,29 @@ def train_and_fly(dataset: Path, runs: Path, steps: int = 60) -> Path:
     weights here) trained for a few steps on the demo's final manifest, then flown in the
     simulator from the same starts as the straight and orbit heuristics. A smoke run of
     the whole chain, not a model worth its numbers."""
-    from sim.evaluate import EvalConfig, evaluate, register_policy
+    from functools import partial
+
+    from sim.evaluate import EvalConfig, register_policy
     from sim.scenes import SceneConfig
     from train.trainer import Trainer, load_config
 
-    from app.sim_commands import checkpoint_motion_mean, learned_factory
+    from app.sim_commands import checkpoint_motion_mean, evaluate_into, learned_factory
 
     settings = {"model": "dvgformer", "backbones": "tiny", "batch_size": 2, "grad_accum": 1,
                 "max_steps": steps, "lr": 1e-3, "progress": "false", "log_every": 10,
                 "eval_every": 1000, "checkpoint_every": 1000, "data.val_fraction": 0.0,
                 "dvgformer.hidden_size": 64, "dvgformer.n_layer": 2, "dvgformer.n_head": 2}
     print(f"\nTraining a tiny DVGFormer on {dataset} ({steps} steps)")
+    # force: each demo trains its smoke model afresh over the last one
     Trainer(dataset, runs / "dvgformer", load_config(None, [f"{k}={v}" for k, v in settings.items()]),
-            log=lambda *a: None).run()
-    checkpoint = runs / "dvgformer" / "checkpoint.pt"
-    register_policy("dvgformer", learned_factory, motion_mean=checkpoint_motion_mean)
+            log=lambda *a: None, force=True).run()
+    checkpoint = runs / "dvgformer" / "checkpoint"
+    register_policy("dvgformer", partial(learned_factory, "dvgformer"), motion_mean=checkpoint_motion_mean)
     config = EvalConfig(scenes=2, starts=1, seconds=4.0, kinds=("plain", "city"), resolution="168x294",
                         jobs=1, bootstrap=200, scene=SceneConfig(size_m=240.0))
     out = runs / "evaluate"
-    report = evaluate([f"dvgformer:{checkpoint}", "straight", "orbit"], config, out, progress=False,
-                      command="pipeline demo")
+    report = evaluate_into(out, [f"dvgformer:{checkpoint}", "straight", "orbit"], config, progress=False,
+                           command="pipeline demo")
     print("Closed-loop evaluation (2 scenes, 4-s flights; docs/SIMULATOR.md):")
     for spec, stats in report["summary"]["policies"].items():
         name = spec.split(":")[0]

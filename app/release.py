@@ -71,7 +71,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 # _quantiles: the export's own quantile summary, so the two stats.json agree exactly
-from manifests.dataset import EXPORT_VERSION, FRAME_SCHEMA, MOTION_COLUMNS, _quantiles, dataset_statistics, publish_export
+from manifests.dataset import (EXPORT_VERSION, FRAME_SCHEMA, MOTION_COLUMNS, _quantiles, check_export_target,
+                               dataset_statistics, export_trajectories, publish_export)
 from manifests.hashing import sha256_json
 from manifests.store import atomic_write_bytes
 from poses import FPS
@@ -447,10 +448,12 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 
 def import_release(h5_path: str | Path, workdir: str | Path, limit: int | None = None,
-                   poses: str = "smoothed", log=print) -> dict:
+                   poses: str = "smoothed", log=print, force: bool = False) -> dict:
     """Import the release's HDF5 into ``workdir/dataset``; returns a summary (counts,
     skipped, problems). Problems of single trajectories never stop the import: each is
-    listed with its cause in ``dataset/problems.json``."""
+    listed with its cause in ``dataset/problems.json``. A file that yields no trajectory
+    is an error (``force``: publish the empty dataset anyway), and so is a
+    ``workdir/dataset`` that no export wrote."""
     try:
         import h5py
     except ImportError:
@@ -468,6 +471,7 @@ def import_release(h5_path: str | Path, workdir: str | Path, limit: int | None =
         h5 = h5py.File(h5_path, "r")
     except OSError as exc:
         raise ValueError(f"{h5_path}: cannot open it as an HDF5 file ({exc})") from None
+    check_export_target(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     with h5, RunLock(workdir):
         key = import_key(h5_path, poses, limit)
@@ -479,6 +483,12 @@ def import_release(h5_path: str | Path, workdir: str | Path, limit: int | None =
         entries, skipped = list_entries(h5)
         if limit is not None:
             entries = entries[:limit]
+        if not entries and not force:
+            present = export_trajectories(workdir)
+            raise ValueError(f"{h5_path}: no trajectories to import (no scene groups with poses; skipped: "
+                             f"{dict(skipped) or 'none'}); {link} is left as it was"
+                             + (f" ({present} trajectories)" if present else "") + "; --force publishes an empty "
+                             "dataset")
         work = workdir / ".release-import" / key[:16]
         work.mkdir(parents=True, exist_ok=True)
         for stale in work.glob(".tmp-*"):  # left by a killed run
@@ -559,11 +569,13 @@ def add_parsers(sub) -> None:
     p.add_argument("--poses", choices=sorted(POSE_COLUMNS), default="smoothed",
                    help="smoothed: the filter's estimate, what the release trains on (default); "
                         "measured: the reconstruction's own poses")
+    p.add_argument("--force", action="store_true",
+                   help="publish even a file with no trajectory (it replaces WORKDIR/dataset with an empty one)")
     p.set_defaults(func=cmd_import_release)
 
 
 def cmd_import_release(args) -> int:
     summary = import_release(args.dataset_h5, args.workdir, limit=args.limit, poses=args.poses,
-                             log=lambda m: print(m, file=sys.stderr))
+                             log=lambda m: print(m, file=sys.stderr), force=args.force)
     print(json.dumps(summary, indent=1))
     return 0

@@ -13,16 +13,22 @@ from __future__ import annotations
 
 import shlex
 import sys
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+from pipeline.config import bounded, check_arguments
 
 
-def learned_factory(arg: str | None):
-    """``dvgformer:CKPT`` / ``rt1:CKPT``: a checkpoint of ``pipeline train`` (it records
-    which model it holds and which backbones made its features)."""
+def learned_factory(kind: str, arg: str | None):
+    """``dvgformer:CKPT`` / ``rt1:CKPT``: a checkpoint folder of ``pipeline train`` (it
+    records which model it holds, which must be ``kind``, and which backbones made its
+    features)."""
     from train.infer import LearnedPolicy
 
     if not arg:
-        raise ValueError("a learned policy needs its checkpoint: dvgformer:runs/NAME/checkpoint.pt")
-    return LearnedPolicy.from_checkpoint(arg)
+        raise ValueError(f"a learned policy needs its checkpoint: {kind}:runs/NAME/checkpoint")
+    return LearnedPolicy.from_checkpoint(arg, kind=kind)
 
 
 def checkpoint_motion_mean(arg: str) -> tuple:
@@ -35,10 +41,11 @@ def checkpoint_motion_mean(arg: str) -> tuple:
 
 def add_parsers(sub) -> None:
     from sim.evaluate import register_policy
+    from train.registry import model_names
 
     # the app is where the simulator meets the model half (neither imports the other)
-    register_policy("dvgformer", learned_factory, motion_mean=checkpoint_motion_mean)
-    register_policy("rt1", learned_factory, motion_mean=checkpoint_motion_mean)
+    for kind in model_names():
+        register_policy(kind, partial(learned_factory, kind), motion_mean=checkpoint_motion_mean)
     s = sub.add_parser("synth", help="render synthetic cinematic flights as a final manifest (WORKDIR/dataset)",
                        description="Cinematic flights (flyover, orbit, reveal, pan, follow-terrain, FPV dive) "
                                    "through training-only procedural scenes, written as the final manifest "
@@ -104,6 +111,57 @@ def add_parsers(sub) -> None:
     e.set_defaults(func=cmd_evaluate)
 
 
+@dataclass
+class SimArgs:
+    """What both simulator commands check before they start (types and bounds, with the
+    same strict rules as stage params: no NaN, no inf)."""
+    seconds: float = bounded(10.0, gt=0, le=600)
+    jobs: int = bounded(2, ge=1, le=1024)
+    scene_size: float = bounded(480.0, ge=50, le=20_000)
+
+
+@dataclass
+class SynthArgs(SimArgs):
+    flights: int = bounded(1, ge=1, le=10_000_000)
+    per_scene: int = bounded(10, ge=1, le=100_000)
+    video_fps: int = bounded(30, ge=1, le=240)
+
+
+@dataclass
+class EvaluateArgs(SimArgs):
+    scenes: int = bounded(11, ge=1, le=100_000)
+    starts: int = bounded(3, ge=1, le=10_000)
+    samples: int = bounded(1, ge=1, le=4096)
+
+
+def _check_resolution(text: str, flag: str, minimum: int = 16) -> tuple[int, int]:
+    from sim.render import parse_resolution
+
+    try:
+        height, width = parse_resolution(text)
+    except ValueError:
+        height = width = 0
+    if not (minimum <= height <= 4320 and minimum <= width <= 7680):
+        raise ValueError(f"{flag} {text!r}: must be HxW with both sides {minimum}–4320/7680 pixels, e.g. 225x400")
+    return height, width
+
+
+def _check_policies(specs: list[str]) -> None:
+    """Every --policy builds (a learned one loads its checkpoint): a bad argument or file is
+    exit 2 naming it, before any worker starts."""
+    from sim.evaluate import make_policy
+
+    if not specs:
+        raise ValueError("--policy: no policy given (an empty list)")
+    for spec in specs:
+        try:
+            make_policy(spec)
+        except KeyError as exc:
+            raise ValueError(f"--policy {spec}: {exc.args[0]}") from None
+        except (ValueError, FileNotFoundError) as exc:
+            raise ValueError(f"--policy {spec}: {exc}") from None
+
+
 def _scene_config(size):
     from sim.scenes import SceneConfig
 
@@ -114,9 +172,8 @@ def cmd_synth(args) -> int:
     from sim.render import parse_resolution
     from sim.synth import FLIGHT_TYPES, SynthConfig, synthesize
 
-    if args.flights < 1 or args.seconds <= 0 or args.per_scene < 1:
-        print("pipeline synth: --flights, --seconds and --per-scene must be positive", file=sys.stderr)
-        return 2
+    check_arguments(SynthArgs, {"flights": args.flights, "seconds": args.seconds, "per_scene": args.per_scene,
+                                "jobs": args.jobs, "scene_size": args.scene_size, "video_fps": args.video_fps})
     types = tuple(t.strip() for t in args.types.split(",") if t.strip()) if args.types else FLIGHT_TYPES
     unknown = [t for t in types if t not in FLIGHT_TYPES]
     if unknown or not types:
@@ -137,7 +194,13 @@ def cmd_synth(args) -> int:
                          jobs=args.jobs, types=types, scene=_scene_config(args.scene_size),
                          video_resolution=f"{height}x{width}", video_fps=args.video_fps)
     if not args.via_pipeline:
-        synthesize(args.workdir, config, progress=not args.no_progress)
+        from manifests.dataset import check_export_target
+        from pipeline.lock import RunLock
+
+        check_export_target(args.workdir)  # before rendering for minutes
+        Path(args.workdir).mkdir(parents=True, exist_ok=True)
+        with RunLock(Path(args.workdir)):  # a live `pipeline run` (or synth) there keeps its dataset
+            synthesize(args.workdir, config, progress=not args.no_progress)
         return 0
     from app.synth_pipeline import synthesize_via_pipeline
     from pipeline.config import RunConfig, apply_overrides, validate_config
@@ -160,17 +223,14 @@ def cmd_synth(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from sim.evaluate import POLICIES, EvalConfig, evaluate, resolve_policy
+    from sim.evaluate import EvalConfig
     from sim.scenes import SCENE_TYPES
 
     specs = [p.strip() for item in args.policy for p in item.split(",") if p.strip()]
-    for spec in specs:
-        try:
-            resolve_policy(spec)
-        except KeyError:
-            print(f"pipeline evaluate: unknown policy {spec!r}; registered: {', '.join(sorted(POLICIES))}",
-                  file=sys.stderr)
-            return 2
+    check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
+                                   "jobs": args.jobs, "samples": args.samples, "scene_size": args.scene_size})
+    _check_resolution(args.resolution, "--resolution")
+    _check_policies(specs)
     kinds = tuple(k.strip() for k in args.kinds.split(",")) if args.kinds else SCENE_TYPES
     unknown = [k for k in kinds if k not in SCENE_TYPES]
     if unknown or args.scenes < 1 or args.starts < 1 or args.seconds <= 0:
@@ -193,8 +253,8 @@ def cmd_evaluate(args) -> int:
                         start_set=args.start_set, constant=not args.no_constant, constant_stats=args.constant_stats)
     command = "pipeline " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["evaluate"] else None
     try:
-        report = evaluate(specs, config, args.out, progress=not args.no_progress, command=command,
-                          executor=args.executor, scheduler=args.scheduler)
+        report = evaluate_into(Path(args.out), specs, config, progress=not args.no_progress, command=command,
+                               executor=args.executor, scheduler=args.scheduler)
     except ConnectionError as exc:  # --scheduler unreachable, or a cluster without workers
         print(f"pipeline evaluate: {exc}", file=sys.stderr)
         return 2
@@ -206,3 +266,30 @@ def cmd_evaluate(args) -> int:
         print(f"{spec}: collision {c['mean']:.1f} % [{c['low']:.1f}, {c['high']:.1f}] over {stats['episodes']} episodes")
     print(f"report: {args.out}/report.md")
     return 0
+
+
+def evaluate_into(out: Path, specs: list[str], config, **kwargs) -> dict:
+    """``sim.evaluate.evaluate`` into a staging folder beside ``out``, then swapped in whole:
+    ``out`` holds the old report or the new one, never a mix. ``.OUT.lock`` beside it keeps
+    two evaluations apart; a folder that holds no ``report.json`` is not replaced."""
+    import shutil
+
+    from manifests.folders import check_replaceable, clear_staging, publish_folder, staging_folder
+    from pipeline.lock import RunLock
+    from sim.evaluate import evaluate
+
+    check_replaceable(out, "report.json", "report (--out)")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot create its folder ({exc.strerror})") from None
+    with RunLock(out.parent, name=f".{out.name}.lock"):
+        clear_staging(out)  # what a killed evaluation left
+        staging = staging_folder(out)
+        try:
+            report = evaluate(specs, config, staging, **kwargs)
+            publish_folder(staging, out, "report.json", "report (--out)")
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+    return report

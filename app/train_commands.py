@@ -20,8 +20,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--dataset", help="the final manifest folder (WORKDIR/dataset)")
     p.add_argument("--model", choices=["dvgformer", "rt1"], help="default: the config's (dvgformer)")
     p.add_argument("--config", help="TOML file: TrainConfig fields, [data], [dvgformer], [rt1] tables")
-    p.add_argument("--out", help="run folder for checkpoint.pt, metrics.csv, config.json (default: runs/MODEL)")
-    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly")
+    p.add_argument("--out", help="run folder for checkpoint/, metrics.csv, config.json (default: runs/MODEL)")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint exactly (same dataset and config)")
+    p.add_argument("--force", action="store_true",
+                   help="start over in an --out that already holds a run (its checkpoint and metrics are replaced)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a setting, e.g. --set backbones=tiny --set data.flip_prob=0")
     p.add_argument("--features-only", action="store_true",
@@ -32,6 +34,18 @@ def add_parsers(sub) -> None:
                         "folder or weights file with its config.json), mapped by train/release.py and folded "
                         "into this dataset's normalisation; the report goes to OUT/release_init.json")
     p.set_defaults(func=cmd_train)
+
+    c = sub.add_parser("convert-checkpoint", help="a pickled checkpoint.pt of older versions → a checkpoint folder",
+                       description="Read OLD.pt with torch.load(weights_only=True) (tensors and plain containers "
+                                   "only: no code from the file runs) and write it as a checkpoint folder "
+                                   "(model.safetensors, training.safetensors, checkpoint.json) that `pipeline "
+                                   "train --resume` and `pipeline evaluate --policy KIND:FOLDER` read.")
+    c.add_argument("checkpoint", metavar="OLD.pt", help="the pickled checkpoint")
+    c.add_argument("--out", help="the folder to write (default: OLD.pt without its suffix; for a run's "
+                                 "checkpoint.pt, RUN/checkpoint)")
+    c.add_argument("--dataset", help="the dataset it was trained on (old checkpoints did not record it; "
+                                     "`--resume` then checks it)")
+    c.set_defaults(func=cmd_convert_checkpoint)
 
 
 def _describe(config, prefix: str = "") -> list[str]:
@@ -59,6 +73,8 @@ def cmd_train(args) -> int:
         return 0
     if not args.dataset:
         raise ValueError("give --dataset WORKDIR/dataset")
+    if args.resume and args.force:
+        raise ValueError("--resume continues OUT's run, --force starts it over: give one of them")
     out = args.out or f"runs/{config.model}"
     if args.init_from_release:
         from train.release import release_init_trainer
@@ -71,6 +87,7 @@ def cmd_train(args) -> int:
         trainer = release_init_trainer(args.dataset, out, config, args.init_from_release)
     else:
         trainer = Trainer(args.dataset, out, config, resume=args.resume)
+    trainer.force = args.force
     try:
         if args.features_only:
             trainer.fill_feature_cache()
@@ -84,3 +101,21 @@ def cmd_train(args) -> int:
 
         if dist.is_initialized():  # under torchrun
             dist.destroy_process_group()
+
+
+def cmd_convert_checkpoint(args) -> int:
+    from pathlib import Path
+
+    from train.checkpoint import convert_pickle
+
+    src = Path(args.checkpoint)
+    out = Path(args.out) if args.out else src.with_suffix("")
+    version = None
+    if args.dataset:
+        from train.data import Manifest
+
+        version = Manifest(args.dataset).version
+    folder = convert_pickle(src, out, version)
+    print(f"{src} → {folder} (kind {json.loads((folder / 'checkpoint.json').read_text())['model_kind']}); "
+          f"the pickle is left as it was")
+    return 0

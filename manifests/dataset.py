@@ -30,6 +30,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from manifests.hashing import sha256_json
+from manifests.folders import ForeignFolderError
 from manifests.store import atomic_write_bytes
 
 EXPORT_VERSION = "2"
@@ -60,6 +61,7 @@ TRAJECTORY_COLUMNS = [
     "registered_fraction", "reproj_error", "focal_px", "width", "height",
     "source",  # optional: "synthetic" for `pipeline synth` flights; rows without it still export
     "sfm_rung",  # optional: the ladder rung whose reconstruction this is (preset "ladder")
+    "interpolated_share",  # optional: share of the clip's 15-fps poses interpolated, not measured by SfM
     # optional (older rows lack them; null = not measured): can SfM's translation be trusted?
     # (quality.observability; false only under ukf-threshold's unobservable = "mark")
     *OBSERVABILITY_COLUMNS,
@@ -115,11 +117,26 @@ def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path:
     return link
 
 
+def check_export_target(workdir: str | Path) -> None:
+    """Raise ``ForeignFolderError`` when ``WORKDIR/dataset`` is something no export wrote:
+    publishing would have to move it away, and what the pipeline did not create it leaves
+    alone. A link (today's exports) or a whole export folder of the days before links is fine."""
+    link = Path(workdir) / "dataset"
+    if link.is_symlink() or not link.exists():
+        return
+    if link.is_dir() and (link / "VERSION").is_file() and (link / "trajectories.parquet").is_file():
+        return  # an export from before exports were linked: kept as .datasets/legacy-*
+    raise ForeignFolderError(f"{link} is not a dataset export (no VERSION and trajectories.parquet in it): it is "
+                             f"left alone; move it away or use another --workdir")
+
+
 def publish_export(tmp: Path, workdir: Path, version: str) -> Path:
     """Rename a finished export folder ``tmp`` (inside ``WORKDIR/.datasets``) to
     ``.datasets/<version>`` and switch the ``WORKDIR/dataset`` link to it by one rename;
-    older versions are removed. Returns the link."""
+    older versions are removed (only what an export made: a folder of the days before
+    links is kept as ``.datasets/legacy-*``). Returns the link."""
     link, store = workdir / "dataset", workdir / ".datasets"
+    check_export_target(workdir)
     final = store / version
     if final.exists():
         shutil.rmtree(final)
@@ -130,9 +147,15 @@ def publish_export(tmp: Path, workdir: Path, version: str) -> Path:
     os.symlink(Path(".datasets") / version, new_link)
     os.replace(new_link, link)  # the one step that switches readers to the new export
     for old in store.iterdir():
-        if old.name != version:
+        if old.name != version and not old.name.startswith("legacy-"):
             shutil.rmtree(old, ignore_errors=True)
     return link
+
+
+def export_trajectories(workdir: str | Path) -> int:
+    """Trajectories in the current ``WORKDIR/dataset`` export (0 when there is none)."""
+    table = Path(workdir) / "dataset" / "trajectories.parquet"
+    return pq.read_metadata(table).num_rows if table.is_file() else 0
 
 
 def export_state(workdir: Path) -> str | None:
@@ -155,7 +178,8 @@ def _quantiles(values) -> dict:
 
 
 def dataset_statistics(rows: pa.Table, frame_tables: list[pa.Table]) -> dict:
-    """Counts, hours, motion normalisation statistics and speed distribution."""
+    """Counts, hours, motion normalisation statistics and speed distribution (the motion
+    numbers over measured steps only: ``motion_steps``, ``motion_steps_interpolated``)."""
     frames = pa.concat_tables(frame_tables) if frame_tables else None
     stats = {"trajectories": rows.num_rows,
              "videos": len(set(rows["video_id"].to_pylist())) if rows.num_rows else 0,
@@ -168,7 +192,16 @@ def dataset_statistics(rows: pa.Table, frame_tables: list[pa.Table]) -> dict:
                                           if "translation_observable" in rows.column_names else 0)}
     if frames is not None and frames.num_rows:
         motion = np.stack([frames[c].to_numpy(zero_copy_only=False).astype(float) for c in MOTION_COLUMNS], 1)
-        motion = motion[~np.isnan(motion).any(1)]
+        # a frame's motion is the step to the next frame: measured only if SfM posed both
+        # ends (an interpolated step describes the interpolator, not the flight); the last
+        # frame of a trajectory has no motion (NaN), so the next row is the step's end
+        interpolated = frames["interpolated"].fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+        touches = interpolated | np.r_[interpolated[1:], False]
+        has_motion = ~np.isnan(motion).any(1)
+        stats["motion_steps"] = int((has_motion & ~touches).sum())
+        stats["motion_steps_interpolated"] = int((has_motion & touches).sum())
+        # (every step touches an interpolated frame: their statistics rather than none)
+        motion = motion[has_motion & ~touches] if stats["motion_steps"] else motion[has_motion]
         stats["motion_columns"] = list(MOTION_COLUMNS)
         stats["motion_mean"] = motion.mean(0).tolist()
         stats["motion_std"] = motion.std(0).tolist()

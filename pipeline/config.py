@@ -323,6 +323,19 @@ def build_params(params_cls: type, overrides: Mapping[str, Any] | None, stage_na
     return params_cls(**values)
 
 
+def check_arguments(args_cls: type, values: Mapping[str, Any]):
+    """Command-line arguments (``{field: value}``, None meaning "not given") checked against
+    the ``args_cls`` dataclass's types and bounds with the same strict rules as stage params:
+    one line per bad value, naming the flag (``--seconds: Input should be a finite number
+    (got inf; expected float > 0, <= 3600)``). Returns the dataclass instance."""
+    given = {k: v for k, v in values.items() if v is not None}
+    checked, errors = _check_fields(args_cls, given, lambda name: "--" + name.replace("_", "-"), "")
+    if errors:
+        raise ValueError("; ".join(e.split(": ", 1)[0] + ": " + e.split(": ", 1)[1].split(": ", 1)[-1]
+                                   for e in errors))
+    return args_cls(**checked)
+
+
 def validate_config(config: RunConfig, stage_names: Iterable[Any] | None = None,
                     origin: str | None = None) -> None:
     """Check a run config; raise ``ValueError`` naming where each bad value came from

@@ -274,10 +274,15 @@ def run_episode(env: DroneEnv, policy: Policy, scene, start: int, pose=None) -> 
     policy.reset(obs, fpv=env.config.fpv)
     policy_s = 0.0
     terminated = truncated = False
+    invalid_action = None
     while not (terminated or truncated):
         t = time.perf_counter()
         action = policy.select_action(obs)
         policy_s += time.perf_counter() - t
+        if not np.isfinite(np.asarray(action, float)).all():
+            # NaN poses never collide: flying on would count a broken policy as safe
+            invalid_action = f"non-finite action at step {len(env.trajectory()[0]) - 1}"
+            break
         obs, _, terminated, truncated, info = env.step(action)
     centers, quats = env.trajectory()
     collision = env.collision
@@ -289,7 +294,9 @@ def run_episode(env: DroneEnv, policy: Policy, scene, start: int, pose=None) -> 
         flown += collision["fraction"]
         distance += float(np.linalg.norm(np.asarray(collision["center"]) - centers[-1]))
     dv, dw = smoothness(centers, quats)
-    return {"scene": str(env.scene_id), "kind": env.scene_id.kind, "start": start, "collided": collision is not None,
+    return {"scene": str(env.scene_id), "kind": env.scene_id.kind, "start": start,
+            # an episode ended by a non-finite action is a failure, counted with the collisions
+            "collided": collision is not None or invalid_action is not None, "invalid_action": invalid_action,
             "collision_step": collision["step"] if collision else None,
             "flight_time_s": flown / FPS, "distance_m": distance, "dv": dv, "dw": dw,
             "steps": steps, "episode_s": time.perf_counter() - started,

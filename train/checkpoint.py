@@ -220,9 +220,11 @@ def _numpy_allow_list() -> list:
     return [reconstruct, np.ndarray, np.dtype, numpy.dtypes.UInt32DType]
 
 
-def convert_pickle(src: str | Path, out: str | Path) -> Path:
+def convert_pickle(src: str | Path, out: str | Path, dataset_version: str | None = None) -> Path:
     """A ``checkpoint.pt`` of the pickle era → a checkpoint folder at ``out``. Read with
-    ``weights_only=True``: only tensors, plain containers and numpy's RNG array."""
+    ``weights_only=True``: only tensors, plain containers and numpy's RNG array. Old
+    checkpoints did not record their dataset: ``dataset_version`` (the ``VERSION`` of the
+    dataset it was trained on, ``--dataset``) lets ``--resume`` check it from now on."""
     src, out = Path(src), Path(out)
     if not src.is_file():
         raise CheckpointError(f"{src}: no such file")
@@ -242,6 +244,7 @@ def convert_pickle(src: str | Path, out: str | Path) -> Path:
         if k in old:
             meta[k] = old[k]
     meta["converted_from"] = src.name
+    meta["dataset_version"] = dataset_version
     training = {}
     if "optimizer" in old and "rng" in old:
         tensors, opt_meta = flatten_optimizer(old["optimizer"])

@@ -28,6 +28,8 @@ import numpy as np
 import torch
 
 from train.baseline import RT1Baseline, RT1Config
+from train.checkpoint import CheckpointError
+from train.checkpoint import load_model as load_checkpoint_folder
 from train.data import FPV_CODES, Normalizer
 from train.geometry import integrate, rereference
 from train.model import DVGFormer, DVGFormerConfig
@@ -102,15 +104,16 @@ class DVGFormerDecoder:
         self.pending = None  # the previous frame's last motion token, fed with the next frame
         self.rebuilds = 0
 
-    def _feed(self, x: torch.Tensor) -> torch.Tensor:
-        """Feed new tokens; the motion predicted by the last one (B, 6)."""
+    def _feed(self, x: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        """Feed new tokens; the motion predicted by the last one (B, 6), ``previous`` the
+        motion before it (the base of a residual prediction)."""
         if self.use_cache:
             hidden, self.cache = self.model.run(x, self.cache if self.cache is not None else new_cache(),
                                                 use_cache=True)
         else:
             self.tokens = x if self.tokens is None else torch.cat([self.tokens, x], 1)
             hidden, _ = self.model.run(self.tokens)
-        return self.model.predict(hidden[:, -1]).float()
+        return self.model.predict(hidden[:, -1], previous)
 
     def _pose_tokens(self, position, quat):
         """(B, L, 7) pose tokens of (B, L, 3/4) episode poses, relative to the chunk's first frame."""
@@ -142,13 +145,16 @@ class DVGFormerDecoder:
             self._restart_chunk()
         self.frames.append({"position": position, "quat": quat, "dino": dino, "depth": depth})
         t = len(self.frames) - 1 - self.chunk_start  # position in the context
+        # the motion before this frame's first, in the context (zero at its first frame, as
+        # a training window starts): what <BoA> sees and a residual prediction adds to
+        previous = self.frames[-2]["motion"][:, -1] if t > 0 else position.new_zeros(len(position), c.motion_dim)
         x = m.partial_frame_tokens(t, pose=self._pose_tokens(position[:, None], quat[:, None])[:, 0], dino=dino,
-                                   depth=depth)
+                                   depth=depth, previous=previous)
         parts = ([m.prefix_tokens(self.noise, self.fpv)] if self.cache is None and self.tokens is None else [])
         parts += ([self.pending] if self.pending is not None else []) + [x]
-        motions = [self._feed(torch.cat(parts, 1))]
+        motions = [self._feed(torch.cat(parts, 1), previous)]
         for k in range(c.motions_per_frame - 1):
-            motions.append(self._feed(m.partial_frame_tokens(t, motion=motions[-1], k=k)))
+            motions.append(self._feed(m.partial_frame_tokens(t, motion=motions[-1], k=k), motions[-1]))
         self.pending = m.partial_frame_tokens(t, motion=motions[-1], k=c.motions_per_frame - 1)
         out = torch.stack(motions, 1)
         self.frames[-1]["motion"] = out
@@ -222,24 +228,16 @@ def generate(model, normalizer: Normalizer, features, n_frames: int, noise: torc
             "quats": quats, "decoder": decoder}
 
 
-def build_model(kind: str, config: dict):
-    """A model from its kind and config dict (as a checkpoint stores them)."""
-    config = dict(config)
-    if "image_grid" in config:
-        config["image_grid"] = tuple(config["image_grid"])
-    if kind == "dvgformer":
-        return DVGFormer(DVGFormerConfig(**config))
-    if kind == "rt1":
-        return RT1Baseline(RT1Config(**config))
-    raise ValueError(f"unknown model {kind!r}: dvgformer or rt1")
-
-
-def load_checkpoint(path: str | Path, device="cpu"):
-    """(model in eval mode, Normalizer, checkpoint dict) from a ``pipeline train`` checkpoint."""
-    ckpt = torch.load(Path(path), map_location=device, weights_only=False)
-    model = build_model(ckpt["model_kind"], ckpt["model_config"])
-    model.load_state_dict(ckpt["model"])
-    return model.to(device).eval(), Normalizer(**ckpt["normalizer"]), ckpt
+def load_checkpoint(path: str | Path, device="cpu", kind: str | None = None):
+    """(model in eval mode, Normalizer, checkpoint metadata) from a ``pipeline train``
+    checkpoint folder (``train.checkpoint``; a pickle is refused with the command that
+    converts it). ``kind``: the model the caller expects; another is an error."""
+    model, ckpt = load_checkpoint_folder(path, kind=kind, device=device)
+    try:
+        normalizer = Normalizer(**ckpt.meta["normalizer"])
+    except TypeError as exc:
+        raise CheckpointError(f"{ckpt.path}: normalizer {ckpt.meta['normalizer']!r} ({exc})") from None
+    return model, normalizer, ckpt.meta
 
 
 class LearnedPolicy:
@@ -257,10 +255,13 @@ class LearnedPolicy:
         self.device = next(model.parameters()).device
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, extractor=None, seed: int = 0, device="cpu") -> "LearnedPolicy":
+    def from_checkpoint(cls, path: str | Path, extractor=None, seed: int = 0, device="cpu",
+                        kind: str | None = None) -> "LearnedPolicy":
         from train.features import FeatureExtractor
 
-        model, norm, ckpt = load_checkpoint(path, device)
+        model, norm, ckpt = load_checkpoint(path, device, kind=kind)
+        if "backbones" not in ckpt or "backbone_revision" not in ckpt:
+            raise CheckpointError(f"{path}: no backbones / backbone_revision: it cannot say which features it needs")
         if extractor is None:
             spec = ckpt["backbones"]
             extractor = (FeatureExtractor.tiny(spec["seed"], spec["hidden"]) if spec["kind"] == "tiny"

@@ -88,7 +88,7 @@ def make_tiny_manifest(workdir: Path, videos: int = 3, per_video: int = 2,
         }
         pq.write_table(pa.Table.from_pydict(columns, schema=FRAME_SCHEMA), folder / "frames.parquet")
         (folder / "normalized.tum").write_text("# t x y z qx qy qz qw\n")
-        rows.append({"status": "ok", "item_key": f"{k:064d}", "data_version": f"v{k}",
+        rows.append({"status": "ok", "item_key": f"{seed:032d}{k:032d}", "data_version": f"v{seed}-{k}",
                      "trajectory_id": trajectory_id, "video_id": video, "clip_id": f"{video}/{clip}",
                      "start_time_s": clip * 10.0, "frames_path": str(folder / "frames.parquet"),
                      "normalized_tum_path": str(folder / "normalized.tum"),

@@ -352,6 +352,11 @@ class Trainer:
         now = json.loads(json.dumps(self.config.to_dict()))  # as the checkpoint stores it (tuples are lists)
         # checkpoints from before the translation mask trained every translation
         saved = {**saved, "data": {"mask_unobservable_translation": False, **(saved.get("data") or {})}}
+        # DVGFormer checkpoints from before residual motions predicted motions directly
+        # (an RT-1 run's unused [dvgformer] table takes today's values)
+        old_dvgformer = ({"residual_motion": False, "release_layout": False} if saved.get("model") == "dvgformer"
+                         else now.get("dvgformer") or {})
+        saved["dvgformer"] = {**old_dvgformer, **(saved.get("dvgformer") or {})}
         diff = []
         for k in sorted(set(now) | set(saved)):
             a, b = saved.get(k), now.get(k)
@@ -369,6 +374,10 @@ class Trainer:
     def _check_same_data(self, meta: dict) -> None:
         """An exact resume trains on the data and normalisation it started with."""
         where = self.ckpt_path / MARKER
+        if meta.get("converted_from") and meta.get("dataset_version") is None:
+            raise ValueError(f"--resume: {where} was converted from {meta['converted_from']} without --dataset, so "
+                             "nothing says which data it trained on: convert it again with "
+                             f"`pipeline convert-checkpoint ... --dataset {self.dataset}`")
         if meta.get("dataset_version") != self.dataset_version:
             raise ValueError(f"--resume on another dataset: {where} was trained on dataset version "
                              f"{meta.get('dataset_version')}, {self.dataset} is {self.dataset_version}; "
@@ -540,6 +549,10 @@ class Trainer:
             bar.close()
         if board is not None:
             board.close()
+        if self.rank == 0 and end == self.total_steps:  # the reference predictors beside metrics.csv
+            from train.reference import write_reference_l1
+            write_reference_l1(self.out / "reference_l1.json", self.train_set, self.val_set, self.model,
+                               self.device, log=self.log)
         return {"out": str(self.out), "steps": end, "loss": loss, "val_loss": val,
                 "checkpoint": str(self.ckpt_path), "parameters": parameter_count(self.model)}
 
