@@ -150,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     from app import sim_commands, train_commands
     sim_commands.add_parsers(sub)
     train_commands.add_parsers(sub)
+    from app import reference_commands
+    reference_commands.add_parsers(sub)
     from app import release
     release.add_parsers(sub)
     return parser

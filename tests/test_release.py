@@ -9,6 +9,7 @@ attribute structure (``ReleaseLikeDVGFormer``: the same names and shapes, a real
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 
@@ -27,6 +28,7 @@ from manifests.dataset import TRAJECTORY_COLUMNS, dataset_statistics, export_sta
 from pipeline.sources import expand_sources
 from poses.io import read_tum
 from stages.scrape import safe_id
+from train.checkpoint import read_checkpoint
 from train.data import Manifest, Normalizer
 from train.model import DVGFormer, DVGFormerConfig
 from train.release import (RELEASE_ACTION_AVG, RELEASE_ACTION_STD, RELEASE_STATE_AVG, RELEASE_STATE_STD,
@@ -357,6 +359,44 @@ class ReleaseLikeDVGFormer(nn.Module):
                           self.in_frame_pe(torch.arange(x.shape[1]))], -1).flatten(-2)
         return x + pe
 
+    def release_forward(self, noise, drone_type, states, actions, dino_maps, depth_maps):
+        """The release's ``DVGFormerModel.forward`` on a batch of real frames (training path:
+        ``_tokenize`` then ``forward``; n_token_quality = 0, no padding), re-written from
+        hou-yz/dvgformer src/models/modeling_dvgformer.py. noise (b, d), drone_type (b,),
+        states (b, l, 1, 7) and actions (b, l, 5, 6) in manifest units, dino_maps
+        (b, l, C, h, w) patch-token maps, depth_maps (b, l, H, W) raw Depth-Anything output
+        → action_preds (b, l, 5, 6) in the release's normalised units."""
+        b, l = states.shape[:2]
+        n, d = 52, self.boa_token_embed.shape[0]
+        s = (states - torch.tensor(RELEASE_STATE_AVG).float()) / torch.tensor(RELEASE_STATE_STD).float()
+        a = (actions - torch.tensor(RELEASE_ACTION_AVG).float()) / torch.tensor(RELEASE_ACTION_STD).float()
+        # ImageTokenizer.forward: bottleneck(features) + depth_feat(disparity), pooled, 'b c h w -> b (h w) c'
+        feature = self.embed_img.bottleneck(dino_maps.flatten(0, 1))
+        feature = feature + self.embed_img.depth_feat(depth_maps.flatten(0, 1).unsqueeze(1))
+        feature = F.adaptive_avg_pool2d(feature, (5, 9))
+        image_embeds = feature.flatten(2).transpose(1, 2).reshape(b, l, 45, d)
+        state_embeds, action_embeds = self.embed_state(s), self.embed_action(a)
+        boa_embeds = self.boa_token_embed.repeat(b, l, 1)
+        stacked = torch.cat([state_embeds[:, :, :1], image_embeds, boa_embeds[:, :, None][:, :, :1],
+                             action_embeds[:, :, :5]], 2).reshape(b, l * n, d)
+        # token_types: 0 nothing, 1 next state, 2 action, 3 both
+        token_types = torch.tensor([0] * 46 + [2] + [3] * 4 + [1]).repeat(l)[None].expand(b, -1)
+        position_ids = torch.arange(l).repeat_interleave(n)[None].expand(b, -1)  # time_steps 'b l -> b (l n)'
+        within_frame_pos = torch.arange(n).repeat(l)[None].expand(b, -1)
+        # prepended one at a time in the order noise, quality (0 tokens), drone type
+        for embed in (noise, self.embed_drone_type(drone_type)):
+            stacked = torch.cat([embed[:, None][:, :1], stacked], 1)
+            token_types = torch.cat([torch.zeros(b, 1, dtype=torch.long), token_types], 1)
+        inputs_embeds = self.embed_ln(stacked)
+        prepend_length = 2
+        inputs_embeds[:, :prepend_length] += self.prepend_pe[:prepend_length]
+        inputs_embeds[:, prepend_length:] += torch.stack([self.cross_frame_pe(position_ids),
+                                                          self.in_frame_pe(within_frame_pos)], -1).flatten(-2)
+        hidden = self.transformer(inputs_embeds=inputs_embeds, attention_mask=torch.ones(b, inputs_embeds.shape[1]),
+                                  position_ids=torch.zeros(b, inputs_embeds.shape[1], dtype=torch.long))[0]
+        pred_action_pos = (token_types == 2) | (token_types == 3)
+        return self.predict_action(hidden[pred_action_pos]).view(b, l, -1, 6)
+
     def motion(self, hidden):
         """Predicted motions in manifest units (un-normalised as ``_reverse_states_actions``)."""
         return self.predict_action(hidden) * torch.tensor(RELEASE_ACTION_STD).float() + torch.tensor(
@@ -389,9 +429,10 @@ def save_release(folder, module, config=RELEASE_CONFIG, fmt="safetensors"):
 
 
 def ours(**kw):
+    """Our model at the fixture's size, in the release's layout (what load_release_checkpoint needs)."""
     torch.manual_seed(0)
     return DVGFormer(DVGFormerConfig(**{"hidden_size": 48, "n_layer": 2, "n_head": 2, "dino_dim": 16,
-                                        "dropout": 0.0, **kw}))
+                                        "dropout": 0.0, "release_layout": True, "residual_motion": False, **kw}))
 
 
 @pytest.fixture(scope="module")
@@ -443,7 +484,7 @@ def test_loaded_tensors_equal_the_release_s(checkpoint):
     assert "untrained" in skipped["predict_drone_type.2.weight"]
     assert model.fpv_seen.tolist()[:2] == [1, 1]  # drone_types [0, 1] were trained
     text = report.summary()
-    assert "release tensors not loaded" in text and "prefix order differs" in text
+    assert "release tensors not loaded" in text and "release layout" in text
 
 
 def test_folded_normalisation_computes_the_release_s_tokens_and_motions(checkpoint):
@@ -459,9 +500,7 @@ def test_folded_normalisation_computes_the_release_s_tokens_and_motions(checkpoi
     positions, quats = torch.randn(B, 3) * 20, F.normalize(torch.randn(B, 4) + torch.tensor([3.0, 0, 0, 0]), dim=-1)
     motions = torch.randn(B, 5, 6) * torch.tensor(normalizer.motion_std) + torch.tensor(normalizer.motion_mean)
     dino_map = torch.randn(B, 16, 12, 21)
-    depth_map = torch.rand(B, 12, 21) + 0.5
-    # ours divides the pooled depth by its mean: a map whose pooled mean is 1 is where both agree
-    depth_map = depth_map / F.adaptive_avg_pool2d(depth_map[:, None], (5, 9)).mean((-1, -2, -3))[:, None, None]
+    depth_map = torch.rand(B, 12, 21) * 6 + 0.5  # raw, any scale: the release layout does not rescale it
     with torch.no_grad():
         expected = release_model.tokens(torch.cat([positions, quats], -1), dino_map, depth_map, motions)
         dino = F.adaptive_avg_pool2d(dino_map, (5, 9)).flatten(2).transpose(1, 2)  # train/features.py's pooling
@@ -473,6 +512,53 @@ def test_folded_normalisation_computes_the_release_s_tokens_and_motions(checkpoi
         hidden = torch.randn(B, 7, 48)
         torch.testing.assert_close(normalizer.denormalise_motions(model.predict(hidden)), release_model.motion(hidden),
                                    atol=1e-5, rtol=1e-4)
+
+
+def test_the_loaded_model_computes_the_release_s_forward(checkpoint):
+    """End to end, prefix to motions: our loaded DVGFormer (the release's normalisation
+    folded into ours) against the release's forward re-written from its code."""
+    folder, release_model, _ = checkpoint
+    normalizer = Normalizer([0.02, -0.01, 0.9, 1e-3, -2e-3, 5e-4], [0.4, 0.3, 0.5, 0.01, 0.015, 0.008], 0.02)
+    model = ours().eval()
+    load_release_checkpoint(folder, model, normalizer)
+    g = torch.Generator().manual_seed(7)
+    b, l = 2, 4
+    positions = torch.randn(b, l, 3, generator=g) * 20
+    # w ≥ 0: our pose tokens canonicalise the quaternion's sign, the release feeds it as computed
+    quats = F.normalize(torch.randn(b, l, 4, generator=g) + torch.tensor([3.0, 0, 0, 0]), dim=-1)
+    actions = (torch.randn(b, l, 5, 6, generator=g) * torch.tensor(normalizer.motion_std)
+               + torch.tensor(normalizer.motion_mean))
+    dino_maps = torch.randn(b, l, 16, 12, 21, generator=g)
+    depth_maps = torch.rand(b, l, 12, 21, generator=g) * 9 + 0.2  # raw disparity, arbitrary scale
+    noise = torch.randn(b, 48, generator=g)
+    drone_type = torch.tensor([0, 1])
+    batch = {"pose": normalizer.pose_tokens(positions, quats), "motion": normalizer.normalise_motions(actions),
+             "dino": F.adaptive_avg_pool2d(dino_maps.flatten(0, 1), (5, 9)).flatten(2).transpose(1, 2)
+                      .reshape(b, l, 45, 16),  # train/features.py's pooled patch features
+             "depth": F.adaptive_avg_pool2d(depth_maps.flatten(0, 1)[:, None], (5, 9))[:, 0].reshape(b, l, 5, 9),
+             "motion_mask": torch.ones(b, l, 5, dtype=torch.bool), "noise": noise, "fpv": drone_type}
+    with torch.no_grad():
+        expected = release_model.release_forward(noise, drone_type, torch.cat([positions, quats], -1)[:, :, None],
+                                                 actions, dino_maps, depth_maps)
+        release_units = lambda m: normalizer.denormalise_motions(m(batch)["pred"]) / torch.tensor(
+            RELEASE_ACTION_STD).float()
+        got = release_units(model)
+        error = float((got - expected).abs().max())
+        print(f"\nloaded model vs the release's forward: max |Δ| = {error:.2e} (release-normalised motion units)")
+        assert error < 1e-5
+        # our own layout (prefix [<Cond>, <FPV>], noise not LayerNorm'd, depth ÷ its mean) with
+        # the same weights is another function: the layout is what makes them equal
+        other = DVGFormer(dataclasses.replace(model.config, release_layout=False)).eval()
+        other.load_state_dict(model.state_dict())
+        assert float((release_units(other) - expected).abs().max()) > 1e-3
+
+
+def test_only_a_model_in_the_release_s_layout_is_loaded(checkpoint):
+    folder, _, _ = checkpoint
+    for kw, field in (({"residual_motion": True}, "residual_motion = True"),
+                      ({"release_layout": False}, "release_layout = False")):
+        with pytest.raises(ValueError, match=f"not in the release's layout: {field}"):
+            load_release_checkpoint(folder, ours(**kw))
 
 
 def test_a_shape_or_setting_that_does_not_fit_is_a_clear_error_and_loads_nothing(checkpoint, tmp_path):
@@ -516,7 +602,9 @@ def test_pipeline_train_starts_from_the_release(checkpoint, tmp_path, capsys):
     assert main(args) == 0
     report = json.loads((out / "release_init.json").read_text())
     assert len(report["loaded"]) > 40 and report["release_not_loaded"]
-    saved = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)["model"]
+    config = json.loads((out / "config.json").read_text())["dvgformer"]
+    assert config["release_layout"] and not config["residual_motion"]  # set by --init-from-release
+    saved = read_checkpoint(out / "checkpoint").weights
     # lr 0: one step leaves the loaded weights as they were
     assert torch.equal(saved["transformer.h.0.mlp.c_fc.weight"], state["transformer.h.0.mlp.c_fc.weight"].float())
     assert main(args + ["--resume"]) == 2

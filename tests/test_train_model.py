@@ -11,7 +11,7 @@ from train.baseline import RT1Baseline, RT1Config
 from train.data import Normalizer
 from train.geometry import integrate, rereference
 from train.infer import generate
-from train.model import DVGFormer, DVGFormerConfig, parameter_count
+from train.model import DVGFormer, DVGFormerConfig, parameter_count, previous_motions
 
 TINY = dict(hidden_size=48, n_layer=2, n_head=2, dino_dim=32, dropout=0.0)
 NORM = Normalizer([0.0, 0, 1, 0, 0, 0], [0.1, 0.05, 0.1, 0.003, 0.02, 0.004], 0.02)
@@ -22,9 +22,29 @@ def _one_thread():
     yield from train.testing.one_thread()
 
 
-def tiny_model(seed=0, **kw):
+def tiny_model(seed=0, head=1.0, **kw):
+    """A tiny DVGFormer. With residual motions the correction head starts at zero (the
+    model copies the previous motion); ``head`` gives it random weights instead, as
+    training would (× ``head``), so that every input reaches the predictions; None keeps
+    the initialisation."""
     torch.manual_seed(seed)
-    return DVGFormer(DVGFormerConfig(**{**TINY, **kw})).eval()
+    model = DVGFormer(DVGFormerConfig(**{**TINY, **kw})).eval()
+    if head is not None:
+        model.head.reset_parameters()
+        with torch.no_grad():
+            model.head.weight.mul_(head)
+            model.head.bias.mul_(head)
+    return model
+
+
+def decoding_model(residual: bool):
+    """For open-loop generation: a residual head making corrections of the size a trained
+    one makes (the change from one 15-fps motion to the next), not ones that random-walk
+    the motions to ±100 in 150 steps."""
+    return tiny_model(residual_motion=residual, head=0.1 if residual else 1.0)
+
+
+BOTH = pytest.mark.parametrize("residual", [True, False], ids=["residual", "direct"])
 
 
 def random_batch(B=3, T=30, C=32, d=48, seed=0):
@@ -53,10 +73,11 @@ def test_parameter_count_of_the_full_config():
     assert not model.transformer.wpe.weight.any()
 
 
-def test_token_layout_and_what_predicts_what():
+@BOTH
+def test_token_layout_and_what_predicts_what(residual):
     c = DVGFormerConfig(**TINY)
     assert (c.tokens_per_frame, c.boa_index, c.image_tokens, c.max_tokens) == (52, 46, 45, 2 + 30 * 52)
-    model = tiny_model()
+    model = tiny_model(residual_motion=residual)
     b = random_batch(B=1, T=4)
     frames = model.frame_tokens(b["pose"], b["dino"], b["depth"], b["motion"])
     assert frames.shape == (1, 4, 52, 48)
@@ -76,6 +97,40 @@ def test_token_layout_and_what_predicts_what():
     assert (model({**b, "fpv": torch.tensor([0])})["pred"] - model({**b, "fpv": torch.tensor([1])})["pred"]).abs().max() > 1e-4
     other_noise = torch.randn(1, 48, generator=torch.Generator().manual_seed(9))
     assert (model({**b, "noise": other_noise})["pred"] - base).abs().max() > 1e-4
+
+
+def test_residual_motion_starts_as_copy_previous_and_boa_sees_the_previous_motion():
+    model = tiny_model(residual_motion=True, head=None)
+    assert not model.head.weight.any() and not model.head.bias.any()
+    b = random_batch(B=2, T=4)
+    previous = previous_motions(b["motion"])
+    # the motion before a_t^0 is a_{t-1}^4, before a_t^k it is a_t^{k-1}; before the first, zero
+    assert torch.equal(previous[:, 2, 0], b["motion"][:, 1, 4]) and torch.equal(previous[:, 2, 3], b["motion"][:, 2, 2])
+    assert not previous[:, 0, 0].any()
+    with torch.no_grad():
+        out = model(b)
+    assert torch.equal(out["pred"], previous)  # untrained: exactly the copy-previous predictor
+    # <BoA> of frame t carries a_{t-1}^4 as input, and nothing else of the motions
+    boa = lambda batch: model.frame_tokens(batch["pose"], batch["dino"], batch["depth"], batch["motion"])[:, :, 46]
+    b2 = {**b, "motion": b["motion"].clone()}
+    b2["motion"][:, 1, 4] += 1.0
+    b2["motion"][:, 2, 1] += 1.0
+    changed = (boa(b2) - boa(b)).abs().amax(-1) > 1e-6  # (B, T)
+    assert changed[:, 2].all() and not changed[:, [0, 1, 3]].any()
+    direct = tiny_model(residual_motion=False)
+    tokens = lambda m, batch: m.frame_tokens(batch["pose"], batch["dino"], batch["depth"], batch["motion"])[:, :, 46]
+    assert torch.equal(tokens(direct, b2), tokens(direct, b))  # the paper's <BoA>: a constant token
+
+
+def test_a_config_saved_before_residual_motion_keeps_direct_prediction():
+    saved = DVGFormerConfig(**TINY).to_dict()
+    del saved["residual_motion"], saved["release_layout"]  # a checkpoint's model_config from before the fields
+    # (the model registry builds a checkpoint's model through DVGFormerConfig.from_dict)
+    model = DVGFormer(DVGFormerConfig.from_dict(saved))
+    assert not model.config.residual_motion and not model.config.release_layout
+    assert model.head.weight.any()  # the direct head keeps its random initialisation
+    assert DVGFormerConfig(**TINY).residual_motion  # new training: residual
+    assert DVGFormerConfig.from_dict(DVGFormerConfig(**TINY).to_dict()).residual_motion
 
 
 def test_padding_is_excluded_from_the_loss():
@@ -113,8 +168,9 @@ def fixed_features(n, B, C=32, seed=0):
     return lambda t, p, q: (dino[t], depth[t])
 
 
-def test_kv_cache_generation_equals_full_recomputation_and_teacher_forcing():
-    model = tiny_model()
+@BOTH
+def test_kv_cache_generation_equals_full_recomputation_and_teacher_forcing(residual):
+    model = decoding_model(residual)
     features = fixed_features(30, 2)
     noise = torch.randn(2, 48, generator=torch.Generator().manual_seed(1))
     cached = generate(model, NORM, features, 30, noise, fpv=True)
@@ -139,8 +195,9 @@ def test_cond_noise_controls_the_path():
     assert (a["positions"] - c["positions"]).abs().max() > 1e-3
 
 
-def test_chunked_twenty_seconds_are_continuous_at_the_chunk_boundary():
-    model = tiny_model()
+@BOTH
+def test_chunked_twenty_seconds_are_continuous_at_the_chunk_boundary(residual):
+    model = decoding_model(residual)
     features = fixed_features(60, 1)
     noise = torch.randn(1, 48, generator=torch.Generator().manual_seed(2))
     out = generate(model, NORM, features, 60, noise)  # 20 s: chunks start at frames 0, 15, 30

@@ -18,6 +18,17 @@ The sequence the GPT-2 backbone reads, for T ≤ 30 frames at 3 fps::
   a_t^{k+1}; the output at a_t^4 predicts nothing (the next frame's pose and image come
   from the world). Teacher forcing in training; the same layout decoded token by token at
   inference (``train.infer``).
+- Residual motions (``residual_motion``, on for new training): each motion is predicted
+  as the motion before it plus a correction from the head, which starts at zero — an
+  untrained model copies the previous motion. "Before it" is the previous motion token
+  within the frame, the previous frame's last motion at k = 0, and zero (the mean motion)
+  at the window's first. ``<BoA>`` also gets that previous motion as input (``boa`` plus
+  the motion tokenizer's embedding of it): without it, the first motion of a frame is
+  predicted 47 tokens after the last motion it continues, and stayed at the constant
+  predictor's error (issue 19). Off: the paper's and the release's direct prediction.
+- ``release_layout``: the authors' release computes the prefix as ``[drone type, noise]``,
+  both through ``embed_ln``, and feeds the raw pooled depth; on, this model does the same,
+  so that weights loaded from it (``train.release``) compute its function.
 - Positions: frame-level (30 × 192) and sub-frame-level (52 × 192) embeddings, interleaved
   (even channels frame, odd channels sub-frame) to 384 and added to the tokens; the two
   prefix tokens have their own learned embeddings. GPT-2's ``wpe`` is zeroed and frozen.
@@ -61,6 +72,14 @@ class DVGFormerConfig:
     """Motion: v (3) and ω (3) in the current camera's frame."""
     dropout: float = 0.1
     """GPT-2's residual, embedding and attention dropout."""
+    residual_motion: bool = True
+    """Predict each motion as the one before it plus a correction (head zero-initialised),
+    and give ``<BoA>`` the previous motion as input. A saved config without this field
+    (checkpoints from before it) means False: ``DVGFormerConfig.from_dict``."""
+    release_layout: bool = False
+    """The release's prefix order ``[drone type, noise]``, both LayerNorm'd, and raw pooled
+    depth (no division by its mean): set by ``--init-from-release`` (with residual_motion
+    off) so that the loaded weights compute the release's function."""
 
     @property
     def image_tokens(self) -> int:
@@ -82,6 +101,15 @@ class DVGFormerConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: dict) -> "DVGFormerConfig":
+        """The config a checkpoint stores. Fields added later take the value that gives the
+        behaviour the checkpoint was trained with, not today's default."""
+        data = {"residual_motion": False, **data}
+        if "image_grid" in data:
+            data["image_grid"] = tuple(data["image_grid"])
+        return cls(**data)
+
 
 def mlp(sizes: list[int]) -> nn.Sequential:
     """Linear layers with GELU between them (SPEC: GELU everywhere)."""
@@ -94,9 +122,10 @@ def mlp(sizes: list[int]) -> nn.Sequential:
 class ImageTokenizer(nn.Module):
     """Cached DINOv2 and depth features of one frame → 45 tokens (the two branches added)."""
 
-    def __init__(self, dino_dim: int, d: int, grid: tuple):
+    def __init__(self, dino_dim: int, d: int, grid: tuple, scale_invariant_depth: bool = True):
         super().__init__()
         self.grid = tuple(grid)
+        self.scale_invariant_depth = scale_invariant_depth
         self.dino = mlp([dino_dim, d, d])
         self.depth = nn.Sequential(nn.Conv2d(1, d, 3, padding=1), nn.GELU(),
                                    nn.Conv2d(d, d, 3, padding=1), nn.GELU(),
@@ -106,8 +135,10 @@ class ImageTokenizer(nn.Module):
         """dino (..., 45, C), depth (..., 5, 9) → (..., 45, d)."""
         lead = depth.shape[:-2]
         # Depth-Anything's output is relative (inverse) depth with an arbitrary scale per
-        # image: divide by the image's mean so that only the shape of the map counts.
-        depth = depth / depth.mean((-2, -1), keepdim=True).abs().clamp_min(1e-20)
+        # image: divide by the image's mean so that only the shape of the map counts (the
+        # release feeds it raw: off in its layout).
+        if self.scale_invariant_depth:
+            depth = depth / depth.mean((-2, -1), keepdim=True).abs().clamp_min(1e-20)
         z = self.depth(depth.reshape(-1, 1, *self.grid)).flatten(2).transpose(1, 2)
         return self.dino(dino) + z.reshape(*lead, -1, z.shape[-1])
 
@@ -136,7 +167,8 @@ class DVGFormer(nn.Module):
         d = c.hidden_size
         self.pose_tokenizer = mlp([c.pose_dim, d, d, d])
         self.motion_tokenizer = mlp([c.motion_dim, d, d, d])
-        self.image_tokenizer = ImageTokenizer(c.dino_dim, d, c.image_grid)
+        self.image_tokenizer = ImageTokenizer(c.dino_dim, d, c.image_grid,
+                                              scale_invariant_depth=not c.release_layout)
         self.boa = nn.Parameter(torch.randn(d) * 0.02)
         self.fpv_embedding = nn.Embedding(3, d)  # 0 non-FPV, 1 FPV, 2 unknown (train.data.FPV_CODES)
         self.prefix_pe = nn.Parameter(torch.randn(PREFIX, d) * 0.02)
@@ -145,6 +177,9 @@ class DVGFormer(nn.Module):
         self.embed_ln = nn.LayerNorm(d)
         self.transformer = gpt2(d, c.n_layer, c.n_head, c.max_tokens, c.dropout)
         self.head = nn.Linear(d, c.motion_dim)
+        if c.residual_motion:  # the correction starts at zero: an untrained model copies the previous motion
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
         # training windows per drone-type code: an embedding never trained is not used at
         # inference (``train.infer`` falls back to "unknown")
         self.register_buffer("fpv_seen", torch.zeros(3, dtype=torch.long))
@@ -160,29 +195,44 @@ class DVGFormer(nn.Module):
 
     def prefix_tokens(self, noise: torch.Tensor, fpv: torch.Tensor) -> torch.Tensor:
         """(B, 2, d): ``<Cond>`` and ``<FPV>``, positioned. The noise goes in as drawn: a
-        standard normal vector already has the scale of a normalised token."""
-        fpv_token = self.embed_ln(self.fpv_embedding(fpv))
-        return torch.stack([noise.to(fpv_token.dtype), fpv_token], 1) + self.prefix_pe
+        standard normal vector already has the scale of a normalised token. In the
+        release's layout the order is ``[<FPV>, <Cond>]`` and both are LayerNorm'd
+        (``prefix_pe`` rows keep their roles: row 0 ``<Cond>``, row 1 ``<FPV>``)."""
+        fpv_token = self.fpv_embedding(fpv)
+        noise = noise.to(fpv_token.dtype)
+        if self.config.release_layout:
+            return self.embed_ln(torch.stack([fpv_token, noise], 1)) + self.prefix_pe[[1, 0]]
+        return torch.stack([noise, self.embed_ln(fpv_token)], 1) + self.prefix_pe
+
+    def boa_tokens(self, previous: torch.Tensor | None, lead: tuple) -> torch.Tensor:
+        """(*lead, d) ``<BoA>`` inputs: the learned token, plus the embedded previous motion
+        (*lead, 6) with residual motions."""
+        if not self.config.residual_motion:
+            return self.boa.expand(*lead, -1)
+        return self.boa + self.motion_tokenizer(previous)
 
     def frame_tokens(self, pose, dino, depth, motion, first_frame: int = 0) -> torch.Tensor:
         """(B, T, 52, d) for T frames: pose (B, T, 7), dino (B, T, 45, C), depth
         (B, T, 5, 9), motion (B, T, 5, 6) normalised. Frame t sits at ``first_frame + t``."""
         B, T = pose.shape[:2]
+        previous = previous_motions(motion)[:, :, :1] if self.config.residual_motion else None
         parts = [self.pose_tokenizer(pose).unsqueeze(2), self.image_tokenizer(dino, depth),
-                 self.boa.expand(B, T, 1, -1), self.motion_tokenizer(motion)]
+                 self.boa_tokens(previous, (B, T, 1)), self.motion_tokenizer(motion)]
         x = self.embed_ln(torch.cat(parts, 2))
         frame = torch.arange(first_frame, first_frame + T, device=x.device)
         sub = torch.arange(self.config.tokens_per_frame, device=x.device)
         return x + self.position(frame[:, None], sub[None, :])
 
-    def partial_frame_tokens(self, t: int, pose=None, dino=None, depth=None, motion=None, k: int = 0):
+    def partial_frame_tokens(self, t: int, pose=None, dino=None, depth=None, motion=None, k: int = 0,
+                             previous=None):
         """Tokens of frame ``t`` one piece at a time, for decoding: the first 47
-        (pose, image, ``<BoA>``) when ``pose`` is given, else motion token ``k`` (B, 1, d)."""
+        (pose, image, ``<BoA>``; ``previous`` (B, 6) the motion before the frame, with
+        residual motions) when ``pose`` is given, else motion token ``k`` (B, 1, d)."""
         device = self.boa.device
         if pose is not None:
             B = pose.shape[0]
             x = torch.cat([self.pose_tokenizer(pose)[:, None], self.image_tokenizer(dino, depth),
-                           self.boa.expand(B, 1, -1)], 1)
+                           self.boa_tokens(None if previous is None else previous[:, None], (B, 1))], 1)
             sub = torch.arange(self.config.boa_index + 1, device=device)
         else:
             x = self.motion_tokenizer(motion)[:, None]
@@ -195,8 +245,15 @@ class DVGFormer(nn.Module):
         out = self.transformer(inputs_embeds=x, cache=cache, use_cache=use_cache)
         return out.last_hidden_state, out.cache
 
-    def predict(self, hidden: torch.Tensor) -> torch.Tensor:
-        return self.head(hidden)
+    def predict(self, hidden: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        """The motions predicted at ``hidden`` (…, d): the head's output, plus ``previous``
+        (…, 6), the motion before each, with residual motions."""
+        out = self.head(hidden).float()
+        if self.config.residual_motion:
+            if previous is None:
+                raise ValueError("residual_motion: predict needs the previous motions")
+            out = out + previous.float()
+        return out
 
     # -- training ------------------------------------------------------------------------
     def forward(self, batch: dict) -> dict:
@@ -211,14 +268,24 @@ class DVGFormer(nn.Module):
         x = torch.cat([self.prefix_tokens(batch["noise"], batch["fpv"]), frames.flatten(1, 2)], 1)
         hidden, _ = self.run(x)
         hidden = hidden[:, PREFIX:].reshape(B, T, c.tokens_per_frame, -1)
-        # <BoA> predicts a^0, a^k predicts a^{k+1}: the 5 outputs before the last token
-        pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame]).float()
+        # <BoA> predicts a^0, a^k predicts a^{k+1}: the 5 outputs before the last token;
+        # with residual motions each is the correction to the motion before it
+        previous = previous_motions(batch["motion"]) if c.residual_motion else None
+        pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame], previous)
         return masked_l1(pred, batch["motion"], loss_mask(batch, c.motion_dim))
 
     def count_targets(self, batch: dict) -> torch.Tensor:
         """What ``forward``'s ``count`` will be, without running it (loss normalisation
         across accumulation steps and processes)."""
         return loss_mask(batch, self.config.motion_dim).sum()
+
+
+def previous_motions(motion: torch.Tensor) -> torch.Tensor:
+    """(B, T, K, 6) motions of a window → the motion before each one: a_t^{k-1} within a
+    frame, a_{t-1}^{K-1} at k = 0, zero (the normalised mean motion) before the first."""
+    B, T, K, D = motion.shape
+    flat = motion.reshape(B, T * K, D)
+    return torch.cat([flat.new_zeros(B, 1, D), flat[:, :-1]], 1).reshape(B, T, K, D)
 
 
 def loss_mask(batch: dict, motion_dim: int) -> torch.Tensor:

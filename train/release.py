@@ -24,6 +24,15 @@ Where the names and shapes come from (``hou-yz/dvgformer``):
 - ``forward``: ``embed_ln`` over every token (prefix included), then
   ``stack([cross_frame_pe, in_frame_pe], -1).flatten(-2)``: even channels frame-level, odd
   channels sub-frame-level, as ours.
+- ``ImageTokenizer.forward``: ``depth_feat`` (pool, three 3×3 convolutions) on
+  Depth-Anything's raw output.
+
+The model to load into is built with ``DVGFormerConfig(release_layout=True,
+residual_motion=False)``: that layout is the release's (prefix ``[drone type, noise]``,
+both LayerNorm'd; raw depth) and its motions are predicted directly, so that the loaded
+model computes the release's function (``tests/test_release.py`` checks it against a
+re-implementation of the release's forward). ``pipeline train --init-from-release`` sets
+both.
 - ``src/data/state_action_conversion.py``: the fixed normalisation the release trains
   with, ``state_avg``/``state_std`` and ``action_avg``/``action_std`` (below).
 - ``train.py`` / ``run_gpu01.sh``: the released run's settings (all defaults but
@@ -41,6 +50,7 @@ normalisation (``LoadReport.notes`` lists what still differs in behaviour).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from dataclasses import dataclass, field
@@ -273,6 +283,11 @@ def release_settings(config: dict, state: dict) -> dict:
 
 def _check_settings(settings: dict, model) -> None:
     c = model.config
+    layout = [f"{k} = {getattr(c, k, None)!r} (the release's function needs {v!r})"
+              for k, v in (("release_layout", True), ("residual_motion", False)) if getattr(c, k, None) != v]
+    if layout:
+        raise ValueError("our model is not in the release's layout: " + "; ".join(layout) +
+                         "; build it with DVGFormerConfig(release_layout=True, residual_motion=False)")
     bad = [f"{k} = {settings[k]!r} (ours needs {v!r})" for k, v in REQUIRED_SETTINGS.items() if settings[k] != v]
     if SOURCE_FPS % settings["fps"] or SOURCE_FPS // settings["fps"] != c.motions_per_frame:
         bad.append(f"fps = {settings['fps']} ({SOURCE_FPS // max(settings['fps'], 1)} motions per frame; "
@@ -468,19 +483,16 @@ def load_release_checkpoint(path, model, normalizer: Normalizer | None = None,
         f"fpv_seen[{', '.join(map(str, trained))}] marked trained: the release config's drone_types = "
         f"{settings['drone_types']} (its drone-type embedding is an input in training); pipeline train "
         "overwrites fpv_seen with the dataset's own counts",
-        "prefix order differs: the release's sequence starts [drone type, noise], ours [<Cond>, <FPV>]; the "
-        "slot embeddings are mapped by role, but under causal attention the two prefix tokens see each other "
-        "the other way round",
-        "the release applies embed_ln to the noise token too; ours feeds the noise as drawn (plus its slot "
-        "embedding)",
-        "depth branch input: the release feeds Depth-Anything's raw output to depth_feat; ours divides the "
-        "pooled map by its mean first, so the loaded convolutions see another scale",
+        "release layout: the prefix is [drone type, noise], both LayerNorm'd, the depth branch reads the raw "
+        "pooled depth and motions are predicted directly (release_layout = true, residual_motion = false); "
+        "prefix_pe rows are mapped by role",
         f"image branch: the release's features are {settings['vision_backbone']} patch tokens (x_norm_patchtokens) "
         "pooled to 5×9; they match ours only with backbones = pretrained (facebook/dinov2-with-registers-small "
         "is the same network)",
         "quaternion sign: ours feeds q with w ≥ 0, the release q0⁻¹ ⊗ q as computed (the same for rotations "
         "under 180° from the window's first frame)",
-        "so the loaded model is a close initialisation, not the release's function: fine-tune it "
+        "so on the same features the loaded model computes the release's function; what differs is what "
+        "feeds it (the backbones' features above, our data's poses and motions): fine-tune it "
         "(pipeline train --init-from-release) before judging it",
     ]
     return report
@@ -494,9 +506,9 @@ def release_init_trainer(dataset, out, config, checkpoint, log=print):
 
     class ReleaseInitTrainer(Trainer):
         def build_model(self, dino_dim: int):
-            model = super().build_model(dino_dim)
             if self.config.model != "dvgformer":
                 raise ValueError(f"--init-from-release loads a DVGFormer; this run's model is {self.config.model!r}")
+            model = super().build_model(dino_dim)
             self.release_report = load_release_checkpoint(checkpoint, model, self.normalizer)
             if self.rank == 0:
                 self.out.mkdir(parents=True, exist_ok=True)
@@ -504,4 +516,11 @@ def release_init_trainer(dataset, out, config, checkpoint, log=print):
                 self.log(self.release_report.summary())
             return model
 
+    # the release's layout and direct prediction, whatever the config said: the weights
+    # compute the release's function only there (and the run's config.json says so)
+    if config.dvgformer.residual_motion or not config.dvgformer.release_layout:
+        log("--init-from-release: dvgformer.release_layout = true, dvgformer.residual_motion = false "
+            "(the release's layout and direct motion prediction)")
+    config = dataclasses.replace(config, dvgformer=dataclasses.replace(
+        config.dvgformer, release_layout=True, residual_motion=False))
     return ReleaseInitTrainer(dataset, out, config, log=log)

@@ -1,0 +1,137 @@
+"""The reference predictors (train/reference.py): constant, copy-previous, linear
+extrapolation, on the models' own validation windows, targets and loss mask."""
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import train.testing
+from app.cli import main
+from train.data import DataConfig, Manifest, Normalizer, WindowDataset
+from train.reference import _L1, reference_l1, reference_predictions
+from train.testing import make_tiny_manifest
+
+FRAMES = (160, 45, 50, 40, 60, 33)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    yield from train.testing.one_thread()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_tiny_manifest(tmp_path_factory.mktemp("work"), videos=3, per_video=2, frames=FRAMES)
+
+
+def test_hand_computed_on_one_window():
+    """Motions a_i = i² (every component), i = 0 … 9, over two frames of five."""
+    a = torch.arange(10.0) ** 2
+    motion = a.reshape(1, 2, 5, 1).expand(1, 2, 5, 6)
+    pred = reference_predictions(motion, np.full(6, 3.0))
+    # copy-previous: 0 first (nothing before the window), then a_{i-1}; across the frame
+    # boundary too (a_1^0 is predicted as a_0^4)
+    assert pred["copy_previous"][0, :, :, 0].flatten().tolist() == [0, 0, 1, 4, 9, 16, 25, 36, 49, 64]
+    # linear: 0, then a_0 (one motion before), then 2a_{i-1} − a_{i-2} = i² − 2
+    assert pred["linear"][0, :, :, 0].flatten().tolist() == [0, 0, 2, 7, 14, 23, 34, 47, 62, 79]
+    assert (pred["constant"] == 3.0).all()
+    mask = torch.ones(1, 2, 5, 6, dtype=torch.bool)
+    mask[0, 1, 4, :3] = False  # the last motion's translation does not count
+    scores = {}
+    for name, p in pred.items():
+        s = _L1(5)
+        s.add(p, motion, mask)
+        scores[name] = s.result()
+    # |error| per motion — copy: 0, 1, 3, 5, …, 17 (2i − 1); linear: 0, 1, 2, …, 2; the
+    # last motion counts 3 components of 6: L1 = (6·Σ_{i<9} e_i + 3·e_9) / 57
+    copy_err = [0] + [2 * i - 1 for i in range(1, 10)]
+    lin_err = [0, 1] + [2] * 8
+    const_err = [abs(i * i - 3) for i in range(10)]
+    for name, err in (("copy_previous", copy_err), ("linear", lin_err), ("constant", const_err)):
+        assert scores[name]["l1"] == pytest.approx((6 * sum(err[:9]) + 3 * err[9]) / 57, rel=1e-6), name
+    # by the index k in the frame: k = 0 holds motions 0 and 5
+    assert scores["copy_previous"]["l1_by_k"][0] == pytest.approx((0 + 9) / 2)
+    assert scores["linear"]["l1_by_k"][4] == pytest.approx((2 * 6 + 2 * 3) / 9)
+
+
+def by_hand(m: Manifest, norm: Normalizer, config: DataConfig, train_traj, val_traj) -> dict:
+    """The three L1s, computed the long way: one trajectory, one window, one motion at a time."""
+    K, T = config.motions_per_frame, config.frames
+    translation = np.array([True, True, True, False, False, False])
+
+    def counts(k):
+        return ~translation | m.translation_observable[k] | (not config.mask_unobservable_translation)
+
+    values = [[] for _ in range(6)]
+    for k in train_traj:
+        for row in range(m.offset[k], m.offset[k] + m.n_frames[k]):
+            if not np.isnan(m.motion[row]).any():
+                for j in np.flatnonzero(counts(k)):
+                    values[j].append(norm.normalise_motions(m.motion[row])[j])
+    median = np.array([np.median(v) for v in values])
+    err = {"constant": 0.0, "copy_previous": 0.0, "linear": 0.0}
+    count = 0
+    for k in val_traj:
+        n_images = -(-m.n_frames[k] // K)
+        for first_image in range(0, n_images, T):
+            start = m.offset[k] + first_image * K
+            stop = min(start + T * K, m.offset[k] + m.n_frames[k])
+            window = [None if np.isnan(m.motion[r]).any() else norm.normalise_motions(m.motion[r])
+                      for r in range(start, stop)]
+            seen = lambda i: np.zeros(6) if i < 0 or window[i] is None else window[i]  # noqa: E731
+            for i, target in enumerate(window):
+                if target is None:
+                    continue
+                guesses = {"constant": median, "copy_previous": seen(i - 1),
+                           "linear": seen(i - 1) if i < 2 else 2 * seen(i - 1) - seen(i - 2)}
+                for name, guess in guesses.items():
+                    err[name] += np.abs(guess - target)[counts(k)].sum()
+                count += int(counts(k).sum())
+    return {name: e / count for name, e in err.items()} | {"count": count, "median": median}
+
+
+def test_the_report_equals_a_computation_by_hand_on_a_tiny_manifest(dataset):
+    m = Manifest(dataset)
+    m.translation_observable[[1, 4]] = False  # two pans: their translation does not count
+    config = DataConfig(val_fraction=0.5)
+    norm = Normalizer.from_stats(m.stats, config.position_scale)
+    train_set, val_set = WindowDataset(m, "train", config, norm), WindowDataset(m, "val", config, norm)
+    val_traj = sorted(set(val_set.window_traj))
+    assert len(val_set) > len(val_traj)  # a trajectory longer than 10 s: two windows, the second restarts
+    assert (~m.translation_observable[val_traj]).any()
+    report = reference_l1(train_set, val_set)
+    expected = by_hand(m, norm, config, sorted(set(train_set.window_traj)), val_traj)
+    assert report["counted_components"] == expected["count"]
+    np.testing.assert_allclose(report["constant_median"], expected["median"], rtol=1e-12)
+    for name in ("constant", "copy_previous", "linear"):
+        assert report[name]["l1"] == pytest.approx(expected[name], rel=1e-5), name
+    # smooth synthetic paths: linear extrapolation < copy-previous < constant
+    assert report["linear"]["l1"] < report["copy_previous"]["l1"] < report["constant"]["l1"]
+
+
+def test_pipeline_train_writes_the_report_and_the_command_gives_the_same(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    sets = {"model": "dvgformer", "backbones": "tiny", "batch_size": 2, "grad_accum": 1, "max_steps": 3,
+            "progress": "false", "log_every": 1, "eval_every": 1000, "checkpoint_every": 1000,
+            "data.val_fraction": 0.5, "dvgformer.hidden_size": 32, "dvgformer.n_layer": 1,
+            "dvgformer.n_head": 2, "dvgformer.dropout": 0.0}
+    args = [a for k, v in sets.items() for a in ("--set", f"{k}={v}")]
+    assert main(["train", "--dataset", str(dataset), "--out", str(out), *args]) == 0
+    report = json.loads((out / "reference_l1.json").read_text())
+    with (out / "metrics.csv").open() as f:
+        final_val = float(list(csv.DictReader(f))[-1]["val_loss"])
+    # the model scored beside the references is scored exactly as validation scores it
+    assert report["model"]["kind"] == "dvgformer"
+    assert report["model"]["l1"] == pytest.approx(final_val, rel=1e-5)
+    capsys.readouterr()
+    assert main(["reference-l1", "--dataset", str(dataset), "--out", str(tmp_path / "ref.json"), *args]) == 0
+    alone = json.loads(capsys.readouterr().out)
+    assert alone == json.loads((tmp_path / "ref.json").read_text())
+    for name in ("constant", "copy_previous", "linear"):
+        assert alone[name] == report[name]
+    assert main(["reference-l1", "--dataset", str(dataset), "--set", "data.val_fraction=0"]) == 2
+    assert "no validation windows" in capsys.readouterr().err

@@ -1,0 +1,141 @@
+"""Reference predictors: what learning nothing scores on the models' own validation L1.
+
+A validation L1 means little alone: camera motion is smooth, so predictors that never
+look at an image already score well. These are scored on exactly what
+``Trainer.validate`` scores the models on — the same validation windows
+(``train.data.WindowDataset`` "val": consecutive windows, no flip), the same normalised
+motion targets and the same ``loss_mask`` (real motions; no translation on
+``translation_observable = false`` trajectories), summed and divided the same way
+(Σ |error| over the counted components / their count):
+
+- ``constant``: the training split's median normalised motion, per component (the
+  constant with the least L1 on the training motions; counted components only);
+- ``copy_previous``: each motion predicted as the one before it in the window — the
+  previous motion token within a frame, the previous frame's last motion at k = 0, zero
+  (the mean motion) for the window's first: ``train.model.previous_motions``, the base a
+  residual DVGFormer adds its correction to, so the model sees the same history;
+- ``linear``: linear extrapolation 2 a₋₁ − a₋₂ from the two motions before it in the
+  window (copy-previous for the window's second motion, zero for its first).
+
+``reference_l1`` also breaks each L1 down by the motion's index k in its frame (k = 0 is
+predicted at ``<BoA>``); given a model, it scores the model the same way beside them.
+``pipeline train`` writes the report beside ``metrics.csv`` at the end of training
+(``reference_l1.json``); ``pipeline reference-l1 --dataset D`` computes it alone.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from train.data import TRANSLATION_COMPONENTS, WindowDataset
+from train.model import previous_motions
+
+PREDICTORS = ("constant", "copy_previous", "linear")
+
+
+def training_median(train_set: WindowDataset) -> np.ndarray:
+    """(6,) the median normalised motion of the training split, per component, over the
+    motions that count in the loss (real rows; translation only where it is observable or
+    not masked)."""
+    m = train_set.m
+    traj = np.unique(train_set.window_traj)
+    rows = np.concatenate([np.arange(m.offset[k], m.offset[k] + m.n_frames[k]) for k in traj]) if len(traj) else \
+        np.zeros(0, np.int64)
+    motion = m.motion[rows]
+    real = ~np.isnan(motion).any(1)
+    observable = np.repeat(m.translation_observable[traj] | (not train_set.config.mask_unobservable_translation),
+                           m.n_frames[traj])
+    normalised = train_set.norm.normalise_motions(np.nan_to_num(motion))
+    median = np.zeros(motion.shape[1])
+    for j in range(motion.shape[1]):
+        counted = real & (observable | ~TRANSLATION_COMPONENTS[j])
+        if counted.any():
+            median[j] = np.median(normalised[counted, j])
+    return median
+
+
+def reference_predictions(motion: torch.Tensor, median: np.ndarray) -> dict[str, torch.Tensor]:
+    """Each predictor's (B, T, 5, 6) predictions of a window batch's ``motion`` (normalised)."""
+    previous = previous_motions(motion)
+    before_previous = previous_motions(previous)
+    B, T, K, _ = motion.shape
+    index = torch.arange(T * K).reshape(1, T, K, 1)  # the motion's place in its window
+    linear = torch.where(index >= 2, 2 * previous - before_previous, previous)
+    return {"constant": motion.new_tensor(median).expand_as(motion), "copy_previous": previous, "linear": linear}
+
+
+class _L1:
+    """Σ |error| and count over the counted components, overall and per index k in the frame."""
+
+    def __init__(self, k: int):
+        self.err, self.count = np.zeros(k), np.zeros(k)
+
+    def add(self, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> None:
+        err = torch.where(mask, (pred.float() - target.float()).abs(), 0.0)
+        self.err += err.sum((0, 1, 3)).double().cpu().numpy()
+        self.count += mask.sum((0, 1, 3)).double().cpu().numpy()
+
+    def result(self) -> dict:
+        return {"l1": float(self.err.sum() / max(self.count.sum(), 1)),
+                "l1_by_k": [float(e / max(c, 1)) for e, c in zip(self.err, self.count)]}
+
+
+def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, device="cpu",
+                 batch_size: int = 64) -> dict:
+    """The reference predictors' validation L1 (and ``model``'s, when given: its
+    ``forward`` on the same batches, which needs ``val_set`` with features)."""
+    median = training_median(train_set)
+    K = val_set.config.motions_per_frame
+    scores = {name: _L1(K) for name in PREDICTORS + (("model",) if model is not None else ())}
+    counted = 0
+    was_training = model.training if model is not None else False
+    if model is not None:
+        model.eval()
+    with torch.no_grad():
+        for start in range(0, len(val_set), batch_size):
+            batch = val_set.batch(np.arange(start, min(start + batch_size, len(val_set))))
+            motion, mask = batch["motion"], batch["loss_mask"]
+            counted += int(mask.sum())
+            for name, pred in reference_predictions(motion, median).items():
+                scores[name].add(pred, motion, mask)
+            if model is not None:
+                out = model({k: v.to(device) for k, v in batch.items()})
+                scores["model"].add(out["pred"].cpu(), motion, mask)
+    if model is not None and was_training:
+        model.train()
+    report = {"val_windows": len(val_set), "counted_components": counted,
+              "constant_median": [float(x) for x in median],
+              **{name: s.result() for name, s in scores.items()}}
+    if model is not None:
+        report["model"]["kind"] = model.kind
+    return report
+
+
+def write_reference_l1(path: str | Path, train_set: WindowDataset, val_set: WindowDataset, model=None,
+                       device="cpu", log=print) -> dict | None:
+    """``reference_l1`` to ``path`` (JSON), with one log line; None (nothing written) when
+    there are no validation windows."""
+    if not len(val_set):
+        return None
+    report = reference_l1(train_set, val_set, model, device)
+    Path(path).write_text(json.dumps(report, indent=1))
+    names = (("model",) if model is not None else ()) + PREDICTORS
+    log("validation L1: " + ", ".join(f"{n} {report[n]['l1']:.4f}" for n in names) + f" ({path})")
+    return report
+
+
+def reference_report_for(dataset: str | Path, config) -> dict:
+    """The report for a dataset and a ``train.trainer.TrainConfig`` (its ``data`` settings
+    pick the windows, the split and the mask), without features or a model."""
+    from train.data import Manifest, Normalizer
+
+    manifest = Manifest(dataset)
+    norm = Normalizer.from_stats(manifest.stats, config.data.position_scale)
+    train_set = WindowDataset(manifest, "train", config.data, norm)
+    val_set = WindowDataset(manifest, "val", config.data, norm)
+    if not len(val_set):
+        raise ValueError(f"{dataset}: no validation windows (data.val_fraction = {config.data.val_fraction})")
+    return reference_l1(train_set, val_set)
