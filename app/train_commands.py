@@ -20,6 +20,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--dataset", help="the final manifest folder (WORKDIR/dataset)")
     p.add_argument("--model", choices=["dvgformer", "rt1"], help="default: the config's (dvgformer)")
     p.add_argument("--config", help="TOML file: TrainConfig fields, [data], [dvgformer], [rt1] tables")
+    p.add_argument("--preset", choices=["paper", "cpu"], default=None,
+                   help="cpu: the committed CPU run's sizes for 300 steps (minutes on 2 cores; README walk-through); "
+                        "paper: the paper's model and batch (the defaults; hours per epoch without a GPU)")
     p.add_argument("--out", help="run folder for checkpoint/, metrics.csv, config.json (default: runs/MODEL)")
     p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint exactly (same dataset and config)")
     p.add_argument("--force", action="store_true",
@@ -67,7 +70,7 @@ def cmd_train(args) -> int:
     from train.trainer import Trainer, load_config
 
     overrides = list(args.set) + ([f"model={args.model}"] if args.model else [])
-    config = load_config(args.config, overrides)
+    config = load_config(args.config, overrides, preset=args.preset)
     if args.show_config:
         print("\n".join(_describe(config)))
         return 0

@@ -275,7 +275,7 @@ def _check_fields(cls: type, values: Mapping[str, Any], origin_of: Callable[[str
     out, errors = {}, []
     for name, value in values.items():
         adapter, expected, tp = checks[name]
-        if isinstance(value, list) and typing.get_origin(tp) is tuple:
+        if isinstance(value, list) and (tp is tuple or typing.get_origin(tp) is tuple):
             value = tuple(value)  # TOML and JSON have arrays, not tuples
         try:
             out[name] = adapter.validate_python(value)
@@ -285,6 +285,9 @@ def _check_fields(cls: type, values: Mapping[str, Any], origin_of: Callable[[str
                 errors.append(f"{origin_of(name)}: {where}{loc}: {err['msg']} "
                               f"(got {err.get('input', value)!r}; expected {expected})")
     return out, errors
+
+
+check_fields = _check_fields  # for other config dataclasses (training's) to use the same rules
 
 
 def _origin_lookup(origin: str | Mapping[str, str] | None) -> Callable[[str], str]:

@@ -2,7 +2,8 @@
 
     app                      the CLI: knows everything
     stages                   one module per stage (``stages/__init__`` is the registry)
-    annotator, sim, train    tools and libraries; never a stage module
+    annotator, sim, train    tools and libraries; never a stage module (sim and train use
+                             pipeline's lock, config checks and worker helpers)
     quality                  the UKF filter, rules, calibration
     pipeline                 stage contract, runner, executors: only manifests below it
     poses                    pose maths and readers: numpy / scipy / pyarrow only
@@ -22,8 +23,8 @@ ALLOWED = {  # package → project packages it may import (besides itself)
     "poses": set(),
     "pipeline": {"manifests"},
     "quality": {"manifests", "poses", "pipeline"},
-    "sim": {"manifests", "poses"},
-    "train": {"manifests", "poses"},
+    "sim": {"manifests", "poses", "pipeline"},
+    "train": {"manifests", "poses", "pipeline"},
     "annotator": {"manifests", "poses", "quality"},
     "stages": {"manifests", "poses", "pipeline", "quality"},
     "app": PROJECT,

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from pipeline.config import bounded, check_fields
 from pipeline.lock import RunLock
 from train.baseline import RT1Config
 from train.checkpoint import (MARKER, WEIGHTS, flatten_optimizer, load_weights, read_checkpoint, restore_rng,
@@ -61,27 +62,27 @@ class TrainConfig:
     """Which model: ``dvgformer`` or ``rt1`` (the RT-1-inspired baseline)."""
     seed: int = 0
     """Seeds the initialisation, the window order and every augmentation draw."""
-    batch_size: int = 32
+    batch_size: int = bounded(32, ge=1)
     """Windows per process per micro-step (paper: 32 per GPU)."""
-    grad_accum: int = 4
+    grad_accum: int = bounded(4, ge=1)
     """Micro-steps per optimizer step (paper: 4). Global batch = batch_size × grad_accum × processes."""
-    lr: float = 1e-4
+    lr: float = bounded(1e-4, gt=0, le=1)
     """Peak learning rate (release: 1e-4)."""
-    weight_decay: float = 0.01
+    weight_decay: float = bounded(0.01, ge=0)
     """AdamW weight decay, on matrices and convolution kernels only (not biases, norms, embeddings' 1-D tokens)."""
-    warmup_fraction: float = 0.03
+    warmup_fraction: float = bounded(0.03, ge=0, le=1)
     """Share of the steps spent in linear warmup before the cosine decay (SPEC: 3 %)."""
-    epochs: int = 10
+    epochs: int = bounded(10, ge=1)
     """Passes over the training windows (release: 10); ignored when ``max_steps`` > 0."""
-    max_steps: int = 0
+    max_steps: int = bounded(0, ge=0)
     """Optimizer steps in all (0: ``epochs`` × steps per epoch)."""
-    grad_clip: float = 1.0
+    grad_clip: float = bounded(1.0, ge=0)
     """Gradient norm clip (0: off)."""
-    log_every: int = 10
+    log_every: int = bounded(10, ge=1)
     """Steps between rows of ``metrics.csv``."""
-    eval_every: int = 500
+    eval_every: int = bounded(500, ge=1)
     """Steps between validation passes (and at the end)."""
-    checkpoint_every: int = 500
+    checkpoint_every: int = bounded(500, ge=1)
     """Steps between checkpoints (and at the end)."""
     backbones: str = "pretrained"
     """``pretrained`` (DINOv2-S with registers, Depth-Anything-V2-S from a local folder or the HF cache) or ``tiny`` (random small backbones: tests and CPU demos only)."""
@@ -113,42 +114,63 @@ RUN_ONLY = {"log_every", "eval_every", "checkpoint_every", "progress", "device",
 
 
 def config_from_dict(data: dict, origin: str = "config") -> TrainConfig:
-    """A TrainConfig from nested dicts (TOML tables for ``data``/``dvgformer``/``rt1``);
-    unknown keys are an error that lists the known ones."""
+    """A TrainConfig from nested dicts (TOML tables for ``data``/``dvgformer``/``rt1``),
+    each value checked as the pipeline's params are (``pipeline.config.check_fields``:
+    strict pydantic types, no NaN or inf); unknown keys are an error that lists the known
+    ones."""
     def build(cls, values: dict, where: str):
         fields = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(values) - set(fields)
         if unknown:
             raise ValueError(f"{origin}: unknown keys {sorted(unknown)} {'in ' + where.strip() if where else 'at the top level'}; "
                              f"known: {sorted(fields)}")
-        kwargs = {}
+        tables, leaves = {}, {}
         for name, value in values.items():
             default = fields[name].default_factory() if fields[name].default_factory is not dataclasses.MISSING else fields[name].default
             if dataclasses.is_dataclass(default):
                 if not isinstance(value, dict):
                     raise ValueError(f"{origin}: {where}{name} must be a table")
-                value = build(type(default), value, f"[{name}] ")
-            elif isinstance(default, tuple):
-                value = tuple(value)
-            elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            elif default is not None and not isinstance(value, type(default)):
-                raise ValueError(f"{origin}: {where}{name} = {value!r} should be {type(default).__name__}")
-            kwargs[name] = value
-        return cls(**kwargs)
+                tables[name] = build(type(default), value, f"[{name}] ")
+            else:
+                leaves[name] = value
+        checked, errors = check_fields(cls, leaves, lambda name: origin, where)
+        if errors:
+            raise ValueError("; ".join(errors))
+        return cls(**checked, **tables)
 
     return build(TrainConfig, data, "")
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> TrainConfig:
-    """TOML file (optional) then ``key=value`` / ``table.key=value`` overrides (TOML values;
-    a bare word is a string)."""
-    data: dict = {}
+PRESETS = {
+    "paper": {},
+    "cpu": {"backbones": "tiny", "batch_size": 8, "grad_accum": 1, "lr": 5e-4, "max_steps": 300, "log_every": 10,
+            "eval_every": 50, "checkpoint_every": 50, "device": "cpu",
+            **{model: {"hidden_size": 128, "n_layer": 3, "n_head": 4, "dropout": 0.0} for model in ("dvgformer", "rt1")}},
+}
+"""``--preset``: ``paper`` is the paper's model and batch (the defaults: hours per epoch on a
+CPU); ``cpu`` is the committed CPU run's size (docs/TRAINING-RUN.md: 3 layers, 128-d, batch
+8, random tiny backbones) for 300 steps, minutes on a laptop. A config file and ``--set``
+go on top."""
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] = (), preset: str | None = None) -> TrainConfig:
+    """A preset (optional), then a TOML file (optional), then ``key=value`` /
+    ``table.key=value`` overrides (TOML values; a bare word is a string)."""
+    if preset is not None and preset not in PRESETS:
+        raise ValueError(f"--preset {preset!r}: choose {' or '.join(PRESETS)}")
+    data: dict = json.loads(json.dumps(PRESETS.get(preset) or {}))  # a deep copy
     if path:
         try:
-            data = tomllib.loads(Path(path).read_text())
+            loaded = tomllib.loads(Path(path).read_text())
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        except OSError as exc:
+            raise ValueError(f"--config {path}: {exc.strerror}") from None
+        for key, value in loaded.items():
+            if isinstance(value, dict) and isinstance(data.get(key), dict):
+                data[key].update(value)
+            else:
+                data[key] = value
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"--set {item!r}: expected KEY=VALUE")
@@ -172,6 +194,20 @@ def lr_factor(step: int, total: int, warmup_fraction: float) -> float:
         return (step + 1) / warmup
     progress = (step - warmup) / max(1, total - warmup)
     return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+ETA_AFTER_STEPS = 5
+"""Steps measured (after the first) before the projected end is printed."""
+
+
+def projected_end(since: tuple[float, int], step: int, end: int) -> str:
+    """"… s/step over steps a–b; N steps left, projected end HH:MM (in M min)"."""
+    t0, first = since
+    per_step = (time.time() - t0) / max(step - first, 1)
+    left = (end - step) * per_step
+    finish = time.strftime("%H:%M", time.localtime(time.time() + left))
+    return (f"{per_step:.2f} s/step over steps {first + 1}–{step}; {end - step} steps left, projected end "
+            f"{finish} (in {left / 60:.1f} min, validation passes not counted)")
 
 
 class TrainingDiverged(ValueError):
@@ -517,7 +553,14 @@ class Trainer:
         end = self.total_steps if stop_after is None else min(self.total_steps, stop_after)
         if self.start_step >= end and self.rank == 0:
             self.log(f"nothing to do: step {self.start_step} of {self.total_steps} is done ({self.ckpt_path})")
+        if self.rank == 0 and end > self.start_step:
+            self.log(f"{end - self.start_step} steps to run ({self.start_step} done of {self.total_steps})")
+        eta_from = None  # (time, step) after the first step: its set-up costs are not the rate
         for step in range(self.start_step, end):
+            if step == self.start_step + 1:
+                eta_from = (time.time(), step)
+            elif eta_from and step == eta_from[1] + ETA_AFTER_STEPS and self.rank == 0:
+                self.log(projected_end(eta_from, step, end))
             loss = self.train_step(step)
             self.history.append((step, loss))
             done = step + 1
