@@ -277,6 +277,35 @@ def _lerp(a, b, t):
     return np.asarray(a) * (1 - t) + np.asarray(b) * t
 
 
+SKIRT_M = 20_000.0
+"""Half-side of the horizon skirt: ground (and water) around the square scene out to 20 km,
+so no rendered frame shows sky below the horizon past the scene's edge (haze turns it into
+the horizon colour long before its end: 99 % at 6 km). Nothing flies there: flights and
+starts stay inside the scene."""
+
+
+def _skirt(grid, colors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(V, F, colours) of a ring of ground from the grid's border out to ``SKIRT_M``: each
+    border vertex is pushed outwards (radially, in the square's metric) at its own height,
+    so the terrain's edge continues as a plateau to the horizon. Faces point up."""
+    n = grid.n
+    ring = ([(0, i) for i in range(n)] + [(i, n) for i in range(n)] + [(n, n - i) for i in range(n)]
+            + [(n - i, 0) for i in range(n)])  # (iy, ix) round the border, no repeats
+    iy, ix = np.array(ring).T
+    inner = np.stack([grid.X[iy, ix], grid.Y[iy, ix], grid.H[iy, ix]], 1)
+    k = SKIRT_M / (grid.size / 2)
+    outer = np.c_[inner[:, :2] * k, inner[:, 2]]
+    m = len(ring)
+    V = np.concatenate([inner, outer])
+    a, b = np.arange(m), (np.arange(m) + 1) % m
+    F = np.concatenate([np.stack([a, b, b + m], 1), np.stack([a, b + m, a + m], 1)])
+    tri = V[F]
+    up = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2]
+    F[up < 0] = F[up < 0][:, ::-1]
+    C = colors.reshape(grid.n + 1, grid.n + 1, 3)[iy, ix]
+    return V, F, np.concatenate([C, C * 0.95])
+
+
 class _Grid:
     """The terrain height field on a regular grid, with bilinear lookup for placing objects."""
 
@@ -514,8 +543,9 @@ def _natural(kind: str, seed: int, config: SceneConfig) -> Scene:
     mb = _MeshBuilder()
     V, F = grid.mesh()
     mb.add_indexed(V, F, color.reshape(-1, 3), GROUND)
-    if water is not None:  # one flat sheet over the whole scene: it collides like the ground
-        half = grid.size / 2
+    mb.add_indexed(*_skirt(grid, color.reshape(-1, 3)), GROUND)
+    if water is not None:  # one flat sheet over the whole scene and its skirt: it collides like the ground
+        half = SKIRT_M
         quad = np.array([[-half, -half, water], [half, -half, water], [half, half, water], [-half, half, water]])
         wcol = np.array(style.water)
         mb.add_indexed(quad, [[0, 1, 2], [0, 2, 3]], np.tile(wcol, (4, 1)), WATER)
@@ -599,7 +629,8 @@ def _city(seed: int, config: SceneConfig, style: CityStyle = CityStyle()) -> Sce
     rng = np.random.default_rng([scene_type_id("city"), seed])
     half = config.size_m / 2
     mb = _MeshBuilder()
-    quad = np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], float)
+    big = SKIRT_M  # the street level runs on to the horizon (no frame shows past the edge)
+    quad = np.array([[-big, -big, 0], [big, -big, 0], [big, big, 0], [-big, big, 0]], float)
     mb.add_indexed(quad, [[0, 1, 2], [0, 2, 3]], np.tile([0.26, 0.26, 0.28], (4, 1)), ROAD)
 
     def lines():

@@ -52,13 +52,14 @@ from poses import FPS
 from poses.io import write_tum
 from poses.path import interpolate, motions, relative_to_first
 from poses.quaternion import from_matrix, sign_continuous, to_matrix
-from sim.env import World, free_along, json_safe, load_world
+from sim.env import StartConfig, World, free_along, json_safe, load_world, sample_start
 from sim.paths import look_rotation
+from sim.planner import Intent, PlannerConfig, ReactivePlanner
 from sim.render import RENDER_VERSION, ShadingConfig, make_camera
 from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
 
-FLIGHT_TYPES = ("flyover", "orbit", "reveal", "pan", "follow_terrain", "fpv_dive")
-SYNTH_VERSION = "1"
+FLIGHT_TYPES = ("flyover", "orbit", "reveal", "pan", "follow_terrain", "street", "fpv_dive")
+SYNTH_VERSION = "2"
 """Bump when a flight's path or files change for the same spec (new item keys)."""
 PER_IMAGE = 5
 """15-fps frames per 3-fps image."""
@@ -87,6 +88,9 @@ class SynthConfig:
     tries: int = 40
     """Draws per flight before the flight type is given up for another."""
     jobs: int = 2
+    start: StartConfig = field(default_factory=StartConfig)
+    """Where flights start: the evaluation's own start distribution (``sim.env.sample_start``)."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     shading: ShadingConfig = field(default_factory=ShadingConfig)
     video_resolution: str = "720x1280"
@@ -106,6 +110,10 @@ class Flight:
     quats: np.ndarray
     fpv: bool
     params: dict
+    avoiding: np.ndarray | None = None
+    """(N,) bool: the reactive planner's manoeuvre was active at this step."""
+    events: list = field(default_factory=list)
+    """The manoeuvres the planner started (step, kind, offsets)."""
 
 
 # ---------------------------------------------------------------- camera paths
@@ -132,110 +140,166 @@ def _wobble(rng, t: np.ndarray, amplitude: float, freq=(0.05, 0.25)) -> np.ndarr
     return out
 
 
-def _surface(world: World, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Height of the highest surface below each (x, y): ground, water, roof or tree top."""
+SPEEDS_MPS = {"flyover": (6.0, 10.0), "orbit": (5.5, 9.0), "reveal": (5.0, 7.5), "pan": (5.5, 8.5),
+              "follow_terrain": (5.5, 8.5), "street": (6.0, 9.5), "fpv_dive": (12.0, 20.0)}
+"""Cruise speed of each flight type, m/s. Every flight is normalised to a mean of one unit
+per 15-fps frame; these speeds make one unit ≈ the simulator's metres per unit (0.5 m, i.e.
+7.5 m/s, non-FPV; 1.0 m, 15 m/s, FPV) within ±50 %, so a motion is flown at the speed
+relative to the scene it was seen at (issue 19: a 1-m/s pan was flown 8× too fast)."""
+
+
+def _ground(world: World, x: float, y: float) -> float:
+    """Height of the ground (terrain, road, water) below (x, y), under any tree, rock,
+    building or pole: what a low flight keeps its height above."""
+    from sim.scenes import GROUND, ROAD, WATER
+
     top = float(world.scene.vertices[:, 2].max()) + 10
-    origins = np.stack([x, y, np.full(len(x), top)], 1)
-    hits = world.renderer.cast(origins, np.broadcast_to(np.array([0, 0, -1.0]), origins.shape))
-    return np.where(hits.hit, top - hits.t, np.nan)
+    z = top
+    for _ in range(6):
+        hit = world.renderer.cast(np.array([[x, y, z]], np.float32), np.array([[0, 0, -1.0]], np.float32))
+        if not hit.hit[0]:
+            return z - top
+        z_hit = z - float(hit.t[0])
+        if world.scene.materials[hit.prim[0]] in (GROUND, ROAD, WATER):
+            return z_hit
+        z = z_hit - 0.05
+    return z_hit
 
 
-def _envelope(values: np.ndarray, sigma_frames: float) -> np.ndarray:
-    """A smooth curve that stays above ``values``: a running maximum over ±2σ, then a
-    Gaussian of σ (smoothing alone would cut through tree tops and roofs)."""
-    from scipy.ndimage import gaussian_filter1d, maximum_filter1d
-
-    peak = maximum_filter1d(values, size=int(4 * sigma_frames) + 1, mode="nearest")
-    return gaussian_filter1d(peak, sigma_frames, mode="nearest")
+def _hold(z_target: float, z: float, speed: float, limit_deg: float = 20.0) -> float:
+    """Climb angle that closes a height error in about 1.5 s."""
+    return float(np.clip(math.atan2(z_target - z, speed * 1.5), -math.radians(limit_deg), math.radians(limit_deg)))
 
 
-def plan_flight(kind: str, world: World, rng: np.random.Generator, seconds: float) -> Flight:
-    """A flight of this kind through the world (not yet checked for collisions)."""
+def _inwards(world: World, p: np.ndarray, heading: float, margin_m: float = 45.0) -> float:
+    """The heading, turned towards the scene's centre when the drone nears the edge (every
+    frame stays over the scene; the horizon skirt is scenery, not a place to fly)."""
+    half = world.scene.size_m / 2 - 10.0
+    excess = max(abs(p[0]), abs(p[1])) - (half - margin_m)
+    if excess <= 0:
+        return heading
+    home = math.atan2(-p[1], -p[0])
+    w = min(1.0, excess / margin_m)
+    return heading + w * ((home - heading + math.pi) % (2 * math.pi) - math.pi)
+
+
+def plan_flight(kind: str, world: World, rng: np.random.Generator, seconds: float,
+                start=None, planner: PlannerConfig = PlannerConfig()) -> Flight:
+    """A flight of this kind from a start of the evaluation's start distribution
+    (``sim.env.sample_start``: the same sampler as every evaluation start), planned by the
+    reactive planner (``sim.planner``): it turns, climbs or slows for whatever is in its
+    way and resumes its intention after. Not yet checked for collisions."""
     n = int(round(seconds * FPS))
     t = np.arange(n) / FPS
-    half = 0.35 * world.scene.size_m
-    x0, y0 = rng.uniform(-half, half, 2)
-    ground0 = float(_surface(world, np.array([x0]), np.array([y0]))[0])
-    if not np.isfinite(ground0):
-        ground0 = 0.0
-    yaw0 = rng.uniform(0, 2 * np.pi)
-    if kind in ("flyover", "follow_terrain", "fpv_dive"):  # fast flights head inwards: they stay over the scene
-        yaw0 = math.atan2(-y0, -x0) + rng.uniform(-1.0, 1.0)
-    fpv = False
-    p = {}
-    if kind == "flyover":
-        p = dict(speed=rng.uniform(4, 12), height=rng.uniform(15, 60), pitch=-rng.uniform(10, 35))
-        heading = yaw0 + _wobble(rng, t, 0.15)
-        step = p["speed"] / FPS
-        x = x0 + np.cumsum(step * np.cos(heading)) - step * np.cos(heading[0])
-        y = y0 + np.cumsum(step * np.sin(heading)) - step * np.sin(heading[0])
-        z = ground0 + p["height"] + _wobble(rng, t, 2.0)
-        yaw = heading + _wobble(rng, t, 0.1)
-        pitch = np.radians(p["pitch"]) + _wobble(rng, t, 0.05)
-        R = [_camera(_dir(a, b)) for a, b in zip(yaw, pitch)]
+    center0, quat0, _ = sample_start(world, rng, start or StartConfig())
+    forward = to_matrix(quat0)[:, 2]
+    yaw0 = math.atan2(forward[1], forward[0])
+    pitch0 = math.asin(float(np.clip(forward[2], -1, 1)))
+    z0 = float(center0[2])
+    ground0 = _ground(world, center0[0], center0[1])
+    lo, hi = SPEEDS_MPS[kind]
+    speed = float(rng.uniform(lo, hi))
+    p = {"speed": speed, "start_height": z0 - ground0, "start_pitch_deg": math.degrees(pitch0)}
+    fpv = kind == "fpv_dive"
+    wobble_h = _wobble(rng, t, 0.12)
+    wobble_z = _wobble(rng, t, 1.5)
+    pitch_wobble = _wobble(rng, t, 0.05)
+    yaw_wobble = _wobble(rng, t, 0.06)
+
+    def step_index(state):
+        return min(int(round(state.t * FPS)), n - 1)
+
+    if kind in ("flyover", "pan"):
+        rate = math.radians(rng.uniform(8, 25)) * float(rng.choice([-1, 1])) if kind == "pan" else 0.0
+        p["yaw_rate_deg_s"] = math.degrees(rate)
+
+        def intent(state):
+            i = step_index(state)
+            heading = yaw0 + wobble_h[i] + rate * state.t
+            return Intent(_inwards(world, state.position, heading), _hold(z0 + wobble_z[i], state.position[2], speed),
+                          speed)
     elif kind == "orbit":
-        p = dict(radius=rng.uniform(20, 70), speed=rng.uniform(3, 8), height=rng.uniform(10, 50),
-                 direction=float(rng.choice([-1, 1])))
-        angle = yaw0 + p["direction"] * p["speed"] / p["radius"] * t
-        radius = p["radius"] + _wobble(rng, t, 3.0)
-        x, y = x0 + radius * np.cos(angle), y0 + radius * np.sin(angle)
-        z = ground0 + p["height"] + _wobble(rng, t, 1.5)
-        target = np.array([x0, y0, ground0 + 2.0]) + np.stack([_wobble(rng, t, 1.0), _wobble(rng, t, 1.0),
-                                                               np.zeros(n)], 1)
-        R = [_camera(aim - np.array([a, b, c])) for aim, a, b, c in zip(target, x, y, z)]
+        radius = float(rng.uniform(25, 60))
+        direction_sign = float(rng.choice([-1, 1]))
+        target = center0 + forward * radius / max(math.cos(pitch0), 0.2)  # on the start's view ray
+        p.update(radius=radius, direction=direction_sign)
+
+        def intent(state):
+            i = step_index(state)
+            rel = state.position[:2] - target[:2]
+            r = float(np.linalg.norm(rel))
+            around = math.atan2(rel[1], rel[0]) + direction_sign * math.pi / 2
+            steer = direction_sign * float(np.clip((r - radius) / radius, -0.5, 0.5))  # back onto the circle
+            return Intent(around + steer, _hold(z0 + wobble_z[i], state.position[2], speed), speed)
     elif kind == "reveal":
-        p = dict(height=rng.uniform(3, 10), climb=rng.uniform(1.5, 4), speed=rng.uniform(1, 4))
-        s = t / max(seconds, 1e-6)
-        x = x0 + p["speed"] * t * math.cos(yaw0)
-        y = y0 + p["speed"] * t * math.sin(yaw0)
-        z = ground0 + p["height"] + p["climb"] * t
-        pitch = np.radians(-60 + 55 * (3 * s * s - 2 * s ** 3))
-        yaw = yaw0 + _wobble(rng, t, 0.08)
-        R = [_camera(_dir(a, b)) for a, b in zip(yaw, pitch)]
-    elif kind == "pan":
-        p = dict(height=rng.uniform(10, 50), drift=rng.uniform(0.5, 1.5), rate=np.radians(rng.uniform(8, 25)),
-                 sign=float(rng.choice([-1, 1])), pitch=-rng.uniform(5, 25))
-        drift_dir = rng.uniform(0, 2 * np.pi)
-        x = x0 + p["drift"] * t * math.cos(drift_dir)
-        y = y0 + p["drift"] * t * math.sin(drift_dir)
-        z = ground0 + p["height"] + _wobble(rng, t, 0.5)
-        yaw = yaw0 + p["sign"] * p["rate"] * t
-        R = [_camera(_dir(a, np.radians(p["pitch"]))) for a in yaw]
-    elif kind == "follow_terrain":
-        p = dict(speed=rng.uniform(6, 14), height=rng.uniform(8, 25), pitch=-rng.uniform(15, 35))
-        heading = yaw0 + _wobble(rng, t, 0.2)
-        step = p["speed"] / FPS
-        x = x0 + np.cumsum(step * np.cos(heading)) - step * np.cos(heading[0])
-        y = y0 + np.cumsum(step * np.sin(heading)) - step * np.sin(heading[0])
-        below = _surface(world, x, y)
-        below = np.where(np.isfinite(below), below, ground0)
-        z = _envelope(below, 1.0 * FPS) + p["height"]
-        slope = np.gradient(z) / step
-        pitch = np.radians(p["pitch"]) + 0.5 * np.arctan(slope)
-        R = [_camera(_dir(a, b)) for a, b in zip(heading, pitch)]
+        climb = math.radians(rng.uniform(8, 16))
+        p["climb_deg"] = math.degrees(climb)
+
+        def intent(state):
+            i = step_index(state)
+            return Intent(_inwards(world, state.position, yaw0 + wobble_h[i]), climb, speed)
+    elif kind in ("follow_terrain", "street"):
+        height = float(rng.uniform(4, 9) if kind == "follow_terrain" else rng.uniform(5, 12))
+        heading0 = yaw0
+        if kind == "street" and world.scene.kind == "city":  # along the street grid's axes
+            heading0 = round(yaw0 / (math.pi / 2)) * (math.pi / 2)
+        p.update(height=height, heading_deg=math.degrees(heading0))
+        wobble = wobble_h * (0.3 if kind == "street" else 1.0)
+
+        def intent(state):
+            i = step_index(state)
+            ground = _ground(world, state.position[0], state.position[1])
+            return Intent(_inwards(world, state.position, heading0 + wobble[i]),
+                          _hold(ground + height, state.position[2], speed, 25.0), speed)
     elif kind == "fpv_dive":
-        fpv = True
-        p = dict(speed=rng.uniform(12, 22), start=rng.uniform(40, 80), end=rng.uniform(4, 10),
-                 turn=np.radians(rng.uniform(10, 40)), dive=rng.uniform(0.4, 0.7))
-        turn_rate = p["turn"] * np.sin(2 * np.pi * rng.uniform(0.05, 0.15) * t + rng.uniform(0, 6.3))
-        heading = yaw0 + np.cumsum(turn_rate) / FPS
-        step = p["speed"] / FPS
-        x = x0 + np.cumsum(step * np.cos(heading)) - step * np.cos(heading[0])
-        y = y0 + np.cumsum(step * np.sin(heading)) - step * np.sin(heading[0])
-        s = np.clip(t / (p["dive"] * seconds), 0, 1)
-        height = p["end"] + (p["start"] - p["end"]) * 0.5 * (1 + np.cos(np.pi * s))
-        below = _surface(world, x, y)
-        below = np.where(np.isfinite(below), below, ground0)
-        z = _envelope(below, 0.7 * FPS) + height
-        climb = np.gradient(z) / step
-        pitch = np.arctan(climb) - np.radians(12)
-        roll = np.clip(turn_rate * p["speed"] / 9.81, -0.6, 0.6)  # bank into the turn
-        R = [_camera(_dir(a, b), r) for a, b, r in zip(heading, pitch, roll)]
+        end = float(rng.uniform(4, 8))
+        dive = float(rng.uniform(0.4, 0.7))
+        turn = math.radians(rng.uniform(10, 40))
+        turn_rate = turn * np.sin(2 * np.pi * rng.uniform(0.05, 0.15) * t + rng.uniform(0, 6.3))
+        heading_plan = yaw0 + np.cumsum(turn_rate) / FPS
+        p.update(end=end, dive=dive, turn=turn)
+
+        def intent(state):
+            i = step_index(state)
+            s_ = min(1.0, state.t / (dive * seconds))
+            ground = _ground(world, state.position[0], state.position[1])
+            height = end + (z0 - ground0 - end) * 0.5 * (1 + math.cos(math.pi * s_))
+            return Intent(_inwards(world, state.position, heading_plan[i]),
+                          _hold(ground + height, state.position[2], speed, 30.0), speed)
     else:
         raise ValueError(f"unknown flight type {kind!r}; one of {', '.join(FLIGHT_TYPES)}")
-    centers = np.stack([x, y, z], 1)
+    plan = ReactivePlanner(world.collider, planner).fly(center0, yaw0, speed, intent, n)
+    # the camera: looking where it flies (orbit: at its centre), at the start's pitch first
+    from scipy.ndimage import gaussian_filter1d
+
+    # the camera turns smoothly: the planner's rate-limited heading switches its turn rate
+    # at once, which a camera (and the Δω metric) should not copy
+    heading = gaussian_filter1d(np.unwrap(plan.headings), 3.0, mode="nearest")
+    blend = np.clip(t / 1.5, 0, 1)  # from the start's pitch to the type's over 1.5 s
+    if kind == "orbit":
+        aim = target[None] - plan.centers
+        R = [_camera(a) for a in aim]
+    else:
+        if kind == "reveal":
+            s_ = t / max(seconds, 1e-6)
+            pitch = pitch0 + (math.radians(-3) - pitch0) * (3 * s_ * s_ - 2 * s_ ** 3)
+        elif kind in ("follow_terrain", "street"):
+            low = math.radians(rng.uniform(-20, -8))
+            pitch = pitch0 + (low - pitch0) * blend + pitch_wobble
+        elif kind == "fpv_dive":
+            pitch = pitch0 + (plan.climbs - math.radians(12) - pitch0) * blend
+        else:
+            pitch = pitch0 + pitch_wobble
+        yaw = heading + yaw_wobble * blend
+        roll = np.zeros(n)
+        if kind == "fpv_dive":  # bank into the turn
+            rate = np.gradient(heading) * FPS
+            roll = gaussian_filter1d(np.clip(rate * plan.speeds / 9.81, -0.6, 0.6), 0.4 * FPS, mode="nearest")
+        R = [_camera(_dir(a, b), r) for a, b, r in zip(yaw, pitch, roll)]
     quats = from_matrix(np.array(R))
-    return Flight(kind, centers, sign_continuous(quats), fpv, {k: float(v) for k, v in p.items()})
+    flight = Flight(kind, plan.centers, sign_continuous(quats), fpv, {k: float(v) for k, v in p.items()})
+    flight.avoiding, flight.events = plan.avoiding, plan.events
+    return flight
 
 
 def flight_is_valid(world: World, flight: Flight, config: SynthConfig) -> str | None:
@@ -265,7 +329,7 @@ def draw_flight(world: World, rng: np.random.Generator, config: SynthConfig, pre
     order = [preferred] + [k for k in config.types if k != preferred]
     for kind in order:
         for _ in range(config.tries):
-            flight = plan_flight(kind, world, rng, config.seconds)
+            flight = plan_flight(kind, world, rng, config.seconds, config.start, config.planner)
             if flight_is_valid(world, flight, config) is None:
                 return flight
     raise RuntimeError(f"no valid flight in {world.scene.kind}-{world.scene.seed}")
@@ -391,15 +455,53 @@ def scene_flights(world: World, scene: SceneId, indices: list[int], config: Synt
         spec = {"synth": SYNTH_VERSION, "render": RENDER_VERSION, "scene": str(scene), "index": index,
                 "seed": config.seed, "seconds": config.seconds, "resolution": config.resolution,
                 "jpeg_quality": config.jpeg_quality, "clearance_m": config.clearance_m, "type": flight.kind,
-                "scene_config": asdict(config.scene), "shading": asdict(config.shading)}
+                "scene_config": asdict(config.scene), "shading": asdict(config.shading),
+                "start": asdict(config.start), "planner": asdict(config.planner)}
         yield index, flight, json_safe(spec)
 
 
-def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[dict]:
-    """Every flight of one scene (one joblib task)."""
+def flight_summary(world: World, flight: Flight, row: dict) -> dict:
+    """What ``synth_report.json`` says of one flight: its manoeuvres, its smallest clearance
+    (distance from every 15-fps centre to the scene mesh, python-fcl; between centres the
+    validity check's 1-m capsule already holds) and metres per normalised unit."""
+    steps = np.linalg.norm(np.diff(flight.centers, axis=0), axis=1)
+    clearance = min(world.collider.distance(c) for c in flight.centers)
+    target = 1.0 if flight.fpv else 0.5
+    avoiding = flight.avoiding if flight.avoiding is not None else np.zeros(len(flight.centers), bool)
+    return {"clip_id": row["clip_id"], "trajectory_id": row["trajectory_id"], "type": flight.kind, "fpv": flight.fpv,
+            "avoided": bool(avoiding.any()), "avoiding_fraction": float(avoiding.mean()),
+            "manoeuvres": flight.events, "min_clearance_m": float(clearance),
+            "metres_per_unit": float(steps.mean()), "metres_per_unit_target": target,
+            "unit_ratio": float(steps.mean() / target), "mean_speed_mps": float(steps.mean() * FPS),
+            "start_height_m": flight.params.get("start_height"), "start_pitch_deg": flight.params.get("start_pitch_deg")}
+
+
+def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[tuple[dict, dict]]:
+    """Every flight of one scene (one joblib task): (manifest row, report entry) each."""
     world = load_world(scene, config.scene, config.shading, config.clearance_m)
-    return [write_flight(world, flight, spec, Path(workdir), config)
-            for _, flight, spec in scene_flights(world, scene, indices, config)]
+    out = []
+    for _, flight, spec in scene_flights(world, scene, indices, config):
+        row = write_flight(world, flight, spec, Path(workdir), config)
+        out.append((row, flight_summary(world, flight, row)))
+    return out
+
+
+def synth_report(flights: list[dict]) -> dict:
+    """The summary of ``synth_report.json``: the share of flights with an avoidance
+    manoeuvre, the smallest clearance of any flight, and metres per unit against the
+    simulator's (share within ±50 %), overall and per flight type."""
+    def part(fs):
+        if not fs:
+            return {}
+        ratio = np.array([f["unit_ratio"] for f in fs])
+        return {"flights": len(fs), "avoidance_share": float(np.mean([f["avoided"] for f in fs])),
+                "min_clearance_m": float(min(f["min_clearance_m"] for f in fs)),
+                "median_min_clearance_m": float(np.median([f["min_clearance_m"] for f in fs])),
+                "unit_ratio_median": float(np.median(ratio)), "unit_ratio_range": [float(ratio.min()), float(ratio.max())],
+                "unit_within_50pct_share": float(np.mean((ratio >= 0.5) & (ratio <= 1.5)))}
+    types = sorted({f["type"] for f in flights})
+    return {"summary": {**part(flights), "by_type": {t: part([f for f in flights if f["type"] == t]) for t in types}},
+            "flights": flights}
 
 
 # ---------------------------------------------------------------- videos (``--via-pipeline``)
@@ -536,18 +638,25 @@ def synthesize(workdir: str | Path, config: SynthConfig | None = None, progress:
     plan = scene_plan(config)
     started = time.perf_counter()
     results = _per_scene(synth_scene, plan, config, workdir, ordered=False)
-    rows = []
+    rows, flights = [], []
     with tqdm(total=config.flights, desc="flights", disable=not progress) as bar:
         for chunk in results:
-            rows.extend(chunk)
+            rows.extend(r for r, _ in chunk)
+            flights.extend(f for _, f in chunk)
             bar.update(len(chunk))
     view = pa.Table.from_pylist(rows, schema=VIEW_SCHEMA)
     link = export_dataset(view, workdir, log=log)
+    flights.sort(key=lambda f: f["clip_id"])
+    report = synth_report(flights)
+    atomic_write_bytes(workdir / "synth_report.json", json.dumps(json_safe(report), indent=1).encode(), durable=False)
+    s = report["summary"]
     kinds: dict[str, int] = {}
     for r in rows:
         kind = r["preset"].partition(":")[2]
         kinds[kind] = kinds.get(kind, 0) + 1
     counts = ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
     log(f"synth: {len(rows)} flights ({counts}) over {len(plan)} training scenes "
-        f"in {time.perf_counter() - started:.1f} s")
+        f"in {time.perf_counter() - started:.1f} s; {100 * s['avoidance_share']:.0f} % with an avoidance manoeuvre, "
+        f"smallest clearance {s['min_clearance_m']:.2f} m, metres per unit {s['unit_ratio_median']:.2f}× the "
+        f"simulator's (median) → {workdir / 'synth_report.json'}")
     return link

@@ -51,6 +51,17 @@ def test_pipeline_synth_writes_a_final_manifest_that_integrates_back(tmp_path):
             image = cv2.imread(str(dataset / rel))
             assert image.shape == (168, 294, 3)
         assert rows["image_index"].to_pylist()[::5] == list(range(9))
+    # synth_report.json: each flight's manoeuvres, its smallest clearance, its metres per unit
+    import json
+
+    report = json.loads((work / "synth_report.json").read_text())
+    assert len(report["flights"]) == 4 and {f["trajectory_id"] for f in report["flights"]} == \
+        {t["trajectory_id"] for t in trajectories}
+    assert all(f["min_clearance_m"] >= 1.0 - 1e-3 for f in report["flights"])  # none touches anything
+    assert all(0.5 <= f["unit_ratio"] <= 1.5 for f in report["flights"])
+    summary = report["summary"]
+    assert 0.0 <= summary["avoidance_share"] <= 1.0 and summary["unit_within_50pct_share"] == 1.0
+    assert summary["min_clearance_m"] == min(f["min_clearance_m"] for f in report["flights"])
     version = (dataset / "VERSION").read_text()
     assert main(["synth", "--flights", "4", "--workdir", str(work), "--seconds", "3", "--per-scene", "2",
                  "--scene-size", "160", "--jobs", "1", "--no-progress"]) == 0

@@ -1,0 +1,109 @@
+"""Flights that avoid (issue 19): the reactive planner (sim/planner.py) and the synthetic
+flights it plans (sim/synth.py), and the horizon skirt (no frame shows past the edge)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from poses.quaternion import to_matrix
+from sim.collision import SweptSphereCollider
+from sim.env import World, load_world
+from sim.planner import Intent, ReactivePlanner
+from sim.render import SceneRenderer, make_camera
+from sim.scenes import BUILDING, GROUND, Scene, SceneConfig, SceneId
+from sim.synth import FLIGHT_TYPES, SynthConfig, draw_flight, flight_is_valid, flight_summary
+
+SMALL = SceneConfig(size_m=240.0)
+
+
+def wall_world(x0=30.0, half_width=25.0, height=150.0) -> World:
+    """Flat ground and a tall wall across the +x direction at x0..x0+2 (|y| ≤ half_width)."""
+    ground = np.array([[-500, -500, 0], [500, -500, 0], [500, 500, 0], [-500, 500, 0]], float)
+    gf = np.array([[0, 1, 2], [0, 2, 3]])
+    x1 = x0 + 2.0
+    box = np.array([[x, y, z] for z in (-1.0, height) for y in (-half_width, half_width) for x in (x0, x1)])
+    bf = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+                   [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]]) + 4
+    V = np.concatenate([ground, box]).astype(np.float32)
+    F = np.concatenate([gf, bf]).astype(np.int32)
+    mats = np.r_[np.full(2, GROUND), np.full(12, BUILDING)].astype(np.uint8)
+    scene = Scene("wall", 0, V, F, np.full((len(V), 3), 0.6, np.float32), mats, 1000.0)
+    return World(scene, SceneRenderer(scene), SweptSphereCollider(V, F, 1.0))
+
+
+def test_a_reactive_flight_turns_away_from_a_wall_across_its_path_and_never_touches_it():
+    world = wall_world()
+    start, speed = np.array([0.0, 0.0, 10.0]), 8.0
+    assert world.collider.segment_hits(start, start + [80.0, 0, 0])  # flown blind, it would hit the wall
+
+    def straight_on(state):  # the intention: +x at 8 m/s, 10 m up
+        return Intent(0.0, float(np.clip(math.atan2(10.0 - state.position[2], speed * 1.5), -0.3, 0.3)), speed)
+
+    plan = ReactivePlanner(world.collider).fly(start, 0.0, speed, straight_on, 150)
+    c = plan.centers
+    for a, b in zip(c[:-1], c[1:]):  # never closer than the synthetic set's 1-m clearance
+        assert not world.collider.segment_hits(a, b, 1.0)
+    assert min(world.collider.distance(p) for p in c) > 1.0
+    # it turned (not only climbed): a turn event, a heading ≥ 20° off, before it came within 10 m
+    turns = [e for e in plan.events if "turn" in e["kind"]]
+    assert turns and abs(turns[0]["turn_deg"]) >= 14.9
+    first = turns[0]["step"]
+    assert c[first, 0] < 30.0 - 10.0
+    assert np.abs(np.degrees(plan.headings)).max() >= 20
+    assert c[:, 2].max() < 60  # the wall is 150 m tall: it went round, not over
+    # it went past the wall's end and then resumed its intention (heading back near +x)
+    beyond = c[:, 0] > 33.0
+    assert beyond.any() and np.all(np.abs(c[beyond, 1]) > 25.0)
+    assert abs(math.degrees(plan.headings[-1])) < 15
+    assert plan.avoiding.any() and not plan.avoiding[:3].any()
+
+
+def test_every_flight_type_keeps_its_clearance_and_flies_at_the_simulators_scale():
+    config = SynthConfig(seconds=4.0, scene=SMALL, tries=60)
+    summaries = []
+    for scene in (SceneId("forest", 5), SceneId("city", 10)):
+        world = load_world(scene, SMALL, config.shading, config.clearance_m)
+        for kind in FLIGHT_TYPES:
+            rng = np.random.default_rng([2, FLIGHT_TYPES.index(kind)])
+            flight = draw_flight(world, rng, SynthConfig(seconds=4.0, scene=SMALL, types=(kind,), tries=60), kind)
+            assert flight.kind == kind and flight_is_valid(world, flight, config) is None
+            s = flight_summary(world, flight, {"clip_id": f"{scene}/{kind}", "trajectory_id": "x"})
+            assert s["min_clearance_m"] >= config.clearance_m - 1e-3, s  # no flight touches anything
+            assert 0.5 <= s["unit_ratio"] <= 1.5, s  # 1 unit ≈ 0.5 m (FPV 1.0 m) within ±50 %
+            summaries.append(s)
+    assert any(s["avoided"] for s in summaries)  # the planner had something to avoid
+
+
+def below_horizon_misses(renderer, center, R, camera, margin_deg=0.5) -> int:
+    """Pixels whose ray points more than ``margin_deg`` below the horizon and hits nothing."""
+    rays = renderer.camera_rays(camera)
+    dirs = rays[:, 0:1] * R[:, 0] + rays[:, 1:2] * R[:, 1] + rays[:, 2:3] * R[:, 2]
+    hits = renderer.cast(np.asarray(center, np.float32), dirs.astype(np.float32))
+    below = dirs[:, 2] / np.linalg.norm(dirs, axis=1) < -math.sin(math.radians(margin_deg))
+    return int((below & ~hits.hit).sum())
+
+
+@pytest.mark.parametrize("kind", ["mountain", "coast", "city"])
+def test_no_frame_shows_past_the_scene_edge(kind):
+    from sim.env import pose_from_angles
+
+    world = load_world(SceneId(kind, 3), SMALL)
+    camera = make_camera("48x80")
+    half = SMALL.size_m / 2
+    # the worst views: at the edge, high up, looking out across it, level to 20° down
+    for yaw in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        xy = 0.85 * half * np.array([math.cos(yaw), math.sin(yaw)])
+        ground = float(world.renderer.cast(np.array([[*xy, 500.0]], np.float32),
+                                           np.array([[0, 0, -1.0]], np.float32)).t[0])
+        for height, pitch in ((60.0, 0.0), (60.0, -10.0), (25.0, -20.0)):
+            center, quat = pose_from_angles([*xy, 500.0 - ground + height], yaw, math.radians(pitch))
+            assert below_horizon_misses(world.renderer, center, to_matrix(quat), camera) == 0, (yaw, height, pitch)
+    # and every image frame of synthetic flights through it
+    config = SynthConfig(seconds=4.0, scene=SMALL, tries=60)
+    for k, flight_type in enumerate(("flyover", "reveal", "fpv_dive")):
+        flight = draw_flight(world, np.random.default_rng([7, k]), config, flight_type)
+        cam = make_camera("48x80", flight.fpv)
+        for i in range(0, len(flight.centers), 5):
+            assert below_horizon_misses(world.renderer, flight.centers[i], to_matrix(flight.quats[i]), cam) == 0
