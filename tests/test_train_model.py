@@ -236,3 +236,26 @@ def test_rt1_sees_six_frames_of_images_only():
         b2 = {**b, key: b[key].clone()}
         b2[key][0, frame] += 1.0
         assert ((model(b2)["pred"] - base).abs().max() > 1e-5) == changes, (key, frame)
+
+
+def test_a_run_from_before_residual_motion_resumes_only_as_direct(tmp_path):
+    """A checkpoint whose config has no residual_motion trained direct predictions: resuming
+    it under today's default is refused, naming the field; with the --set it resumes."""
+    import json
+
+    from train.trainer import Trainer, load_config
+
+    dataset = train.testing.make_tiny_manifest(tmp_path / "work", videos=2, per_video=1, frames=(40, 30))
+    sets = ["backbones=tiny", "batch_size=2", "grad_accum=1", "max_steps=2", "progress=false",
+            "data.val_fraction=0.0", "dvgformer.hidden_size=32", "dvgformer.n_layer=1", "dvgformer.n_head=2",
+            "dvgformer.dropout=0.0", "dvgformer.residual_motion=false"]
+    run = tmp_path / "run"
+    Trainer(dataset, run, load_config(None, sets), log=lambda *a: None).run(stop_after=1)  # "killed" after step 1
+    marker = run / "checkpoint" / "checkpoint.json"
+    meta = json.loads(marker.read_text())
+    for config in (meta["train_config"]["dvgformer"], meta["model_config"]):  # as written before the fields
+        del config["residual_motion"], config["release_layout"]
+    marker.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"config \(dvgformer\.residual_motion: checkpoint False, now True\)"):
+        Trainer(dataset, run, load_config(None, sets[:-1]), resume=True, log=lambda *a: None).run()
+    assert Trainer(dataset, run, load_config(None, sets), resume=True, log=lambda *a: None).run()["steps"] == 2
