@@ -110,6 +110,10 @@ class SceneConfig:
     """Terrain grid spacing, metres (480 m / 2 m: 115k terrain triangles)."""
     density: float = 1.0
     """Multiplier on trees, rocks, poles per hectare (tests use tiny scenes, not fewer trees)."""
+    skirt: bool = True
+    """Ground (and water) around the square out to ``SKIRT_M``: no frame shows past the
+    scene's edge. False: the square ends at its edge, as before issue 19 (the SfM stress
+    clips keep that: their thresholds were calibrated on those renders)."""
 
 
 @dataclass
@@ -543,9 +547,10 @@ def _natural(kind: str, seed: int, config: SceneConfig) -> Scene:
     mb = _MeshBuilder()
     V, F = grid.mesh()
     mb.add_indexed(V, F, color.reshape(-1, 3), GROUND)
-    mb.add_indexed(*_skirt(grid, color.reshape(-1, 3)), GROUND)
+    if config.skirt:
+        mb.add_indexed(*_skirt(grid, color.reshape(-1, 3)), GROUND)
     if water is not None:  # one flat sheet over the whole scene and its skirt: it collides like the ground
-        half = SKIRT_M
+        half = SKIRT_M if config.skirt else grid.size / 2
         quad = np.array([[-half, -half, water], [half, -half, water], [half, half, water], [-half, half, water]])
         wcol = np.array(style.water)
         mb.add_indexed(quad, [[0, 1, 2], [0, 2, 3]], np.tile(wcol, (4, 1)), WATER)
@@ -629,7 +634,7 @@ def _city(seed: int, config: SceneConfig, style: CityStyle = CityStyle()) -> Sce
     rng = np.random.default_rng([scene_type_id("city"), seed])
     half = config.size_m / 2
     mb = _MeshBuilder()
-    big = SKIRT_M  # the street level runs on to the horizon (no frame shows past the edge)
+    big = SKIRT_M if config.skirt else half  # the street level runs on to the horizon
     quad = np.array([[-big, -big, 0], [big, -big, 0], [big, big, 0], [-big, big, 0]], float)
     mb.add_indexed(quad, [[0, 1, 2], [0, 2, 3]], np.tile([0.26, 0.26, 0.28], (4, 1)), ROAD)
 

@@ -60,7 +60,7 @@ from poses.io import trajectory_schema, write_tum
 from poses.quaternion import colmap_from_camera, from_matrix, sign_continuous
 from sim.paths import look_rotation
 from sim.render import RENDER_VERSION, SceneRenderer, hfov_deg
-from sim.scenes import WATER, make_scene
+from sim.scenes import WATER, SceneConfig, make_scene
 from sim.world import Camera
 
 STRESS_VERSION = "1"
@@ -405,7 +405,7 @@ def render_stress_clip(kind: str, out_dir: str | Path, *, seconds: float = 5.0, 
             return load_stress_clip(truth_path)
 
     m = STRESS[kind]
-    scene = make_scene(m.scene, seed)
+    scene = make_scene(m.scene, seed, SceneConfig(skirt=False))  # the renders the thresholds were calibrated on
     camera = Camera(width=w, height=h, hfov_deg=hfov_deg(m.fpv))
     renderer = SceneRenderer(scene, camera)
     n = int(round(seconds * fps))
