@@ -154,6 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     reference_commands.add_parsers(sub)
     from app import release
     release.add_parsers(sub)
+    from app import view
+    view.add_parsers(sub)
     return parser
 
 
