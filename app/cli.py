@@ -270,7 +270,8 @@ def _print_holder(workdir: Path, explicit: bool) -> dict | None:
     if explicit:
         print("    the counts below are for the sources/config given here, not that run's")
         return None
-    print("    what its committed manifest parts say so far (items in flight are not counted yet):")
+    print("    what its committed manifest parts say so far (items in flight are not counted yet):" if alive is not False
+          else "    what its committed manifest parts hold (a kill loses only the items it had in flight):")
     return running
 
 
