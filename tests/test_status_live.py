@@ -82,3 +82,26 @@ def test_status_during_a_run_shows_its_sources_and_committed_counts(tmp_path, lo
     after = status(workdir)  # the run is over: its lock is gone, last-run.json names its sources
     assert "locked" not in after
     assert "shot-split       items: 3 done, 3 cached, 0 to do" in after
+
+
+def test_status_beside_a_killed_runs_lock_says_so_and_counts_what_it_committed(tmp_path, local_videos):
+    sources = local_videos(2)
+    (tmp_path / "cfg.toml").write_text(f"sources = {sources!r}\nworkers = 1\npart_items = 1\n".replace("'", '"'))
+    workdir = tmp_path / "w"
+    run = subprocess.Popen([sys.executable, "-m", "app.cli", "run", "--until", "shot-split", "--no-progress",
+                            "--workdir", str(workdir), "--config", str(tmp_path / "cfg.toml")], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           env={**os.environ, "PYTHONPATH": str(ROOT)})
+    parts = workdir / "manifests" / "shot-split"
+    deadline = time.monotonic() + 120
+    while run.poll() is None and time.monotonic() < deadline and not (parts.exists() and any(parts.glob("_*.commit"))):
+        time.sleep(0.02)
+    run.kill()  # the lock stays behind, naming a dead pid
+    run.wait()
+    committed = len(list(parts.glob("_*.commit")))
+    assert committed >= 1 and (workdir / "run.lock").exists()
+
+    out = status(workdir)
+    assert f"locked by pid {run.pid} on " in out and "(not running: a killed run's lock" in out
+    assert f"sources (2): {sources[0]}, {sources[1]}" in out
+    assert f"shot-split       items: {committed} done, {committed} cached, {2 - committed} to do |" in out, out
