@@ -24,7 +24,8 @@ from tests.conftest import AnnotateServer
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     """straight (the anchor: the first policy, none is learned) against orbit and
-    straight:1.5, one scene × 2 starts, 1 s: 4 trials, the anchor's two videos in two each."""
+    straight:1.5 (and the constant row every report has), one scene × 2 starts, 1 s: the
+    anchor's video of each start is a side of two trials or more."""
     from app.cli import main
 
     out = tmp_path_factory.mktemp("blind") / "report"
@@ -98,7 +99,7 @@ def test_nothing_fetchable_before_the_study_is_closed_depends_on_the_sides(repor
                 assert post_judgement(a, item["id"], "tie")[0] == 200
         status, _, body = fetch(a, "GET", "/api/tally")
         assert status == 200
-        assert sum(p["judgements"] for p in json.loads(body)["pairs"]) == 4
+        assert sum(p["judgements"] for p in json.loads(body)["pairs"]) == after["/api/queue"][1]["total"] >= 4
     finally:
         a.close()
         b.close()
@@ -137,7 +138,7 @@ def test_a_video_shown_in_two_trials_shares_no_validator(report, tmp_path):
                 assert status == 200 and headers["content-type"] == "video/mp4"
                 served.setdefault(hashlib.sha256(body).hexdigest(), []).append((item["id"], side, headers))
         shared = [s for s in served.values() if len({tid for tid, _, _ in s}) > 1]
-        assert len(shared) == 2  # the anchor's video at each start, in two trials each
+        assert len(shared) == 2  # the anchor's video at each start, in two trials or more
         for shows in shared:
             for name in ("etag", "last-modified"):
                 values = [h.get(name) for _, _, h in shows if h.get(name) is not None]
