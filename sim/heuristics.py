@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dataset.schema import MOTION_COLUMNS
 from sim.policy import MOTIONS_PER_FRAME
 
 
@@ -50,12 +51,12 @@ class OrbitPolicy:
         return action
 
 
-MOTION_COLUMNS = ("vx", "vy", "vz", "wx", "wy", "wz")
-
-SYNTH_MEAN_MOTION = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
-"""The mean local motion (``vx vy vz wx wy wz``, normalised units) of a ``pipeline synth
---flights 200 --seed 0`` set: what ``constant`` flies when neither a learned policy's
-checkpoint nor a dataset's ``stats.json`` says otherwise (docs/SIMULATOR.md)."""
+SYNTH_MEAN_MOTION = (-0.0363, -0.2096, 0.7912, -0.0004, 0.0010, 0.0004)
+"""The mean local motion (``vx vy vz wx wy wz``, normalised units) of ``pipeline synth
+--flights 200 --seed 0`` (reactive flights, 2026-12-17): what ``constant`` flies when
+neither a learned policy's checkpoint nor a dataset's ``stats.json`` says otherwise. It
+climbs atan(0.21 / 0.79) ≈ 15° above the optical axis: training cameras look down while
+they fly level (docs/SIMULATOR.md)."""
 
 
 @dataclass
