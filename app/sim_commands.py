@@ -4,7 +4,7 @@
     pipeline synth --via-pipeline --flights N --workdir W [--video-size 720x1280] [--video-fps 30]
     pipeline evaluate --policy straight --policy orbit [--scenes 11] [--starts 3]
                       [--seconds 10] [--out DIR] [--jobs 2] [--video] [--fpv]
-                      [--executor dask [--scheduler ADDR]]
+                      [--executor dask [--scheduler ADDR]] [--batch N]
 
 ``--policy`` takes ``name[:arg]`` from ``sim.evaluate.POLICIES`` (``straight``, ``orbit``;
 and the learned ``dvgformer:CKPT`` / ``rt1:CKPT``, registered here).
@@ -92,6 +92,10 @@ def add_parsers(sub) -> None:
     e.add_argument("--out", default="runs/evaluate", help="report folder (default runs/evaluate)")
     e.add_argument("--jobs", type=int, default=2,
                    help="worker processes (default 2; with --executor dask and no --scheduler: LocalCluster workers)")
+    e.add_argument("--batch", type=int, default=1, metavar="N",
+                   help="a learned policy flies N episodes at once per worker: one decoder call per token and one "
+                        "backbone call per frame for all of them, the same episodes as one at a time (default 1; "
+                        "local executor)")
     e.add_argument("--executor", choices=["local", "dask"], default="local",
                    help="local: joblib processes on this machine (default); dask: dask.distributed tasks, "
                         "on --scheduler's cluster or a LocalCluster on 127.0.0.1")
@@ -132,6 +136,7 @@ class EvaluateArgs(SimArgs):
     scenes: int = bounded(11, ge=1, le=100_000)
     starts: int = bounded(3, ge=1, le=10_000)
     samples: int = bounded(1, ge=1, le=4096)
+    batch: int = bounded(1, ge=1, le=4096)
 
 
 def _check_resolution(text: str, flag: str, minimum: int = 16) -> tuple[int, int]:
@@ -228,7 +233,8 @@ def cmd_evaluate(args) -> int:
 
     specs = [p.strip() for item in args.policy for p in item.split(",") if p.strip()]
     check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
-                                   "jobs": args.jobs, "samples": args.samples, "scene_size": args.scene_size})
+                                   "jobs": args.jobs, "samples": args.samples, "scene_size": args.scene_size,
+                                   "batch": args.batch})
     _check_resolution(args.resolution, "--resolution")
     _check_policies(specs)
     kinds = tuple(k.strip() for k in args.kinds.split(",")) if args.kinds else SCENE_TYPES
@@ -240,6 +246,9 @@ def cmd_evaluate(args) -> int:
     if args.scheduler and args.executor != "dask":
         print("pipeline evaluate: --scheduler needs --executor dask", file=sys.stderr)
         return 2
+    if args.batch > 1 and args.executor == "dask":
+        print("pipeline evaluate: --batch runs on the local executor (not --executor dask)", file=sys.stderr)
+        return 2
     if args.backend == "blender":
         from sim.blender import blender_status
 
@@ -248,7 +257,8 @@ def cmd_evaluate(args) -> int:
             print(f"pipeline evaluate: {status}", file=sys.stderr)
             return 2
     config = EvalConfig(scenes=args.scenes, starts=args.starts, seconds=args.seconds, kinds=kinds, fpv=args.fpv,
-                        resolution=args.resolution, jobs=args.jobs, plots=not args.no_plots, video=args.video,
+                        resolution=args.resolution, jobs=args.jobs, batch=args.batch, plots=not args.no_plots,
+                        video=args.video,
                         backend=args.backend, blender_samples=args.samples, scene=_scene_config(args.scene_size),
                         start_set=args.start_set, constant=not args.no_constant, constant_stats=args.constant_stats)
     command = "pipeline " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["evaluate"] else None

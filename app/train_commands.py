@@ -67,7 +67,10 @@ def _describe(config, prefix: str = "") -> list[str]:
 
 
 def cmd_train(args) -> int:
+    from pipeline.threads import use_thread_budget
     from train.trainer import Trainer, load_config
+
+    use_thread_budget()  # training and the features pass: this process's cores (LOCAL_WORLD_SIZE under torchrun)
 
     overrides = list(args.set) + ([f"model={args.model}"] if args.model else [])
     config = load_config(args.config, overrides, preset=args.preset)

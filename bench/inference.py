@@ -64,12 +64,17 @@ def full_size_backbones(pretrained: bool):
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: the thread budget, pipeline.threads; 0: torch's default)")
     parser.add_argument("--full-reference", action="store_true", help="also time the whole path without the cache")
     parser.add_argument("--pretrained", action="store_true", help="time the real backbone weights (HF cache)")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "inference.json"))
     args = parser.parse_args()
-    if args.threads:
+    if args.threads is None:
+        from pipeline.threads import use_thread_budget
+
+        use_thread_budget()
+    elif args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     config = DVGFormerConfig(dropout=0.0)

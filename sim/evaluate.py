@@ -49,6 +49,7 @@ from typing import Callable
 import numpy as np
 
 from poses import FPS
+from pipeline.threads import policy_threads, set_threads, thread_budget
 from poses.path import motions
 from sim.env import DroneEnv, EnvConfig, StartConfig, json_safe, load_world
 from sim.heuristics import SYNTH_MEAN_MOTION, ConstantPolicy, OrbitPolicy, StraightPolicy, mean_motion_of
@@ -228,6 +229,9 @@ class EvalConfig:
     resolution: str = "225x400"
     jobs: int = 2
     """Worker processes (joblib); 1 runs in this process."""
+    batch: int = 1
+    """Episodes a learned policy flies at once (``sim.vector``: one decoder call per token
+    and one backbone call per frame for all of them); 1: one at a time."""
     plots: bool = True
     """A top-down + 3D plot per start (every policy's episode from it)."""
     video: bool = False
@@ -284,6 +288,14 @@ def run_episode(env: DroneEnv, policy: Policy, scene, start: int, pose=None) -> 
             invalid_action = f"non-finite action at step {len(env.trajectory()[0]) - 1}"
             break
         obs, _, terminated, truncated, info = env.step(action)
+    return episode_record(env, start, invalid_action, time.perf_counter() - started,
+                          time.process_time() - cpu_started, policy_s)
+
+
+def episode_record(env: DroneEnv, start: int, invalid_action: str | None, episode_s: float, episode_cpu_s: float,
+                   policy_s: float) -> dict:
+    """The record of the episode ``env`` has just flown (``run_episode``; the batched loop
+    of ``sim.vector`` builds the same one)."""
     centers, quats = env.trajectory()
     collision = env.collision
     steps = len(centers) - 1
@@ -299,8 +311,7 @@ def run_episode(env: DroneEnv, policy: Policy, scene, start: int, pose=None) -> 
             "collided": collision is not None or invalid_action is not None, "invalid_action": invalid_action,
             "collision_step": collision["step"] if collision else None,
             "flight_time_s": flown / FPS, "distance_m": distance, "dv": dv, "dw": dw,
-            "steps": steps, "episode_s": time.perf_counter() - started,
-            "episode_cpu_s": time.process_time() - cpu_started, "policy_s": policy_s,
+            "steps": steps, "episode_s": episode_s, "episode_cpu_s": episode_cpu_s, "policy_s": policy_s,
             "start_center": centers[0].tolist(), "start_quat": quats[0].tolist(),
             "path": {"centers": centers, "quats": quats, "contact": collision["center"] if collision else None}}
 
@@ -330,23 +341,36 @@ def run_start(policies: list[tuple[str, PolicyFactory, str | None]], scene: Scen
     world = load_world(scene, env.config.scene, env.config.shading, env.config.radius_m)
     world, pose, placed = episode_start(world, scene, start, env.config.fpv, config.start_set, env.config.start)
     scene_load_s = time.perf_counter() - t
+    set_threads(policy_threads(thread_budget(config.jobs)))  # policy work on one thread (pipeline.threads)
     records = []
     for label, factory, arg in policies:
         record = run_episode(env, _policy(label, factory, arg), world, start, pose=pose)
-        record["policy"] = label
-        record["scene_load_s"] = scene_load_s
-        record["start_set"] = config.start_set
-        if placed:
-            record.update(placed)
-        if out_dir and config.video:
-            path = Path(out_dir) / "episodes" / str(scene) / f"start{start}-{_safe(label)}.mp4"
-            write_video(env, record["path"], path)
-            record["video"] = str(path.relative_to(out_dir))
-        records.append(record)
+        records.append(finish_record(record, label, env, scene, start, config, out_dir, scene_load_s, placed))
     env.close()
+    return finish_start(env.world, records, scene, start, config, out_dir)
+
+
+def finish_record(record: dict, label: str, env: DroneEnv, scene, start: int, config: EvalConfig,
+                  out_dir: str | None, scene_load_s: float, placed: dict | None) -> dict:
+    """An episode's record with its policy label, start set and video (``run_start``, and
+    the batched ``sim.vector.run_starts_batched``)."""
+    record["policy"] = label
+    record["scene_load_s"] = scene_load_s
+    record["start_set"] = config.start_set
+    if placed:
+        record.update(placed)
+    if out_dir and config.video:
+        path = Path(out_dir) / "episodes" / str(scene) / f"start{start}-{_safe(label)}.mp4"
+        write_video(env, record["path"], path)
+        record["video"] = str(path.relative_to(out_dir))
+    return record
+
+
+def finish_start(world, records: list[dict], scene, start: int, config: EvalConfig, out_dir: str | None) -> list[dict]:
+    """One start's records with their plot, paths rounded for the report."""
     if out_dir and config.plots:
         path = Path(out_dir) / "episodes" / str(scene) / f"start{start}.png"
-        plot_start(env.world, records, path, title=f"{scene} start {start}")
+        plot_start(world, records, path, title=f"{scene} start {start}")
         for r in records:
             r["plot"] = str(path.relative_to(out_dir))
     for r in records:
@@ -651,17 +675,24 @@ def evaluate(policy_specs: list[str], config: EvalConfig | None = None, out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
     episodes = config.episodes()
     started = time.perf_counter()
-    tasks = (delayed(run_start)(policies, sid, k, config, str(out_dir) if out_dir else None) for sid, k in episodes)
+    run, units = run_start, episodes  # a task: one start (sid, k), every policy
+    if config.batch > 1:  # a task: `batch` starts at once (sim.vector)
+        if executor == "dask":
+            raise ValueError("batched episodes (batch > 1) run on the local executor only")
+        from sim.vector import batches, run_starts_batched
+
+        run, units = run_starts_batched, batches(episodes, config.batch)
+    tasks = (delayed(run)(policies, *unit, config, str(out_dir) if out_dir else None) for unit in units)
     cluster_info: dict = {}
     if executor == "dask":
         results = dask_run_starts(policies, episodes, config, str(out_dir) if out_dir else None, scheduler,
                                   cluster_info)
     elif config.jobs == 1:
-        results = (run_start(policies, sid, k, config, str(out_dir) if out_dir else None) for sid, k in episodes)
+        results = (run(policies, *unit, config, str(out_dir) if out_dir else None) for unit in units)
     else:
         results = Parallel(n_jobs=config.jobs, return_as="generator_unordered")(tasks)
     records = []
-    for chunk in tqdm(results, total=len(episodes), desc="starts", disable=not progress):
+    for chunk in tqdm(results, total=len(units), desc="starts", disable=not progress):
         records.extend(chunk)
     order = {label: i for i, (label, *_) in enumerate(policies)}
     records.sort(key=lambda r: (order[r["policy"]], r["scene"], r["start"]))

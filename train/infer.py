@@ -75,6 +75,13 @@ def _buffer_layer():
             if self.is_initialized and self._k is not None:
                 self.length = self.keys.shape[-2]
 
+        def batch_select_indices(self, indices: torch.Tensor) -> None:
+            """Keep only these rows of the batch (episodes that ended leave it): the buffer
+            is copied down to them, so later updates stay in place."""
+            if self.is_initialized and self._k is not None:
+                self._k, self._v = self._k[indices], self._v[indices]
+                self.keys, self.values = self._k[..., :self.length, :], self._v[..., :self.length, :]
+
     return BufferLayer
 
 
@@ -160,6 +167,19 @@ class DVGFormerDecoder:
         self.frames[-1]["motion"] = out
         return out
 
+    def keep(self, rows: torch.Tensor) -> None:
+        """Keep only these rows (B') of the batch: every other path's state — its frames,
+        noise, drone type, pending token, KV-cache rows — is dropped. The kept rows go on
+        exactly as they would have (each row's computation never reads another's)."""
+        self.noise, self.fpv = self.noise[rows], self.fpv[rows]
+        self.frames = [{k: v[rows] for k, v in f.items()} for f in self.frames]
+        if self.pending is not None:
+            self.pending = self.pending[rows]
+        if self.tokens is not None:
+            self.tokens = self.tokens[rows]
+        if self.cache is not None:
+            self.cache.batch_select_indices(rows)
+
 
 class RT1Decoder:
     """The baseline's state: the last 6 frames' features (no cache: the context slides)."""
@@ -177,6 +197,11 @@ class RT1Decoder:
         z = torch.stack([torch.zeros_like(depth)] * pad + [f[1] for f in self.frames], 1)
         valid = torch.arange(H, device=dino.device)[None].expand(len(dino), -1) >= pad
         return self.model.predict(d, z, valid)
+
+    def keep(self, rows: torch.Tensor) -> None:
+        """Keep only these rows of the batch (``DVGFormerDecoder.keep``)."""
+        self.frames = [(d[rows], z[rows]) for d, z in self.frames]
+        self.batch = len(rows)
 
 
 def fpv_code(model, fpv: bool | None) -> int:
@@ -271,12 +296,38 @@ class LearnedPolicy:
                              f"this extractor is {extractor.revision}")
         return cls(model, norm, extractor, seed)
 
+    def episode_noise(self, episode: int) -> torch.Tensor:
+        """(1, d): the ``<Cond>`` noise of episode ``episode``, a function of (seed, episode)."""
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + episode)
+        return torch.randn(1, getattr(self.model.config, "hidden_size"), generator=g).to(self.device)
+
     def reset(self, observation: dict, fpv: bool | None = None) -> None:
         self.episode += 1
-        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.episode)
-        d = getattr(self.model.config, "hidden_size")
-        noise = torch.randn(1, d, generator=g).to(self.device)
+        self.decoder = make_decoder(self.model, self.norm, self.episode_noise(self.episode), fpv, self.use_cache)
+
+    # -- batched: N episodes at once (``sim.vector.run_episodes``) ---------------------------
+    def reset_batch(self, observations: list[dict], fpv: bool | None = None) -> None:
+        """Start len(observations) episodes together. They are this policy's next episodes,
+        in order: row i has the noise that the i-th of as many ``reset`` calls would draw,
+        so a batch flies the same paths as the one-at-a-time run."""
+        noise = torch.cat([self.episode_noise(self.episode + 1 + i) for i in range(len(observations))])
+        self.episode += len(observations)
         self.decoder = make_decoder(self.model, self.norm, noise, fpv, self.use_cache)
+
+    def select_actions(self, observations: list[dict]) -> np.ndarray:
+        """(B, 5, 6) motions for the B live episodes (in the batch's current row order): the
+        backbones once on the B new images, then one decoder call per token for all rows."""
+        if self.decoder is None:
+            raise RuntimeError("call reset_batch(observations, fpv) first")
+        dino, depth = self.extractor(np.stack([np.asarray(o["image"]) for o in observations]))
+        f = lambda k: torch.as_tensor(np.stack([np.asarray(o[k], np.float32) for o in observations]),
+                                      device=self.device)
+        a = self.decoder.step(f("position"), f("quat"), dino.to(self.device), depth.to(self.device))
+        return self.norm.denormalise_motions(a).double().cpu().numpy()
+
+    def keep(self, rows) -> None:
+        """Only these rows of the batch go on (the others' episodes ended)."""
+        self.decoder.keep(torch.as_tensor(rows, dtype=torch.long, device=self.device))
 
     def select_action(self, observation: dict) -> np.ndarray:
         if self.decoder is None:
