@@ -206,7 +206,7 @@ def print_plan(pipe, until, retry_failed) -> None:
 def cmd_status(args) -> int:
     import contextlib
 
-    from manifests.dataset import export_state
+    from dataset.export import export_state
 
     config = _config(args)
     running = _print_holder(Path(config.workdir), explicit=bool(args.config or args.source))

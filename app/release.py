@@ -32,7 +32,7 @@ so does this import (the others are counted as skipped, not as problems).
 
 Conversion to our conventions (SPEC §1, README "Final manifest"): both are camera→world
 with COLMAP's camera axes (x right, y down, z forward) and (w, x, y, z) quaternions, so
-the axes stay as they are; the path goes through ``stages.normalize.normalized_path`` —
+the axes stay as they are; the path goes through ``dataset.sample.normalized_path`` —
 poses relative to the first frame (``R0ᵀ(C − C0)``, ``q0⁻¹ ⊗ q``), scaled to mean speed
 1 per 15-fps frame, local motions ``R_tᵀ(C_{t+1} − C_t)``, ``R_tᵀ log(q_{t+1} ⊗ q_t⁻¹)``
 — exactly what our normalize stage writes. The release's own velocity columns are not
@@ -48,7 +48,7 @@ Resumable: trajectories are converted in parts of 1000 into
 ``W/.release-import/<key>/part-NNNNN/`` (each part written to a temporary name and
 renamed: whole or absent), so a second run after a kill converts only the missing parts;
 the dataset is then assembled in ``W/.datasets/.tmp-*`` and published by one rename of
-the ``W/dataset`` symlink, as ``manifests.dataset.export_dataset`` does. The HDF5 file is
+the ``W/dataset`` symlink, as ``dataset.export.export_dataset`` does. The HDF5 file is
 only read.
 """
 from __future__ import annotations
@@ -71,8 +71,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 # _quantiles: the export's own quantile summary, so the two stats.json agree exactly
-from manifests.dataset import (EXPORT_VERSION, FRAME_SCHEMA, MOTION_COLUMNS, _quantiles, check_export_target,
-                               dataset_statistics, export_trajectories, publish_export)
+from dataset.export import (_quantiles, check_export_target, dataset_statistics, export_trajectories, image_info,
+                            publish_export)
+from dataset.sample import StaticPath, frame_table, normalized_path, unit_scale
+from dataset.schema import BASE_TRAJECTORY_SCHEMA, EXPORT_VERSION, MOTION_COLUMNS, MOTIONS_PER_IMAGE
 from manifests.hashing import sha256_json
 from manifests.store import atomic_write_bytes
 from poses import FPS
@@ -81,7 +83,7 @@ from poses.path import speeds
 
 IMPORT_VERSION = "1"
 TRAJECTORIES_PER_PART = 1000
-PER_IMAGE = 5  # 15-fps frames per 3-fps image, as normalize
+PER_IMAGE = MOTIONS_PER_IMAGE  # 15-fps frames per 3-fps image, as normalize
 MIN_COLUMNS = 27
 POSE_COLUMNS = {"smoothed": (14, 17), "measured": (1, 4)}
 """First column of tvec and of qvec in the release CSV for each choice of ``--poses``."""
@@ -89,18 +91,6 @@ CSV_NAME = re.compile(r"^scene(?P<scene>[^-]+)-recons(?P<recons>\d+)-score(?P<sc
 FRAME_NAME = re.compile(r"^frame(\d+)\.jpg$")
 FPV_KEYWORDS = ("fpv", "dji avata")  # src/preparation/youtube_download.py, get_video_stat
 SOURCE = "release"
-
-TRAJECTORY_SCHEMA = pa.schema([
-    ("trajectory_id", pa.string()), ("clip_id", pa.string()), ("video_id", pa.string()),
-    ("start_time_s", pa.float64()), ("trajectory_duration_s", pa.float64()),
-    ("num_frames", pa.int32()), ("num_images", pa.int32()), ("scale", pa.float64()),
-    ("ukf_score", pa.float64()), ("max_speed_ratio", pa.float64()), ("fpv", pa.bool_()),
-    ("preset", pa.string()), ("registered_fraction", pa.float64()), ("reproj_error", pa.float64()),
-    ("focal_px", pa.float64()), ("width", pa.int64()), ("height", pa.int64()), ("source", pa.string()),
-])
-"""The columns of ``TRAJECTORY_COLUMNS`` the release can fill (in its order); the later
-optional ones (observability) are left out: nobody measured them."""
-
 
 class ReleaseError(ValueError):
     """A release trajectory that cannot be imported; the message names the cause."""
@@ -285,8 +275,6 @@ def trajectory_id_of(video_id: str, scene: str, recons: int) -> str:
 def convert_trajectory(h5, entry: Entry, video: Video, poses: str, tum_dir: Path, problems: list):
     """(frames table, trajectories row, provenance) of one release trajectory; raises
     ``ReleaseError`` naming the cause when it cannot be imported."""
-    from stages.normalize import normalized_path  # our normalize stage's own conversion
-
     where = entry.path
     match = CSV_NAME.match(entry.name)
     if not match:
@@ -322,33 +310,21 @@ def convert_trajectory(h5, entry: Entry, video: Video, poses: str, tum_dir: Path
     off = np.flatnonzero(np.abs(norms - 1) > 1e-2)
     if len(off):
         raise ReleaseError(f"{where}: row {off[0]} ({names[off[0]]}): quaternion norm {norms[off[0]]:.4g}, not a rotation")
+    try:
+        scale = unit_scale(centers)
+    except StaticPath as exc:
+        raise ReleaseError(f"{where}: {exc}") from None
     steps = speeds(centers)
-    mean_step = float(steps.mean())
-    if mean_step <= 1e-12 * max(1.0, float(np.abs(centers).max())):
-        raise ReleaseError(f"{where}: static: the camera centre does not move")
-    scale = 1.0 / mean_step
+    mean_step = 1.0 / scale
     positions, rel_q, v, w = normalized_path(centers, quats, scale)
 
     n = len(numbers)
     trajectory_id = trajectory_id_of(entry.video_id, scene, recons)
     video_times = scene_start + (numbers - 1) / FPS
-    motion = np.full((n, len(MOTION_COLUMNS)), np.nan)
-    motion[:-1] = np.c_[v, w]  # the last frame has no motion to a next one
     image_frames = np.arange(0, n, PER_IMAGE)
-    image_index = np.full(n, -1)
-    image_index[image_frames] = np.arange(len(image_frames))
-    missing = pa.nulls(n, pa.string())
     t = np.arange(n) / FPS
-    frames = pa.Table.from_pydict({
-        "trajectory_id": pa.array([trajectory_id] * n), "frame": pa.array(np.arange(n), pa.int32()),
-        "t": t, "video_time_s": video_times.astype(float),
-        **{c: positions[:, k] for k, c in enumerate("xyz")},
-        **{c: rel_q[:, k] for k, c in enumerate(("qw", "qx", "qy", "qz"))},
-        **{c: pa.array(motion[:, k], pa.float64(), mask=np.isnan(motion[:, k])) for k, c in enumerate(MOTION_COLUMNS)},
-        "interpolated": np.zeros(n, bool),
-        "image_index": pa.array(image_index, pa.int32(), mask=image_index < 0),
-        "image_sha256": missing, "image_path": missing,  # not in the release: see sources.txt
-    }, schema=FRAME_SCHEMA)
+    # images are not in the release: null until the videos are fetched (sources.txt)
+    frames = frame_table(trajectory_id, positions, rel_q, v, w, video_times, PER_IMAGE)
     write_tum(tum_dir / f"{trajectory_id}.txt", t, positions, rel_q,
               f"normalised: first frame at the origin, mean speed 1/frame; DVGFormer release {where} ({poses})")
 
@@ -396,7 +372,7 @@ def write_part(h5, entries: list[Entry], poses: str, final: Path) -> dict:
         provenance.append(extra)
     if tables:
         pq.write_table(pa.concat_tables(tables), tmp / "frames.parquet")
-    pq.write_table(pa.Table.from_pylist(rows, schema=TRAJECTORY_SCHEMA), tmp / "trajectories.parquet")
+    pq.write_table(pa.Table.from_pylist(rows, schema=BASE_TRAJECTORY_SCHEMA), tmp / "trajectories.parquet")
     atomic_write_bytes(tmp / "part.json", json.dumps({"provenance": provenance, "problems": problems}).encode())
     os.replace(tmp, final)  # the part is whole or absent
     return {"trajectories": len(rows), "problems": len(problems)}
@@ -410,16 +386,22 @@ def import_key(h5_path: Path, poses: str, limit: int | None) -> str:
 
 # -- the manifest's statistics, streamed over the parts ------------------------------------
 def streaming_statistics(frame_files: list[Path], trajectories: pa.Table) -> dict:
-    """``manifests.dataset.dataset_statistics``, reading one part's motion columns at a
+    """``dataset.export.dataset_statistics``, reading one part's motion columns at a
     time (mean/std by Chan's pairwise merge) instead of every frame at once: the
     per-trajectory keys are its own (it gets no frames), the per-frame ones streamed here."""
     count, mean, m2, frames = 0, np.zeros(6), np.zeros(6), 0
     speed, angular = [], []
+    steps = interpolated_steps = 0
     for path in frame_files:
-        table = pq.read_table(path, columns=list(MOTION_COLUMNS))
+        table = pq.read_table(path, columns=[*MOTION_COLUMNS, "interpolated"])
         frames += table.num_rows
         m = np.stack([table[c].to_numpy(zero_copy_only=False).astype(float) for c in MOTION_COLUMNS], 1)
-        m = m[~np.isnan(m).any(1)]
+        # measured steps only, as dataset_statistics (a step touching an interpolated frame is out)
+        flags = table["interpolated"].fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+        touches, has_motion = flags | np.r_[flags[1:], False], ~np.isnan(m).any(1)
+        steps += int((has_motion & ~touches).sum())
+        interpolated_steps += int((has_motion & touches).sum())
+        m = m[has_motion & ~touches]
         if not len(m):
             continue
         n_b, mean_b = len(m), m.mean(0)
@@ -430,6 +412,8 @@ def streaming_statistics(frame_files: list[Path], trajectories: pa.Table) -> dic
         angular.append(np.degrees(np.linalg.norm(m[:, 3:], axis=1)))
     stats = dataset_statistics(trajectories, [])
     stats["frames"] = frames
+    if frames:
+        stats["motion_steps"], stats["motion_steps_interpolated"] = steps, interpolated_steps
     if count:
         stats["motion_columns"] = list(MOTION_COLUMNS)
         stats["motion_mean"] = mean.tolist()
@@ -523,11 +507,11 @@ def import_release(h5_path: str | Path, workdir: str | Path, limit: int | None =
             meta = json.loads((folder / "part.json").read_text())
             provenance += meta["provenance"]
             problems += meta["problems"]
-        trajectories = (pa.concat_tables(tables) if tables else TRAJECTORY_SCHEMA.empty_table()).sort_by("trajectory_id")
+        trajectories = (pa.concat_tables(tables) if tables else BASE_TRAJECTORY_SCHEMA.empty_table()).sort_by("trajectory_id")
         pq.write_table(trajectories, tmp / "trajectories.parquet")
         stats = streaming_statistics(frame_files, trajectories)
         errors = sum(1 for p in problems if p["severity"] == "error")
-        stats.update({"source": SOURCE, "images_missing": stats["images"], "problems": errors,
+        stats.update({**image_info(PER_IMAGE), "source": SOURCE, "images_missing": stats["images"], "problems": errors,
                       "warnings": len(problems) - errors})
         youtube_ids = sorted({p["youtube_id"] for p in provenance})
         sources = ("# YouTube videos of the DVGFormer release's trajectories in this manifest, one per video:\n"

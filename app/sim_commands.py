@@ -199,7 +199,7 @@ def cmd_synth(args) -> int:
                          jobs=args.jobs, types=types, scene=_scene_config(args.scene_size),
                          video_resolution=f"{height}x{width}", video_fps=args.video_fps)
     if not args.via_pipeline:
-        from manifests.dataset import check_export_target
+        from dataset.export import check_export_target
         from pipeline.lock import RunLock
 
         check_export_target(args.workdir)  # before rendering for minutes

@@ -35,7 +35,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from manifests.dataset import export_dataset, ok_rows
+from dataset.export import export_dataset, ok_rows
 from manifests.store import atomic_write_bytes
 from pipeline.config import RunConfig
 from pipeline.runner import Pipeline

@@ -118,7 +118,7 @@ def cmd_convert_checkpoint(args) -> int:
     out = Path(args.out) if args.out else src.with_suffix("")
     version = None
     if args.dataset:
-        from train.data import Manifest
+        from dataset.reader import Manifest
 
         version = Manifest(args.dataset).version
     folder = convert_pickle(src, out, version)

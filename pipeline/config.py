@@ -164,14 +164,18 @@ def config_fields() -> list[dataclasses.Field]:
 
 @lru_cache(maxsize=None)
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring written under each dataclass field, keyed by field name. The default
-    may be anything, a call included (``x: float = bounded(1.0, gt=0)``)."""
+    """The docstring written under each dataclass field, keyed by field name (a base
+    class's fields included). The default may be anything, a call included
+    (``x: float = bounded(1.0, gt=0)``)."""
+    docs: dict[str, str] = {}
+    for base in reversed(cls.__mro__[1:]):
+        if dataclasses.is_dataclass(base):
+            docs.update(field_docs(base))
     try:
         tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     except (OSError, TypeError, SyntaxError):
-        return {}
+        return docs
     body = tree.body[0].body
-    docs = {}
     for node, nxt in zip(body, body[1:]):
         if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
                 and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)

@@ -16,11 +16,21 @@ import numpy as np
 from poses.quaternion import normalise, qconj, qexp, qlog, qmul, sign_continuous, to_matrix
 
 
+def relative_to(origin_p: np.ndarray, origin_q: np.ndarray, positions: np.ndarray,
+                quats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses relative to an origin pose: ``R0ᵀ (p − p0)``, ``q0⁻¹ ⊗ q`` (SPEC §1). Batched:
+    origin (..., 3) / (..., 4), poses (..., N, 3) / (..., N, 4). ``train.geometry.rereference``
+    is its torch twin (tests/test_geometry.py holds them equal)."""
+    origin_p, origin_q = np.asarray(origin_p, float), np.asarray(origin_q, float)
+    R0 = to_matrix(origin_q)  # (..., 3, 3)
+    positions = (np.asarray(positions, float) - origin_p[..., None, :]) @ R0  # rows of R0ᵀ (p − p0)
+    return positions, qmul(qconj(origin_q)[..., None, :], np.asarray(quats, float))
+
+
 def relative_to_first(centers: np.ndarray, quats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     centers, quats = np.asarray(centers, float), normalise(np.asarray(quats, float))
-    R0 = to_matrix(quats[0])
-    positions = (centers - centers[0]) @ R0  # rows of R0ᵀ (C_i − C_0)
-    return positions, sign_continuous(qmul(qconj(quats[0]), quats))
+    positions, rel_q = relative_to(centers[0], quats[0], centers, quats)
+    return positions, sign_continuous(rel_q)
 
 
 def motions(positions: np.ndarray, quats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -94,3 +94,10 @@ def colmap_from_camera(centers: np.ndarray, q_c2w: np.ndarray) -> tuple[np.ndarr
     q_w2c = qconj(normalise(q_c2w))
     R = to_matrix(q_w2c)
     return q_w2c, -np.einsum("...ij,...j->...i", R, np.asarray(centers, float))
+
+
+def canonical(q: np.ndarray) -> np.ndarray:
+    """q with w ≥ 0 (q and −q are one rotation; the pose tokenizer sees one of them).
+    ``train.geometry.canonical`` is its torch twin."""
+    q = np.asarray(q)
+    return np.where(q[..., :1] < 0, -q, q)

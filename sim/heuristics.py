@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dataset.schema import MOTION_COLUMNS
 from sim.policy import MOTIONS_PER_FRAME
 
 
@@ -49,8 +50,6 @@ class OrbitPolicy:
         action[:, 4] = self.direction * self.speed / self.radius
         return action
 
-
-MOTION_COLUMNS = ("vx", "vy", "vz", "wx", "wy", "wz")
 
 SYNTH_MEAN_MOTION = (-0.0363, -0.2096, 0.7912, -0.0004, 0.0010, 0.0004)
 """The mean local motion (``vx vy vz wx wy wz``, normalised units) of ``pipeline synth

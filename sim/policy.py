@@ -20,7 +20,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-MOTIONS_PER_FRAME = 5
+from dataset.schema import MOTIONS_PER_IMAGE
+
+MOTIONS_PER_FRAME = MOTIONS_PER_IMAGE
 """15-fps motions per 3-fps image."""
 
 

@@ -1,5 +1,5 @@
 """A synthetic training set: cinematic flights through training-only scenes, written as
-the final manifest (``WORKDIR/dataset``, ``manifests.dataset``), ground-truth poses.
+the final manifest (``WORKDIR/dataset``, ``dataset.export``), ground-truth poses.
 
     pipeline synth --flights 1000 --workdir W [--seed S] [--seconds 10] [--jobs 2]
 
@@ -45,23 +45,26 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from manifests.dataset import FRAME_SCHEMA, MOTION_COLUMNS, export_dataset
-from manifests.hashing import sha256_bytes, sha256_file, sha256_json
+from dataset.export import export_dataset, image_info
+from dataset.images import DEPTH_SIZE, store_depth, store_jpeg
+from dataset.sample import frame_table, normalized_path, unit_scale
+from dataset.schema import MOTIONS_PER_IMAGE, VIEW_SCHEMA
+from manifests.hashing import sha256_file, sha256_json
 from manifests.store import atomic_write_bytes
 from poses import FPS
 from poses.io import write_tum
-from poses.path import interpolate, motions, relative_to_first
+from poses.path import interpolate
 from poses.quaternion import from_matrix, sign_continuous, to_matrix
 from sim.env import StartConfig, World, free_along, json_safe, load_world, sample_start
 from sim.paths import look_rotation
 from sim.planner import Intent, PlannerConfig, ReactivePlanner
-from sim.render import RENDER_VERSION, ShadingConfig, make_camera
+from sim.render import RENDER_VERSION, ShadingConfig, make_camera, parse_resolution
 from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
 
 FLIGHT_TYPES = ("flyover", "orbit", "reveal", "pan", "follow_terrain", "street", "fpv_dive")
 SYNTH_VERSION = "2"
 """Bump when a flight's path or files change for the same spec (new item keys)."""
-PER_IMAGE = 5
+PER_IMAGE = MOTIONS_PER_IMAGE
 """15-fps frames per 3-fps image."""
 
 
@@ -81,6 +84,9 @@ class SynthConfig:
     resolution: str = "168x294"
     """Stored image size (H×W); the release's 168×294."""
     jpeg_quality: int = 95
+    depth: bool = True
+    """Also store the renderer's depth of every image (``dataset.images.store_depth``): the
+    stand-in for Depth-Anything that ``pipeline train --set depth=rendered`` trains on."""
     clearance_m: float = 1.0
     """Radius of the sphere swept along every flight: nothing comes closer."""
     max_speed_ratio: float = 3.0
@@ -338,41 +344,13 @@ def draw_flight(world: World, rng: np.random.Generator, config: SynthConfig, pre
 # ---------------------------------------------------------------- writing
 
 def normalise(centers: np.ndarray, quats: np.ndarray):
-    """The normalize stage's sample: relative poses scaled to mean speed 1 per frame, and
-    local motions (``stages/normalize.normalized_path``; the last frame has none)."""
-    positions, rel_q = relative_to_first(centers, quats)
-    scale = 1.0 / float(np.linalg.norm(np.diff(centers, axis=0), axis=1).mean())
-    positions = positions * scale
-    v, w = motions(positions, rel_q)
-    return positions, rel_q, v, w, scale
+    """The final manifest's sample of a flight (``dataset.sample``): relative poses scaled
+    to mean speed 1 per frame, local motions, and the scale."""
+    scale = unit_scale(centers)
+    return (*normalized_path(centers, quats, scale), scale)
 
 
-def store_jpeg(image_rgb: np.ndarray, media: Path, quality: int) -> tuple[str, str]:
-    """A JPEG stored once by content hash: (sha256, ``images/ab/<sha256>.jpg``)."""
-    import cv2
 
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(image_rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    data = buf.tobytes()
-    digest = sha256_bytes(data)
-    rel = f"images/{digest[:2]}/{digest}.jpg"
-    path = media / rel
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, data, durable=False)
-    return digest, rel
-
-
-VIEW_SCHEMA = pa.schema([
-    ("item_key", pa.string()), ("data_version", pa.string()), ("status", pa.string()),
-    ("trajectory_id", pa.string()), ("clip_id", pa.string()), ("video_id", pa.string()),
-    ("start_time_s", pa.float64()), ("trajectory_duration_s", pa.float64()),
-    ("num_frames", pa.int32()), ("num_images", pa.int32()), ("scale", pa.float64()),
-    ("ukf_score", pa.float64()), ("max_speed_ratio", pa.float64()), ("fpv", pa.bool_()),
-    ("preset", pa.string()), ("registered_fraction", pa.float64()), ("reproj_error", pa.float64()),
-    ("focal_px", pa.float64()), ("width", pa.int64()), ("height", pa.int64()), ("source", pa.string()),
-    ("frames_path", pa.string()), ("frames_sha256", pa.string()), ("normalized_tum_path", pa.string()),
-])
-"""The rows ``export_dataset`` reads, as the normalize view has them (+ ``source``)."""
 
 
 def write_flight(world: World, flight: Flight, spec: dict, workdir: Path, config: SynthConfig) -> dict:
@@ -387,29 +365,18 @@ def write_flight(world: World, flight: Flight, spec: dict, workdir: Path, config
     camera = make_camera(config.resolution, flight.fpv)
     if not (final / "frames.parquet").is_file():
         image_frames = list(range(0, n, PER_IMAGE))
-        stored = {}
+        stored, depth = {}, {}
         for i in image_frames:
-            image, _ = world.renderer.render(to_matrix(flight.quats[i]), flight.centers[i], camera)
+            image, depth_m = world.renderer.render(to_matrix(flight.quats[i]), flight.centers[i], camera)
             stored[i] = store_jpeg(image, media, config.jpeg_quality)
-        motion = np.full((n, len(MOTION_COLUMNS)), np.nan)
-        motion[:-1] = np.c_[v, w]
-        image_index = np.full(n, -1)
-        image_index[image_frames] = np.arange(len(image_frames))
+            if config.depth:
+                depth[i] = store_depth(depth_m, media)
         t = np.arange(n) / FPS
-        columns = {
-            "trajectory_id": pa.array([trajectory_id] * n), "frame": pa.array(np.arange(n), pa.int32()),
-            "t": t, "video_time_s": t,
-            **{c: positions[:, k] for k, c in enumerate("xyz")},
-            **{c: rel_q[:, k] for k, c in enumerate(("qw", "qx", "qy", "qz"))},
-            **{c: pa.array(motion[:, k], pa.float64(), mask=np.isnan(motion[:, k])) for k, c in enumerate(MOTION_COLUMNS)},
-            "interpolated": np.zeros(n, bool),
-            "image_index": pa.array(image_index, pa.int32(), mask=image_index < 0),
-            "image_sha256": pa.array([stored[i][0] if i in stored else None for i in range(n)], pa.string()),
-            "image_path": pa.array([stored[i][1] if i in stored else None for i in range(n)], pa.string()),
-        }
+        frames = frame_table(trajectory_id, positions, rel_q, v, w, t, PER_IMAGE, stored,
+                             depth=depth if config.depth else None)
         staging = media / "synth" / f".staging-{uuid.uuid4().hex[:8]}"
         staging.mkdir(parents=True)
-        pq.write_table(pa.Table.from_pydict(columns, schema=FRAME_SCHEMA), staging / "frames.parquet")
+        pq.write_table(frames, staging / "frames.parquet")
         write_tum(staging / "normalized.tum", t, positions, rel_q, "normalised: first frame at the origin, mean speed 1/frame")
         (staging / "flight.json").write_bytes(
             json.dumps(json_safe({"spec": spec, "params": flight.params,
@@ -455,6 +422,7 @@ def scene_flights(world: World, scene: SceneId, indices: list[int], config: Synt
         spec = {"synth": SYNTH_VERSION, "render": RENDER_VERSION, "scene": str(scene), "index": index,
                 "seed": config.seed, "seconds": config.seconds, "resolution": config.resolution,
                 "jpeg_quality": config.jpeg_quality, "clearance_m": config.clearance_m, "type": flight.kind,
+                **({"depth": DEPTH_SIZE} if config.depth else {}),
                 "scene_config": asdict(config.scene), "shading": asdict(config.shading),
                 "start": asdict(config.start), "planner": asdict(config.planner)}
         yield index, flight, json_safe(spec)
@@ -576,6 +544,7 @@ def video_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir
         spec = {**spec, "video_resolution": config.video_resolution, "video_fps": config.video_fps,
                 "video_crf": config.video_crf}
         del spec["resolution"], spec["jpeg_quality"]  # the 3-fps images are normalize's here
+        spec.pop("depth", None)
         name = video_name(spec, flight.kind)
         video, truth_path = videos / f"{name}.mp4", truths / f"{name}.json"
         if not (video.is_file() and truth_path.is_file()):
@@ -645,7 +614,8 @@ def synthesize(workdir: str | Path, config: SynthConfig | None = None, progress:
             flights.extend(f for _, f in chunk)
             bar.update(len(chunk))
     view = pa.Table.from_pylist(rows, schema=VIEW_SCHEMA)
-    link = export_dataset(view, workdir, log=log)
+    link = export_dataset(view, workdir, log=log,
+                          images=image_info(PER_IMAGE, parse_resolution(config.resolution), config.jpeg_quality))
     flights.sort(key=lambda f: f["clip_id"])
     report = synth_report(flights)
     atomic_write_bytes(workdir / "synth_report.json", json.dumps(json_safe(report), indent=1).encode(), durable=False)

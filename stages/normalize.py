@@ -13,7 +13,9 @@ grid, which ukf-threshold kept):
 
 Per-frame rows go to ``frames.parquet`` in the item's key folder (+ a TUM file of the
 normalised path). After the stage runs, ``finalize`` exports the dataset (see
-``manifests.dataset``): the final manifest that training reads.
+``dataset.export``): the final manifest that training reads. The sample and its frame
+table are ``dataset.sample``'s, the image store ``dataset.images``'s: one definition for
+every writer of a final manifest.
 """
 from __future__ import annotations
 
@@ -21,17 +23,16 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 
-from manifests.dataset import FRAME_SCHEMA, MOTION_COLUMNS, export_dataset
-from manifests.hashing import sha256_bytes, sha256_file
-from manifests.store import atomic_write_bytes
+from dataset.export import export_dataset, image_info
+from dataset.images import fit, store_jpeg
+from dataset.sample import frame_table, normalized_path
+from manifests.hashing import sha256_file
 from pipeline.config import bounded
 from pipeline.stage import Context, Result, Stage, fail, ok
 from poses import FPS
 from poses.io import read_path_table, write_tum
-from poses.path import motions, relative_to_first
 from poses.video import CorruptVideo, frames_at
 from quality.observability import MEASURES as OBSERVABILITY_MEASURES
 
@@ -57,29 +58,6 @@ def fpv_flag(title: str | None) -> bool | None:
     return True if title and FPV_WORD.search(title) else None
 
 
-def store_image(image: np.ndarray, media_root: Path, width: int, height: int, quality: int) -> tuple[str, str]:
-    import cv2
-
-    resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-    _, buf = cv2.imencode(".jpg", resized, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    data = buf.tobytes()
-    digest = sha256_bytes(data)
-    rel = Path("images") / digest[:2] / f"{digest}.jpg"
-    path = media_root / rel
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, data, durable=False)
-    return digest, str(rel)
-
-
-def normalized_path(centers: np.ndarray, quats: np.ndarray, scale: float):
-    """Relative poses (scaled) and local motions of one path."""
-    positions, rel_q = relative_to_first(centers, quats)
-    positions = positions * scale
-    v, w = motions(positions, rel_q)
-    return positions, rel_q, v, w
-
-
 class Normalize(Stage):
     name = "normalize"
     upstream = "ukf-threshold"
@@ -87,6 +65,7 @@ class Normalize(Stage):
     Params = NormalizeParams
     libraries = ("opencv-python-headless", "av")
     carry = ("video_id", "clip_id", "width", "height", "preset", "sfm_rung", "registered_fraction",
+             "interpolated_share",  # sfm: share of the clip's 15-fps poses interpolated, not measured
              "reproj_error", "focal_px", "scale", "max_speed_ratio", "ukf_score",
              # ukf-threshold's verdict (false: positions unreliable, rotations kept) and the numbers behind it
              "translation_observable", *OBSERVABILITY_MEASURES)
@@ -112,26 +91,11 @@ class Normalize(Stage):
             images = frames_at(row["video_path"], [float(video_times[i]) for i in image_frames])
         except CorruptVideo as exc:
             return fail("CorruptVideo", f"{row['clip_id']}: {exc}")
-        stored = {i: store_image(img, ctx.workdir / "media", params.image_width, params.image_height,
-                                 params.jpeg_quality) for i, img in zip(image_frames, images)}
+        size = (params.image_height, params.image_width)  # decoded frames are BGR
+        stored = {i: store_jpeg(fit(img[:, :, ::-1], size), ctx.workdir / "media", params.jpeg_quality)
+                  for i, img in zip(image_frames, images)}
         trajectory_id = ctx.item_key[:32]
-        motion = np.full((n, len(MOTION_COLUMNS)), np.nan)
-        motion[:-1] = np.c_[v, w]  # the last frame has no motion to a next one
-        image_index = np.full(n, -1)
-        image_index[image_frames] = np.arange(len(image_frames))
-        columns = {
-            "trajectory_id": pa.array([trajectory_id] * n), "frame": pa.array(np.arange(n), pa.int32()),
-            "t": np.arange(n) / FPS, "video_time_s": np.asarray(video_times, float),
-            **{c: positions[:, k] for k, c in enumerate("xyz")},
-            **{c: rel_q[:, k] for k, c in enumerate(("qw", "qx", "qy", "qz"))},
-            **{c: pa.array(motion[:, k], pa.float64(), mask=np.isnan(motion[:, k]))
-               for k, c in enumerate(MOTION_COLUMNS)},
-            "interpolated": np.asarray(interpolated, bool),
-            "image_index": pa.array(image_index, pa.int32(), mask=image_index < 0),
-            "image_sha256": pa.array([stored[i][0] if i in stored else None for i in range(n)], pa.string()),
-            "image_path": pa.array([stored[i][1] if i in stored else None for i in range(n)], pa.string()),
-        }
-        frames = pa.Table.from_pydict(columns, schema=FRAME_SCHEMA)
+        frames = frame_table(trajectory_id, positions, rel_q, v, w, video_times, per_image, stored, interpolated)
         staging, out_dir = ctx.staging_dir(), ctx.output_dir
         import pyarrow.parquet as pq
         pq.write_table(frames, staging / "frames.parquet")
@@ -145,4 +109,5 @@ class Normalize(Stage):
                     "normalized_tum_path": str(out_dir / "normalized.tum")}])
 
     def finalize(self, view: pa.Table, params: NormalizeParams, workdir: Path, log=print) -> None:
-        export_dataset(view, workdir, log=log)
+        export_dataset(view, workdir, log=log, images=image_info(
+            FPS // params.image_fps, (params.image_height, params.image_width), params.jpeg_quality))

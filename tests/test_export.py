@@ -8,8 +8,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-import manifests.dataset as dataset
-from manifests.dataset import FRAME_SCHEMA, export_dataset, export_state
+import dataset.export as export_module
+from dataset.export import export_dataset, export_state
+from dataset.schema import FRAME_SCHEMA
 
 
 class Killed(BaseException):
@@ -53,8 +54,8 @@ def test_a_kill_at_any_step_of_the_export_leaves_the_old_or_the_new_dataset(tmp_
                 return fn(*args, **kwargs)
             return wrapper
 
-        monkeypatch.setattr(dataset.os, "replace", fatal(real_replace))
-        monkeypatch.setattr(dataset.os, "symlink", fatal(real_symlink))
+        monkeypatch.setattr(export_module.os, "replace", fatal(real_replace))
+        monkeypatch.setattr(export_module.os, "symlink", fatal(real_symlink))
         try:
             export_dataset(new_view if kill_at % 2 else old_view, tmp_path, log=lambda *a: None)
         except Killed:

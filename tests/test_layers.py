@@ -6,6 +6,7 @@
                              pipeline's lock, config checks and worker helpers)
     quality                  the UKF filter, rules, calibration
     pipeline                 stage contract, runner, executors: only manifests below it
+    dataset                  the final manifest: schema, sample builder, image store, export, reader
     poses                    pose maths and readers: numpy / scipy / pyarrow only
     manifests                hashing and storage
 Every import counts, also those inside functions.
@@ -17,16 +18,17 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PROJECT = {"app", "stages", "annotator", "sim", "train", "quality", "pipeline", "poses", "manifests"}
+PROJECT = {"app", "stages", "annotator", "sim", "train", "quality", "pipeline", "dataset", "poses", "manifests"}
 ALLOWED = {  # package → project packages it may import (besides itself)
     "manifests": set(),
     "poses": set(),
+    "dataset": {"manifests", "poses"},
     "pipeline": {"manifests"},
     "quality": {"manifests", "poses", "pipeline"},
-    "sim": {"manifests", "poses", "pipeline"},
-    "train": {"manifests", "poses", "pipeline"},
+    "sim": {"manifests", "poses", "pipeline", "dataset"},
+    "train": {"manifests", "poses", "pipeline", "dataset"},
     "annotator": {"manifests", "poses", "quality"},
-    "stages": {"manifests", "poses", "pipeline", "quality"},
+    "stages": {"manifests", "poses", "pipeline", "quality", "dataset"},
     "app": PROJECT,
 }
 POSES_THIRD_PARTY = {"numpy", "scipy", "pyarrow"}

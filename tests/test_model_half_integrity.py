@@ -63,7 +63,7 @@ def test_synth_leaves_a_users_folder_at_workdir_dataset_alone(tmp_path, capsys):
     mine.write_text("x")
     assert main(["synth", "--flights", "1", "--seconds", "1", "--workdir", str(tmp_path), "--no-progress"]) == 2
     assert "is not a dataset export" in error_of(capsys) and mine.read_text() == "x"
-    from manifests.dataset import publish_export  # and the publishing step itself refuses it too
+    from dataset.export import publish_export  # and the publishing step itself refuses it too
     from manifests.folders import ForeignFolderError
 
     staged = tmp_path / ".datasets" / ".tmp-x"

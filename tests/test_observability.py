@@ -139,7 +139,7 @@ def test_rule_params_are_validated_like_every_stage_param():
 
 
 def test_final_manifest_lists_the_same_observability_columns():
-    from manifests.dataset import OBSERVABILITY_COLUMNS, TRAJECTORY_COLUMNS
+    from dataset.schema import OBSERVABILITY_COLUMNS, TRAJECTORY_COLUMNS
 
     assert set(OBSERVABILITY_COLUMNS) == set(COLUMNS) and set(COLUMNS) <= set(TRAJECTORY_COLUMNS)
 

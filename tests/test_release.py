@@ -24,7 +24,8 @@ from scipy.spatial.transform import Rotation
 import app.release as release
 import train.testing
 from app.cli import main
-from manifests.dataset import TRAJECTORY_COLUMNS, dataset_statistics, export_state
+from dataset.export import dataset_statistics, export_state
+from dataset.schema import TRAJECTORY_COLUMNS
 from pipeline.sources import expand_sources
 from poses.io import read_tum
 from stages.scrape import safe_id

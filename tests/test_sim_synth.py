@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from manifests.dataset import FRAME_SCHEMA, MOTION_COLUMNS
+from dataset.schema import FRAME_SCHEMA, MOTION_COLUMNS
 from poses.path import integrate
 from sim.env import load_world
 from sim.scenes import SceneConfig, SceneId, split_of

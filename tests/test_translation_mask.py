@@ -15,7 +15,7 @@ import pytest
 import torch
 
 import train.testing
-from manifests.dataset import export_dataset
+from dataset.export import export_dataset
 from train.baseline import RT1Baseline, RT1Config
 from train.data import TRANSLATION_COMPONENTS, DataConfig, Manifest, Normalizer, WindowDataset
 from train.features import FeatureExtractor, features_for

@@ -20,41 +20,20 @@ each with its own 2-s history (``train.data.DataConfig``).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 
-from train.model import ImageTokenizer, gpt2, loss_mask, masked_l1
+from train.model import ImageTokenizer, ModelConfig, gpt2, loss_mask, masked_l1
 
 
 @dataclass
-class RT1Config:
-    hidden_size: int = 384
-    """Token width (GPT-2 ``n_embd``)."""
-    n_layer: int = 12
-    """GPT-2 blocks (DVGFormer's size, for a like-for-like comparison)."""
-    n_head: int = 6
-    """Attention heads."""
+class RT1Config(ModelConfig):
+    """The baseline's config: the shared fields (``train.model.ModelConfig``; n_layer 12 is
+    DVGFormer's size, for a like-for-like comparison) and its history."""
     history: int = 6
     """Frames seen: the newest and the 5 before it (2 s at 3 fps)."""
-    motions_per_frame: int = 5
-    """Motions predicted per frame."""
-    image_grid: tuple = (5, 9)
-    """Image token grid."""
-    dino_dim: int = 384
-    """Channels of the cached DINOv2 features; set from the extractor."""
-    motion_dim: int = 6
-    """v (3) and ω (3)."""
-    dropout: float = 0.1
-    """GPT-2 dropout."""
-
-    @property
-    def image_tokens(self) -> int:
-        return self.image_grid[0] * self.image_grid[1]
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 class RT1Baseline(nn.Module):

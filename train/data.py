@@ -25,23 +25,16 @@ components ``vx vy vz`` do not count and the rotation ones ``wx wy wz`` do.
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import torch
 
-from manifests.dataset import MOTION_COLUMNS
-from poses.path import flip_horizontal
-from poses.quaternion import qconj, qmul, to_matrix
-
-FPV_CODES = {False: 0, True: 1, None: 2}
-"""Drone-type token: 0 non-FPV, 1 FPV, 2 unknown (the manifest's ``fpv`` is null when the
-title does not say FPV)."""
+from dataset.reader import Manifest  # noqa: F401  (re-exported: the reader lives with the manifest)
+from dataset.schema import MOTION_COLUMNS
+from poses.path import flip_horizontal, relative_to
+from poses.quaternion import canonical
+from train.geometry import canonical as torch_canonical
 
 TRANSLATION_COMPONENTS = np.isin(MOTION_COLUMNS, ("vx", "vy", "vz"))
 """Which of a motion's 6 components are translation (v, camera frame); the rest are the
@@ -100,10 +93,8 @@ class Normalizer:
     def pose_tokens(self, positions, quats):
         """(…, 7) pose-token input: scaled position and the quaternion with w ≥ 0."""
         if isinstance(positions, torch.Tensor):
-            quats = torch.where(quats[..., :1] < 0, -quats, quats)
-            return torch.cat([positions * self.position_scale, quats], -1)
-        quats = np.where(quats[..., :1] < 0, -quats, quats)
-        return np.concatenate([positions * self.position_scale, quats], -1)
+            return torch.cat([positions * self.position_scale, torch_canonical(quats)], -1)
+        return np.concatenate([positions * self.position_scale, canonical(quats)], -1)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -125,119 +116,6 @@ def video_split(video_ids: list[str], val_fraction: float) -> set[str]:
     return val
 
 
-POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-TRAJECTORY_NEEDS = ("trajectory_id", "video_id", "fpv")
-FRAME_NEEDS = ("trajectory_id", "frame", *POSE_COLUMNS, *MOTION_COLUMNS, "image_sha256", "image_path")
-
-
-class Manifest:
-    """The final manifest's frames and trajectories as flat arrays (one row per frame).
-
-    ``offset[k]`` is the first row of trajectory k; image rows are every 5th frame;
-    ``image_id`` indexes ``image_sha256`` / ``image_path`` (the feature table's rows)."""
-
-    def __init__(self, dataset_dir: str | Path):
-        self.dir = Path(dataset_dir)
-        if not (self.dir / "trajectories.parquet").is_file():
-            raise FileNotFoundError(f"{self.dir} is not a final manifest (no trajectories.parquet): "
-                                    "run the pipeline to normalize first (README 'Final manifest')")
-        self.stats = self._read_stats()
-        version = self.dir / "VERSION"
-        self.version = version.read_text().strip() if version.is_file() else None
-        trajectories = self._read_table(self.dir / "trajectories.parquet", TRAJECTORY_NEEDS).sort_by("trajectory_id")
-        if not trajectories.num_rows:
-            raise ValueError(f"{self.dir / 'trajectories.parquet'}: no trajectories (an empty export): nothing to train on")
-        frames = self._read_table(self.dir / "frames", FRAME_NEEDS).sort_by([("trajectory_id", "ascending"),
-                                                                             ("frame", "ascending")])
-        self._check_finite(frames)
-        self._check_images(frames)
-        ids = frames["trajectory_id"].to_numpy(zero_copy_only=False)
-        self.trajectory_id = trajectories["trajectory_id"].to_numpy(zero_copy_only=False)
-        self.video_id = trajectories["video_id"].to_numpy(zero_copy_only=False)
-        self.fpv = np.array([FPV_CODES[f] for f in trajectories["fpv"].to_pylist()], np.int64)
-        self.translation_observable = self._translation_observable(trajectories)
-        first = np.searchsorted(ids, self.trajectory_id)
-        self.offset = first.astype(np.int64)
-        self.n_frames = (np.searchsorted(ids, self.trajectory_id, side="right") - first).astype(np.int64)
-        col = lambda c: frames[c].to_numpy(zero_copy_only=False).astype(np.float64)
-        self.position = np.stack([col(c) for c in "xyz"], 1)
-        self.quat = np.stack([col(c) for c in ("qw", "qx", "qy", "qz")], 1)
-        self.motion = np.stack([col(c) for c in MOTION_COLUMNS], 1)  # NaN where null
-        sha = frames["image_sha256"]
-        has_image = pc.is_valid(sha).to_numpy(zero_copy_only=False)
-        self.image_sha256 = sha.filter(has_image).to_numpy(zero_copy_only=False)
-        self.image_path = frames["image_path"].filter(has_image).to_numpy(zero_copy_only=False)
-        self.image_id = np.full(len(ids), -1, np.int64)
-        self.image_id[has_image] = np.arange(has_image.sum())
-        self.n_images = -(-self.n_frames // 5)
-
-    def _read_stats(self) -> dict:
-        path = self.dir / "stats.json"
-        try:
-            stats = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ValueError(f"{path}: missing (every export writes it: re-run normalize / synth)") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{path}: not readable JSON ({exc})") from None
-        if not isinstance(stats, dict):
-            raise ValueError(f"{path}: expected a JSON object, got {type(stats).__name__}")
-        for key in ("motion_mean", "motion_std"):
-            value = stats.get(key)
-            if (not isinstance(value, list) or len(value) != len(MOTION_COLUMNS)
-                    or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in value)):
-                raise ValueError(f"{path}: {key} must be {len(MOTION_COLUMNS)} finite numbers, got {value!r}")
-        return stats
-
-    def _read_table(self, path: Path, needs: tuple[str, ...]) -> pa.Table:
-        if not path.exists():
-            raise ValueError(f"{path}: missing (the export is incomplete: re-run normalize / synth)")
-        try:
-            table = pq.read_table(path)
-        except (OSError, pa.ArrowException) as exc:
-            raise ValueError(f"{path}: not readable Parquet ({exc})") from None
-        missing = [c for c in needs if c not in table.column_names]
-        if missing:
-            raise ValueError(f"{path}: missing columns {missing}")
-        return table
-
-    def _check_finite(self, frames: pa.Table) -> None:
-        """NaN or inf in a pose (or a non-null motion) would train NaN weights that then
-        fly "safely" in the simulator: refused, naming trajectory and frame."""
-        for c in POSE_COLUMNS + MOTION_COLUMNS:
-            values = frames[c].to_numpy(zero_copy_only=False).astype(np.float64)
-            bad = ~np.isfinite(values) if c in POSE_COLUMNS else np.isinf(values)
-            if c in POSE_COLUMNS:
-                bad |= pc.is_null(frames[c]).to_numpy(zero_copy_only=False)
-            if bad.any():
-                i = int(np.flatnonzero(bad)[0])
-                raise ValueError(f"{self.dir / 'frames'}: column {c} is {values[i]} at trajectory "
-                                 f"{frames['trajectory_id'][i].as_py()} frame {frames['frame'][i].as_py()} "
-                                 f"({int(bad.sum())} such values): not a usable pose/motion")
-
-    def _check_images(self, frames: pa.Table) -> None:
-        if self.stats.get("images_missing"):
-            return  # an imported release manifest: the trainer says what to do
-        paths = [p for p in frames["image_path"].to_pylist() if p]
-        missing = [p for p in paths if not (self.dir / p).is_file()]
-        if missing:
-            raise ValueError(f"{self.dir}: {len(missing)} of {len(paths)} images are missing (e.g. {missing[0]}): "
-                             "re-run the export")
-
-    def _translation_observable(self, trajectories: pa.Table) -> np.ndarray:
-        """(N,) bool: false only where the manifest says ``translation_observable = false``;
-        null, true or no column (synthetic, release, older exports) mean usable."""
-        if "translation_observable" not in trajectories.column_names:
-            return np.ones(trajectories.num_rows, bool)
-        column = trajectories["translation_observable"]
-        if not (pa.types.is_boolean(column.type) or pa.types.is_null(column.type)):
-            raise ValueError(f"{self.dir / 'trajectories.parquet'}: column translation_observable is "
-                             f"{column.type}, expected bool (true, false or null)")
-        return pc.fill_null(column.cast(pa.bool_()), True).to_numpy(zero_copy_only=False).astype(bool)
-
-    def __len__(self) -> int:
-        return len(self.trajectory_id)
-
-
 class WindowDataset:
     """Windows of one split (``train``, ``val`` or ``all``) of a manifest.
 
@@ -247,6 +125,9 @@ class WindowDataset:
     def __init__(self, manifest: Manifest, split: str, config: DataConfig, normalizer: Normalizer,
                  features=None, noise_dim: int = 384):
         self.m, self.config, self.norm, self.features, self.noise_dim = manifest, config, normalizer, features, noise_dim
+        if config.motions_per_frame != manifest.motions_per_image:
+            raise ValueError(f"data.motions_per_frame = {config.motions_per_frame}, but {manifest.dir} has an image "
+                             f"every {manifest.motions_per_image} frames (stats.json motions_per_image)")
         val = video_split(list(manifest.video_id), config.val_fraction)
         in_val = np.isin(manifest.video_id, list(val))
         keep = {"train": ~in_val, "val": in_val, "all": np.ones(len(manifest), bool)}[split]
@@ -302,10 +183,8 @@ class WindowDataset:
         motion_mask = valid & ~np.isnan(motion).any(-1)
         image_row, frame_mask = row[:, ::K], valid[:, ::K]  # (B, T)
 
-        origin = m.offset[traj] + start * K
-        R0 = to_matrix(m.quat[origin])  # (B, 3, 3)
-        positions = np.einsum("bji,btj->bti", R0, m.position[image_row] - m.position[origin][:, None])
-        quats = qmul(qconj(m.quat[origin])[:, None], m.quat[image_row])
+        origin = m.offset[traj] + start * K  # the window's first pose: what its poses are relative to
+        positions, quats = relative_to(m.position[origin], m.quat[origin], m.position[image_row], m.quat[image_row])
 
         flip = np.asarray(random["flip"], bool)
         v, w = motion[..., :3], motion[..., 3:]

@@ -27,12 +27,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from train.baseline import RT1Baseline, RT1Config
+from train.baseline import RT1Baseline
+from dataset.images import JPEG_QUALITY
+from dataset.images import observation as image_observation
+from dataset.schema import IMAGE_SIZE
 from train.checkpoint import CheckpointError
 from train.checkpoint import load_model as load_checkpoint_folder
-from train.data import FPV_CODES, Normalizer
+from dataset.reader import FPV_CODES
+from train.data import Normalizer
 from train.geometry import integrate, rereference
-from train.model import DVGFormer, DVGFormerConfig
+from train.model import DVGFormer
 
 CHUNK_STEP = 15
 """Frames dropped from the context when it is full (release: chunk 30, step 15)."""
@@ -272,9 +276,14 @@ class LearnedPolicy:
     The ``<Cond>`` noise of episode k is drawn from ``seed`` and k: the same seed gives the
     same episodes, another seed other paths."""
 
-    def __init__(self, model, normalizer: Normalizer, extractor, seed: int = 0, use_cache: bool = True):
+    def __init__(self, model, normalizer: Normalizer, extractor, seed: int = 0, use_cache: bool = True,
+                 images: dict | None = None):
         self.model, self.norm, self.extractor = model.eval(), normalizer, extractor
         self.seed, self.use_cache = seed, use_cache
+        # how the training images were stored: observations take the same route (dataset.images)
+        images = images or {}
+        self.image_size = tuple(images.get("image_size") or IMAGE_SIZE)
+        self.jpeg_quality = int(images.get("jpeg_quality") or JPEG_QUALITY)
         self.episode = -1
         self.decoder = None
         self.device = next(model.parameters()).device
@@ -294,7 +303,7 @@ class LearnedPolicy:
         if extractor.revision != ckpt["backbone_revision"]:
             raise ValueError(f"the model was trained on features of backbone revision {ckpt['backbone_revision']}, "
                              f"this extractor is {extractor.revision}")
-        return cls(model, norm, extractor, seed)
+        return cls(model, norm, extractor, seed, images=ckpt.get("images"))
 
     def episode_noise(self, episode: int) -> torch.Tensor:
         """(1, d): the ``<Cond>`` noise of episode ``episode``, a function of (seed, episode)."""
@@ -319,7 +328,7 @@ class LearnedPolicy:
         backbones once on the B new images, then one decoder call per token for all rows."""
         if self.decoder is None:
             raise RuntimeError("call reset_batch(observations, fpv) first")
-        dino, depth = self.extractor(np.stack([np.asarray(o["image"]) for o in observations]))
+        dino, depth = self.extractor(np.stack([self._image(o) for o in observations]))
         f = lambda k: torch.as_tensor(np.stack([np.asarray(o[k], np.float32) for o in observations]),
                                       device=self.device)
         a = self.decoder.step(f("position"), f("quat"), dino.to(self.device), depth.to(self.device))
@@ -329,10 +338,14 @@ class LearnedPolicy:
         """Only these rows of the batch go on (the others' episodes ended)."""
         self.decoder.keep(torch.as_tensor(rows, dtype=torch.long, device=self.device))
 
+    def _image(self, observation: dict) -> np.ndarray:
+        """The observation's picture as training saw its images (size checked, JPEG round trip)."""
+        return image_observation(observation["image"], self.image_size, self.jpeg_quality)
+
     def select_action(self, observation: dict) -> np.ndarray:
         if self.decoder is None:
             raise RuntimeError("call reset(observation, fpv) first")
-        dino, depth = self.extractor(np.asarray(observation["image"])[None])
+        dino, depth = self.extractor(self._image(observation)[None])
         f = lambda k: torch.as_tensor(np.asarray(observation[k], np.float32), device=self.device)[None]
         a = self.decoder.step(f("position"), f("quat"), dino.to(self.device), depth.to(self.device))
         return self.norm.denormalise_motions(a[0]).double().cpu().numpy()

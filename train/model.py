@@ -51,27 +51,48 @@ PREFIX = 2
 
 
 @dataclass
-class DVGFormerConfig:
+class ModelConfig:
+    """What every learned policy's config has (``train.registry``): a GPT-2 backbone over
+    image tokens, predicting motions."""
     hidden_size: int = 384
-    """Token width (GPT-2 ``n_embd``); the positional halves are hidden_size / 2 each."""
+    """Token width (GPT-2 ``n_embd``)."""
     n_layer: int = 12
     """GPT-2 blocks."""
     n_head: int = 6
     """Attention heads."""
-    max_frames: int = 30
-    """Frames in the context (10 s at 3 fps): rows of the frame-level embedding."""
     motions_per_frame: int = 5
-    """Motion tokens per frame (15 fps / 3 fps)."""
+    """Motion tokens per frame (15 fps / 3 fps; set from the dataset's motions_per_image)."""
     image_grid: tuple = (5, 9)
     """Image token grid (45 tokens)."""
     dino_dim: int = 384
     """Channels of the cached DINOv2 features (ViT-S: 384); set from the extractor."""
-    pose_dim: int = 7
-    """Pose input: position (3) and quaternion (4)."""
     motion_dim: int = 6
     """Motion: v (3) and ω (3) in the current camera's frame."""
     dropout: float = 0.1
     """GPT-2's residual, embedding and attention dropout."""
+
+    @property
+    def image_tokens(self) -> int:
+        return self.image_grid[0] * self.image_grid[1]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ModelConfig":
+        """The config a checkpoint stores (lists back to tuples)."""
+        data = dict(data)
+        if "image_grid" in data:
+            data["image_grid"] = tuple(data["image_grid"])
+        return cls(**data)
+
+
+@dataclass
+class DVGFormerConfig(ModelConfig):
+    max_frames: int = 30
+    """Frames in the context (10 s at 3 fps): rows of the frame-level embedding."""
+    pose_dim: int = 7
+    """Pose input: position (3) and quaternion (4)."""
     residual_motion: bool = True
     """Predict each motion as the one before it plus a correction (head zero-initialised),
     and give ``<BoA>`` the previous motion as input. A saved config without this field
@@ -80,10 +101,6 @@ class DVGFormerConfig:
     """The release's prefix order ``[drone type, noise]``, both LayerNorm'd, and raw pooled
     depth (no division by its mean): set by ``--init-from-release`` (with residual_motion
     off) so that the loaded weights compute the release's function."""
-
-    @property
-    def image_tokens(self) -> int:
-        return self.image_grid[0] * self.image_grid[1]
 
     @property
     def tokens_per_frame(self) -> int:
@@ -98,17 +115,11 @@ class DVGFormerConfig:
     def max_tokens(self) -> int:
         return PREFIX + self.max_frames * self.tokens_per_frame
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
     @classmethod
     def from_dict(cls, data: dict) -> "DVGFormerConfig":
         """The config a checkpoint stores. Fields added later take the value that gives the
         behaviour the checkpoint was trained with, not today's default."""
-        data = {"residual_motion": False, **data}
-        if "image_grid" in data:
-            data["image_grid"] = tuple(data["image_grid"])
-        return cls(**data)
+        return super().from_dict({"residual_motion": False, **data})
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:

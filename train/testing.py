@@ -1,6 +1,6 @@
 """A tiny final manifest for tests and benchmarks, built without the pipeline.
 
-It goes through ``manifests.dataset.export_dataset`` from a fake normalize view (the
+It goes through ``dataset.export.export_dataset`` from a fake normalize view (the
 way ``tests/test_export.py`` does), so the files are exactly what training reads from a
 real run: ``trajectories.parquet``, ``frames/*.parquet``, ``images/``, ``stats.json``.
 Paths are smooth synthetic flights (forward motion, slow yaw and climb); images are
@@ -15,13 +15,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from manifests.dataset import FRAME_SCHEMA, MOTION_COLUMNS, export_dataset
-from manifests.hashing import sha256_bytes
+from dataset.export import export_dataset, image_info
+from dataset.images import store_jpeg
+from dataset.sample import frame_table
+from dataset.schema import MOTIONS_PER_IMAGE
 from poses.path import integrate
 
 FPS = 15
-PER_IMAGE = 5
+PER_IMAGE = MOTIONS_PER_IMAGE
 WIDTH, HEIGHT = 294, 168
+JPEG_QUALITY = 90
 
 
 def synthetic_path(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -38,7 +41,7 @@ def synthetic_path(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.nda
     return positions, quats, motion
 
 
-def write_image(media: Path, rng: np.random.Generator, tint: np.ndarray) -> tuple[str, str]:
+def texture(rng: np.random.Generator, tint: np.ndarray) -> np.ndarray:
     """A random texture, tinted per trajectory (a scene's look), with a left-to-right ramp."""
     import cv2
 
@@ -46,18 +49,15 @@ def write_image(media: Path, rng: np.random.Generator, tint: np.ndarray) -> tupl
     image = cv2.resize(base, (WIDTH, HEIGHT), interpolation=cv2.INTER_LINEAR).astype(np.float32)
     ramp = np.linspace(0, 60, WIDTH, dtype=np.float32)[None, :, None]
     image = np.clip(image * 0.4 + tint * 0.6 + ramp, 0, 255).astype(np.uint8)
-    data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
-    digest = sha256_bytes(data)
-    rel = f"images/{digest[:2]}/{digest}.jpg"
-    (media / rel).parent.mkdir(parents=True, exist_ok=True)
-    (media / rel).write_bytes(data)
-    return digest, rel
+    return image[:, :, ::-1]  # RGB (drawn as BGR: the bytes stored are those of earlier fixtures)
 
 
 def make_tiny_manifest(workdir: Path, videos: int = 3, per_video: int = 2,
-                       frames: tuple[int, ...] = (150, 97, 60, 150, 120, 33), seed: int = 0) -> Path:
+                       frames: tuple[int, ...] = (150, 97, 60, 150, 120, 33), seed: int = 0,
+                       motions_per_image: int = PER_IMAGE) -> Path:
     """Build ``workdir/dataset`` with ``videos × per_video`` trajectories; the k-th
-    trajectory has ``frames[k % len(frames)]`` 15-fps frames. Returns the dataset path."""
+    trajectory has ``frames[k % len(frames)]`` 15-fps frames, an image every
+    ``motions_per_image`` of them. Returns the dataset path."""
     workdir = Path(workdir)
     rng = np.random.default_rng(seed)
     media = workdir / "media"
@@ -68,25 +68,13 @@ def make_tiny_manifest(workdir: Path, videos: int = 3, per_video: int = 2,
         positions, quats, motion = synthetic_path(n, rng)
         folder = media / "normalize" / f"item{k}"
         folder.mkdir(parents=True, exist_ok=True)
-        image_frames = np.arange(0, n, PER_IMAGE)
+        image_frames = np.arange(0, n, motions_per_image)
         tint = rng.uniform(0, 200, 3).astype(np.float32)
-        stored = {int(i): write_image(media, rng, tint) for i in image_frames}
-        image_index = np.full(n, -1)
-        image_index[image_frames] = np.arange(len(image_frames))
+        stored = {int(i): store_jpeg(texture(rng, tint), media, JPEG_QUALITY) for i in image_frames}
         trajectory_id = f"traj{k:03d}"
-        columns = {
-            "trajectory_id": pa.array([trajectory_id] * n), "frame": pa.array(np.arange(n), pa.int32()),
-            "t": np.arange(n) / FPS, "video_time_s": clip * 10 + np.arange(n) / FPS,
-            **{c: positions[:, j] for j, c in enumerate("xyz")},
-            **{c: quats[:, j] for j, c in enumerate(("qw", "qx", "qy", "qz"))},
-            **{c: pa.array(motion[:, j], pa.float64(), mask=np.isnan(motion[:, j]))
-               for j, c in enumerate(MOTION_COLUMNS)},
-            "interpolated": np.zeros(n, bool),
-            "image_index": pa.array(image_index, pa.int32(), mask=image_index < 0),
-            "image_sha256": pa.array([stored[i][0] if i in stored else None for i in range(n)], pa.string()),
-            "image_path": pa.array([stored[i][1] if i in stored else None for i in range(n)], pa.string()),
-        }
-        pq.write_table(pa.Table.from_pydict(columns, schema=FRAME_SCHEMA), folder / "frames.parquet")
+        frames_table = frame_table(trajectory_id, positions, quats, motion[:-1, :3], motion[:-1, 3:],
+                                   clip * 10 + np.arange(n) / FPS, motions_per_image, stored)
+        pq.write_table(frames_table, folder / "frames.parquet")
         (folder / "normalized.tum").write_text("# t x y z qx qy qz qw\n")
         rows.append({"status": "ok", "item_key": f"{seed:032d}{k:032d}", "data_version": f"v{seed}-{k}",
                      "trajectory_id": trajectory_id, "video_id": video, "clip_id": f"{video}/{clip}",
@@ -95,7 +83,8 @@ def make_tiny_manifest(workdir: Path, videos: int = 3, per_video: int = 2,
                      "num_images": len(image_frames), "num_frames": n, "trajectory_duration_s": n / FPS,
                      "fpv": [True, None, False][k % 3], "max_speed_ratio": 1.5, "ukf_score": 0.05,
                      "scale": 1.0, "width": WIDTH, "height": HEIGHT})
-    return export_dataset(pa.Table.from_pylist(rows), workdir, log=lambda *a: None)
+    return export_dataset(pa.Table.from_pylist(rows), workdir, log=lambda *a: None,
+                          images=image_info(motions_per_image, (HEIGHT, WIDTH), JPEG_QUALITY))
 
 
 def one_thread():

@@ -50,7 +50,8 @@ from pipeline.lock import RunLock
 from train.baseline import RT1Config
 from train.checkpoint import (MARKER, WEIGHTS, flatten_optimizer, load_weights, read_checkpoint, restore_rng,
                               rng_parts, unflatten_optimizer, write_checkpoint)
-from train.data import DataConfig, Manifest, Normalizer, WindowDataset
+from dataset.reader import Manifest
+from train.data import DataConfig, Normalizer, WindowDataset
 from train.features import DEPTH_REPO, DINO_REPO, FeatureExtractor, features_for
 from train.model import DVGFormerConfig, parameter_count
 from train.registry import model_entry
@@ -66,7 +67,7 @@ class TrainConfig:
     """Windows per process per micro-step (paper: 32 per GPU)."""
     grad_accum: int = bounded(4, ge=1)
     """Micro-steps per optimizer step (paper: 4). Global batch = batch_size × grad_accum × processes."""
-    lr: float = bounded(1e-4, gt=0, le=1)
+    lr: float = bounded(1e-4, ge=0, le=1)
     """Peak learning rate (release: 1e-4)."""
     weight_decay: float = bounded(0.01, ge=0)
     """AdamW weight decay, on matrices and convolution kernels only (not biases, norms, embeddings' 1-D tokens)."""
@@ -323,11 +324,18 @@ class Trainer:
             saved = read_checkpoint(self.out, training_state=True)
             if "train_config" not in saved.meta or "rng" not in saved.meta:
                 raise ValueError(f"--resume: {saved.path} holds weights only (an export), not a training state")
+        manifest = Manifest(self.dataset)
+        if cfg.data.motions_per_frame != manifest.motions_per_image:
+            # the export says how many motions follow each image (normalize's image_fps)
+            self.log(f"data.motions_per_frame = {manifest.motions_per_image}: the dataset has an image every "
+                     f"{manifest.motions_per_image} frames")
+            cfg = self.config = dataclasses.replace(
+                cfg, data=dataclasses.replace(cfg.data, motions_per_frame=manifest.motions_per_image))
+        if saved is not None:
             self._check_same_config(saved.meta["train_config"])
         random.seed(cfg.seed)
         np.random.seed(cfg.seed)
         torch.manual_seed(cfg.seed)
-        manifest = Manifest(self.dataset)
         if manifest.stats.get("images_missing"):
             # a frame without its image would silently train as padding (no image tokens)
             raise ValueError(f"{self.dataset}: {manifest.stats['images_missing']} images are missing (an imported "
@@ -335,6 +343,8 @@ class Trainer:
                              "W/release-sources.txt` through normalize first, docs/TRAINING.md)")
         self.normalizer = Normalizer.from_stats(manifest.stats, cfg.data.position_scale)
         self.dataset_version = manifest.version
+        self.images = {"motions_per_image": manifest.motions_per_image, "image_size": list(manifest.image_size),
+                       "jpeg_quality": manifest.jpeg_quality}
         if saved is not None:
             self._check_same_data(saved.meta)
         self.feature_extractor, features = self.prepare_features(manifest)
@@ -515,7 +525,7 @@ class Trainer:
             rng_tensors, rng_meta = rng_parts(random.getstate(), np.random.get_state(), torch_states, cuda_states)
             meta = {"step": step, "model_kind": self.model.kind, "model_config": self.model.config.to_dict(),
                     "normalizer": self.normalizer.to_dict(), "dataset": str(self.dataset),
-                    "dataset_version": self.dataset_version, "backbones": self.backbone_spec(),
+                    "dataset_version": self.dataset_version, "images": self.images, "backbones": self.backbone_spec(),
                     "backbone_revision": self.revision, "train_config": self.config.to_dict(),
                     "world_size": self.world, "optimizer": optimizer_meta,
                     "scheduler": self.scheduler.state_dict(), "rng": rng_meta}

@@ -23,92 +23,95 @@ import os
 import shutil
 import uuid
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from manifests.hashing import sha256_json
+from dataset.images import JPEG_QUALITY
+from dataset.schema import (DEPTH_COLUMNS, EXPORT_VERSION, IMAGE_SIZE, MOTION_COLUMNS, MOTIONS_PER_IMAGE,
+                            TRAJECTORIES_PER_PART, TRAJECTORY_COLUMNS)
 from manifests.folders import ForeignFolderError
+from manifests.hashing import sha256_json
 from manifests.store import atomic_write_bytes
-
-EXPORT_VERSION = "2"
-TRAJECTORIES_PER_PART = 1000
-MOTION_COLUMNS = ("vx", "vy", "vz", "wx", "wy", "wz")
-
-FRAME_SCHEMA = pa.schema([
-    ("trajectory_id", pa.string()), ("frame", pa.int32()), ("t", pa.float64()),
-    ("video_time_s", pa.float64()),
-    ("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64()),
-    ("qw", pa.float64()), ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()),
-    *[(c, pa.float64()) for c in MOTION_COLUMNS],
-    ("interpolated", pa.bool_()), ("image_index", pa.int32()), ("image_sha256", pa.string()),
-    ("image_path", pa.string()),
-])
-"""One row per 15-fps frame of a trajectory (README "Final manifest")."""
-
-OBSERVABILITY_COLUMNS = (
-    "translation_observable", "derotated_parallax_median_deg", "derotated_parallax_p90_deg",
-    "parallax_median_deg", "parallax_p90_deg", "parallax_fraction_2deg", "parallax_fraction_5deg",
-    "baseline_over_depth", "extent_over_depth", "step_baseline_over_depth")
-"""ukf-threshold's verdict on the path's translation and the sfm numbers behind it
-(``quality.observability``, which this bottom layer cannot import: kept equal by a test)."""
-
-TRAJECTORY_COLUMNS = [
-    "trajectory_id", "clip_id", "video_id", "start_time_s", "trajectory_duration_s",
-    "num_frames", "num_images", "scale", "ukf_score", "max_speed_ratio", "fpv", "preset",
-    "registered_fraction", "reproj_error", "focal_px", "width", "height",
-    "source",  # optional: "synthetic" for `pipeline synth` flights; rows without it still export
-    "sfm_rung",  # optional: the ladder rung whose reconstruction this is (preset "ladder")
-    "interpolated_share",  # optional: share of the clip's 15-fps poses interpolated, not measured by SfM
-    # optional (older rows lack them; null = not measured): can SfM's translation be trusted?
-    # (quality.observability; false only under ukf-threshold's unobservable = "mark")
-    *OBSERVABILITY_COLUMNS,
-]
 
 
 def ok_rows(view: pa.Table) -> pa.Table:
     return view.filter(pc.equal(view["status"], "ok")).sort_by("trajectory_id")
 
 
-def export_dataset(view: pa.Table, workdir: Path, log=print) -> Path:
-    """Build ``WORKDIR/dataset`` from the ok rows of the normalize view (if they changed)."""
+def image_info(motions_per_image: int = MOTIONS_PER_IMAGE, image_size=IMAGE_SIZE, jpeg_quality: int = JPEG_QUALITY) -> dict:
+    """What ``stats.json`` records about the images, which the reader checks and a policy's
+    observations must match."""
+    return {"motions_per_image": int(motions_per_image), "image_size": [int(image_size[0]), int(image_size[1])],
+            "jpeg_quality": int(jpeg_quality)}
+
+
+class DatasetWriter(Protocol):
+    """Writes an export's tables and files into a fresh folder; ``export_dataset`` versions,
+    describes (``stats.json``) and publishes it. Another format is one class with these
+    two members, passed as ``export_dataset(..., writer=...)``."""
+    name: str
+
+    def write(self, folder: Path, rows: pa.Table, records: list[dict], media: Path) -> list[pa.Table]:
+        """Write the export of ``rows`` (the ok normalize rows; ``records`` the same as
+        dicts) into ``folder``; returns the frame tables, for the statistics."""
+
+
+class ParquetWriter:
+    """Today's layout (module doc): Parquet tables, TUM files, hard-linked images."""
+    name = "parquet"
+
+    def write(self, folder: Path, rows: pa.Table, records: list[dict], media: Path) -> list[pa.Table]:
+        (folder / "frames").mkdir(parents=True)
+        (folder / "tum").mkdir()
+        frame_tables = []
+        for part, start in enumerate(range(0, max(len(records), 1), TRAJECTORIES_PER_PART)):
+            tables = [pq.read_table(r["frames_path"]) for r in records[start:start + TRAJECTORIES_PER_PART]]
+            if tables:
+                table = pa.concat_tables(tables, promote_options="default")
+                pq.write_table(table, folder / "frames" / f"part-{part:05d}.parquet")
+                frame_tables.append(table)
+        for r in records:
+            shutil.copyfile(r["normalized_tum_path"], folder / "tum" / f"{r['trajectory_id']}.txt")
+        for table in frame_tables:
+            stored = [c for c in ("image_path", DEPTH_COLUMNS[1]) if c in table.column_names]
+            for rel in set(p for c in stored for p in table[c].to_pylist() if p):
+                target = folder / rel
+                target.parent.mkdir(parents=True, exist_ok=True)
+                try:
+                    os.link(media / rel, target)
+                except OSError:
+                    shutil.copyfile(media / rel, target)
+        pq.write_table(rows.select([c for c in TRAJECTORY_COLUMNS if c in rows.column_names]),
+                       folder / "trajectories.parquet")
+        return frame_tables
+
+
+def export_dataset(view: pa.Table, workdir: Path, log=print, images: dict | None = None,
+                   writer: DatasetWriter | None = None) -> Path:
+    """Build ``WORKDIR/dataset`` from the ok rows of the normalize view (if they changed).
+    ``images``: ``image_info(...)`` of how the rows' images were made (default: 5 motions
+    per image, 168×294, quality 95); ``writer``: the format (default ``ParquetWriter``)."""
+    writer = writer or ParquetWriter()
+    images = images or image_info()
     rows = ok_rows(view)
     workdir = Path(workdir)
     link, store = workdir / "dataset", workdir / ".datasets"
     items = sorted(zip(rows["item_key"].to_pylist(), rows["data_version"].to_pylist()))
-    version = sha256_json({"export": EXPORT_VERSION, "items": items})[:32]
+    version = sha256_json({"export": EXPORT_VERSION, "format": writer.name, "images": images, "items": items})[:32]
     if link.is_symlink() and (link / "VERSION").is_file() and (link / "VERSION").read_text().strip() == version:
         return link
+    check_export_target(workdir)
     store.mkdir(exist_ok=True)
     for stale in store.glob(".tmp-*"):  # left by an export that was killed
         shutil.rmtree(stale, ignore_errors=True)
     tmp = store / f".tmp-{uuid.uuid4().hex[:8]}"
-    (tmp / "frames").mkdir(parents=True)
-    (tmp / "tum").mkdir()
     records = rows.to_pylist()
-    frame_tables = []
-    for part, start in enumerate(range(0, max(len(records), 1), TRAJECTORIES_PER_PART)):
-        tables = [pq.read_table(r["frames_path"]) for r in records[start:start + TRAJECTORIES_PER_PART]]
-        if tables:
-            table = pa.concat_tables(tables)
-            pq.write_table(table, tmp / "frames" / f"part-{part:05d}.parquet")
-            frame_tables.append(table)
-    for r in records:
-        shutil.copyfile(r["normalized_tum_path"], tmp / "tum" / f"{r['trajectory_id']}.txt")
-    media = workdir / "media"
-    for table in frame_tables:
-        for rel in set(p for p in table["image_path"].to_pylist() if p):
-            target = tmp / rel
-            target.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                os.link(media / rel, target)
-            except OSError:
-                shutil.copyfile(media / rel, target)
-    pq.write_table(rows.select([c for c in TRAJECTORY_COLUMNS if c in rows.column_names]),
-                   tmp / "trajectories.parquet")
-    stats = dataset_statistics(rows, frame_tables)
+    frame_tables = writer.write(tmp, rows, records, workdir / "media")
+    stats = {**dataset_statistics(rows, frame_tables), **images}
     atomic_write_bytes(tmp / "stats.json", json.dumps(stats, indent=1).encode())
     atomic_write_bytes(tmp / "items.json", json.dumps({"normalize_items": items}).encode())
     atomic_write_bytes(tmp / "VERSION", (version + "\n").encode())
@@ -200,8 +203,8 @@ def dataset_statistics(rows: pa.Table, frame_tables: list[pa.Table]) -> dict:
         has_motion = ~np.isnan(motion).any(1)
         stats["motion_steps"] = int((has_motion & ~touches).sum())
         stats["motion_steps_interpolated"] = int((has_motion & touches).sum())
-        # (every step touches an interpolated frame: their statistics rather than none)
-        motion = motion[has_motion & ~touches] if stats["motion_steps"] else motion[has_motion]
+        motion = motion[has_motion & ~touches]
+    if frames is not None and frames.num_rows and len(motion):  # no measured step: none (as the release's)
         stats["motion_columns"] = list(MOTION_COLUMNS)
         stats["motion_mean"] = motion.mean(0).tolist()
         stats["motion_std"] = motion.std(0).tolist()
