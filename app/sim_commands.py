@@ -103,7 +103,7 @@ def add_parsers(sub) -> None:
                    help="with --executor dask: an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers "
                         "write plots and videos under --out: a shared filesystem, or --no-plots)")
     e.add_argument("--kinds", help="comma-separated scene kinds (default: all 11)")
-    e.add_argument("--resolution", default="225x400", help="HxW of rendered frames (default 225x400; release 168x294)")
+    e.add_argument("--resolution", default="168x294", help="HxW of rendered frames (default 168x294, the release's and the exports' image size; a learned policy needs its training images' size)")
     e.add_argument("--fpv", action="store_true", help="fly as FPV: 1.0 m per unit, 12-mm lens")
     e.add_argument("--video", action="store_true", help="an mp4 per episode (every 15-fps pose rendered)")
     e.add_argument("--no-plots", action="store_true", help="no trajectory plots")
@@ -151,20 +151,25 @@ def _check_resolution(text: str, flag: str, minimum: int = 16) -> tuple[int, int
     return height, width
 
 
-def _check_policies(specs: list[str]) -> None:
-    """Every --policy builds (a learned one loads its checkpoint): a bad argument or file is
-    exit 2 naming it, before any worker starts."""
+def _check_policies(specs: list[str], resolution: tuple[int, int]) -> None:
+    """Every --policy builds (a learned one loads its checkpoint, and must have been trained
+    on images of the render size): a bad argument or file is exit 2 naming it, before any
+    worker starts."""
     from sim.evaluate import make_policy
 
     if not specs:
         raise ValueError("--policy: no policy given (an empty list)")
     for spec in specs:
         try:
-            make_policy(spec)
+            policy = make_policy(spec)
         except KeyError as exc:
             raise ValueError(f"--policy {spec}: {exc.args[0]}") from None
         except (ValueError, FileNotFoundError) as exc:
             raise ValueError(f"--policy {spec}: {exc}") from None
+        size = getattr(policy, "image_size", None)
+        if size is not None and tuple(size) != tuple(resolution):
+            raise ValueError(f"--policy {spec}: trained on {size[0]}x{size[1]} images; --resolution is "
+                             f"{resolution[0]}x{resolution[1]} (render at {size[0]}x{size[1]})")
 
 
 def _scene_config(size):
@@ -235,8 +240,7 @@ def cmd_evaluate(args) -> int:
     check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
                                    "jobs": args.jobs, "samples": args.samples, "scene_size": args.scene_size,
                                    "batch": args.batch})
-    _check_resolution(args.resolution, "--resolution")
-    _check_policies(specs)
+    _check_policies(specs, _check_resolution(args.resolution, "--resolution"))
     kinds = tuple(k.strip() for k in args.kinds.split(",")) if args.kinds else SCENE_TYPES
     unknown = [k for k in kinds if k not in SCENE_TYPES]
     if unknown or args.scenes < 1 or args.starts < 1 or args.seconds <= 0:

@@ -16,7 +16,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dataset.images import JPEG_QUALITY
-from dataset.schema import IMAGE_SIZE, MOTION_COLUMNS, MOTIONS_PER_IMAGE, POSE_COLUMNS
+from dataset.schema import DEPTH_COLUMNS, IMAGE_SIZE, MOTION_COLUMNS, MOTIONS_PER_IMAGE, POSE_COLUMNS
 
 FPV_CODES = {False: 0, True: 1, None: 2}
 """Drone-type token: 0 non-FPV, 1 FPV, 2 unknown (the manifest's ``fpv`` is null when the
@@ -69,6 +69,9 @@ class Manifest:
         has_image = pc.is_valid(sha).to_numpy(zero_copy_only=False)
         self.image_sha256 = sha.filter(has_image).to_numpy(zero_copy_only=False)
         self.image_path = frames["image_path"].filter(has_image).to_numpy(zero_copy_only=False)
+        # the renderer's depth beside each image (synthetic sets; None: the export has none)
+        self.depth_path = (frames[DEPTH_COLUMNS[1]].filter(has_image).to_pylist()
+                           if DEPTH_COLUMNS[1] in frames.column_names else None)
         self.image_id = np.full(len(ids), -1, np.int64)
         self.image_id[has_image] = np.arange(has_image.sum())
         self.n_images = -(-self.n_frames // self.motions_per_image)

@@ -87,7 +87,7 @@ class EnvConfig:
     seconds: float = 10.0
     """Episode length; the paper flies 10 s (30 frames, 150 motions) and 20 s."""
     fpv: bool = False
-    resolution: str = "225x400"
+    resolution: str = "168x294"
     """Image size (H×W): the paper renders 225×400, the release 168×294."""
     hfov_deg: float | None = None
     """Horizontal field of view; None: the release's lens (FPV 112.6°, non-FPV 73.7°)."""

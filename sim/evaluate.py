@@ -226,7 +226,7 @@ class EvalConfig:
     scene_offset: int = 0
     """Index of the first evaluation scene (to fly a different set of the eval split)."""
     fpv: bool = False
-    resolution: str = "225x400"
+    resolution: str = "168x294"
     jobs: int = 2
     """Worker processes (joblib); 1 runs in this process."""
     batch: int = 1
@@ -526,7 +526,8 @@ def markdown_report(summary: dict, config: EvalConfig, command: str | None, timi
               f"{config.env_config().radius_m} m; the same starts for every policy. Means with 95 % bootstrap "
               f"intervals ({config.bootstrap} resamples) over episodes.", ""]
     if specs and any(label != spec for label, spec in specs.items()):
-        lines += ["Policies: " + "; ".join(f"`{label}` = `{spec}`" for label, spec in specs.items()), ""]
+        lines += ["Policies: " + "; ".join(f"`{label}` = `{spec}`" for label, spec in specs.items() if label != spec),
+                  ""]
     if constant:
         lines += [f"`constant` flies the mean motion {constant['motion_text']} every step, blind "
                   f"(from {constant['source']}).", ""]

@@ -8,7 +8,11 @@ image's features too) and the *pooled* outputs are stored — the average poolin
 5×9 token grid has no parameters, so nothing trainable is lost:
 
 - ``dino``: the 12×21 patch tokens of a 168×294 image, average-pooled to 5×9 → (45, C);
-- ``depth``: the predicted (relative, inverse) depth map, average-pooled to 5×9.
+- ``depth``: the predicted (relative, inverse) depth map, average-pooled to 5×9. With
+  ``depth = "rendered"`` (the depth stand-in: the pretrained Depth-Anything cannot be
+  downloaded here) it is the renderer's own inverse depth that ``pipeline synth`` stored
+  beside each image (``dataset.images.depth_map``), pooled the same way; the simulator's
+  policy pools its observation's depth through the same function.
 
 Store: ``ROOT/<revision>/shard-<hash>.safetensors``, one file per batch of images, each
 with its images' sha256 in the header. ``revision`` hashes the backbone classes, configs
@@ -96,12 +100,24 @@ def tiny_backbones(seed: int = 0, hidden: int = 32):
     return dino, depth
 
 
+RENDERED = "rendered"
+"""``depth = "rendered"``: the depth stand-in (module doc)."""
+
+
+def pool_depth(depth_maps) -> torch.Tensor:
+    """(B, h, w) depth maps → (B, 5, 9): the average pooling both depth sources go through."""
+    x = torch.as_tensor(np.asarray(depth_maps, np.float32) if not isinstance(depth_maps, torch.Tensor) else depth_maps)
+    return F.adaptive_avg_pool2d(x.float().unsqueeze(1), GRID)[:, 0]
+
+
 class FeatureExtractor(torch.nn.Module):
-    """Images → pooled frozen features. ``revision`` names what produced them."""
+    """Images → pooled frozen features. ``revision`` names what produced them. ``depth``
+    None: the depth feature is the rendered depth given to ``forward`` (``RENDERED``)."""
 
     def __init__(self, dino, depth):
         super().__init__()
-        self.dino, self.depth = dino.eval(), depth.eval()
+        self.rendered_depth = depth is None
+        self.dino, self.depth = dino.eval(), (depth.eval() if depth is not None else None)
         for p in self.parameters():
             p.requires_grad_(False)
         self.dino_dim = dino.config.hidden_size
@@ -113,16 +129,20 @@ class FeatureExtractor(torch.nn.Module):
 
     @classmethod
     def pretrained(cls, dino: str = DINO_REPO, depth: str = DEPTH_REPO) -> "FeatureExtractor":
-        return cls(load_pretrained(dino), load_pretrained(depth, depth=True))
+        return cls(load_pretrained(dino), None if depth == RENDERED else load_pretrained(depth, depth=True))
 
     @classmethod
-    def tiny(cls, seed: int = 0, hidden: int = 32) -> "FeatureExtractor":
-        return cls(*tiny_backbones(seed, hidden))
+    def tiny(cls, seed: int = 0, hidden: int = 32, depth: str | None = None) -> "FeatureExtractor":
+        """Random small backbones; ``depth = "rendered"`` keeps only the DINOv2 one."""
+        dino, depth_model = tiny_backbones(seed, hidden)
+        return cls(dino, None if depth == RENDERED else depth_model)
 
     def _revision(self) -> str:
         """sha256 of classes, configs and every weight: the cache key's backbone half."""
         h = hashlib.sha256(repr((IMAGE_SIZE, GRID, "v1")).encode())
-        for model in (self.dino, self.depth):
+        if self.rendered_depth:
+            h.update(b"depth: rendered")
+        for model in (m for m in (self.dino, self.depth) if m is not None):
             h.update(type(model).__name__.encode())
             h.update(model.config.to_json_string(use_diff=False).encode())
             for name, tensor in sorted(model.state_dict().items()):
@@ -139,15 +159,21 @@ class FeatureExtractor(torch.nn.Module):
         return (x - self.mean) / self.std
 
     @torch.no_grad()
-    def forward(self, images) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, H, W, 3) uint8 RGB → dino (B, 45, C) and depth (B, 5, 9), float32."""
+    def forward(self, images, depth_maps=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, H, W, 3) uint8 RGB → dino (B, 45, C) and depth (B, 5, 9), float32. With
+        rendered depth, ``depth_maps`` (B, h, w) (``dataset.images.depth_map``) give the
+        depth; without them (filling the image cache) it is zero until ``features_for``
+        lays the stored maps over it."""
         x = self.preprocess(images)
         h, w = x.shape[-2] // self.patch, x.shape[-1] // self.patch
         tokens = self.dino(pixel_values=x).last_hidden_state[:, 1 + self.registers:]  # CLS, registers
         grid = tokens.transpose(1, 2).reshape(len(x), -1, h, w)
         dino = F.adaptive_avg_pool2d(grid.float(), GRID).flatten(2).transpose(1, 2)
-        depth = self.depth(pixel_values=x).predicted_depth
-        depth = F.adaptive_avg_pool2d(depth.float().unsqueeze(1), GRID)[:, 0]
+        if self.rendered_depth:
+            depth = (pool_depth(depth_maps).to(dino.device) if depth_maps is not None
+                     else dino.new_zeros(len(x), *GRID))
+        else:
+            depth = pool_depth(self.depth(pixel_values=x).predicted_depth)
         return dino, depth
 
 
@@ -309,9 +335,29 @@ class FeatureStore:
 
 def features_for(manifest, extractor: FeatureExtractor, cache_root: str | Path, progress: bool = False,
                  compute: bool = True, log=print) -> FeatureTable:
-    """The feature table of every image of a ``train.data.Manifest`` (computed if missing)."""
+    """The feature table of every image of a ``dataset.reader.Manifest`` (computed if
+    missing). With rendered depth, the stored depth maps of the manifest (and their
+    mirrors) replace the depth feature."""
     store = FeatureStore(cache_root, extractor.revision)
     paths = [manifest.dir / p for p in manifest.image_path]
     if compute:
         store.compute(extractor, list(manifest.image_sha256), paths, progress=progress, log=log)
-    return store.load(list(manifest.image_sha256))
+    table = store.load(list(manifest.image_sha256))
+    if extractor.rendered_depth:
+        table.depth = rendered_depth_features(manifest)
+    return table
+
+
+def rendered_depth_features(manifest) -> torch.Tensor:
+    """(N, 2, 5, 9): each image's stored rendered depth pooled, and its mirror's."""
+    from dataset.images import read_depth
+
+    if manifest.depth_path is None or any(p is None for p in manifest.depth_path):
+        raise ValueError(f"{manifest.dir}: depth = \"rendered\" needs the renderer's depth beside every image "
+                         "(a `pipeline synth` set; real footage has none): train with the depth backbone instead")
+    out = torch.empty(len(manifest.depth_path), 2, *GRID)
+    for start in range(0, len(manifest.depth_path), 1024):
+        maps = np.stack([read_depth(manifest.dir / p) for p in manifest.depth_path[start:start + 1024]])
+        out[start:start + len(maps), 0] = pool_depth(maps)
+        out[start:start + len(maps), 1] = pool_depth(maps[:, :, ::-1].copy())
+    return out

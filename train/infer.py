@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from train.baseline import RT1Baseline
-from dataset.images import JPEG_QUALITY
+from dataset.images import JPEG_QUALITY, depth_map
 from dataset.images import observation as image_observation
 from dataset.schema import IMAGE_SIZE
 from train.checkpoint import CheckpointError
@@ -298,7 +298,8 @@ class LearnedPolicy:
             raise CheckpointError(f"{path}: no backbones / backbone_revision: it cannot say which features it needs")
         if extractor is None:
             spec = ckpt["backbones"]
-            extractor = (FeatureExtractor.tiny(spec["seed"], spec["hidden"]) if spec["kind"] == "tiny"
+            extractor = (FeatureExtractor.tiny(spec["seed"], spec["hidden"], depth=spec.get("depth"))
+                         if spec["kind"] == "tiny"
                          else FeatureExtractor.pretrained(spec["dino"], spec["depth"])).to(device)
         if extractor.revision != ckpt["backbone_revision"]:
             raise ValueError(f"the model was trained on features of backbone revision {ckpt['backbone_revision']}, "
@@ -328,7 +329,8 @@ class LearnedPolicy:
         backbones once on the B new images, then one decoder call per token for all rows."""
         if self.decoder is None:
             raise RuntimeError("call reset_batch(observations, fpv) first")
-        dino, depth = self.extractor(np.stack([self._image(o) for o in observations]))
+        dino, depth = self.extractor(np.stack([self._image(o) for o in observations]),
+                                     np.stack([self._depth(o) for o in observations]) if self.rendered_depth else None)
         f = lambda k: torch.as_tensor(np.stack([np.asarray(o[k], np.float32) for o in observations]),
                                       device=self.device)
         a = self.decoder.step(f("position"), f("quat"), dino.to(self.device), depth.to(self.device))
@@ -342,10 +344,19 @@ class LearnedPolicy:
         """The observation's picture as training saw its images (size checked, JPEG round trip)."""
         return image_observation(observation["image"], self.image_size, self.jpeg_quality)
 
+    @property
+    def rendered_depth(self) -> bool:
+        return getattr(self.extractor, "rendered_depth", False)
+
+    def _depth(self, observation: dict) -> np.ndarray:
+        """The depth stand-in: the observation's rendered depth as ``pipeline synth`` stored it."""
+        return depth_map(observation["depth"])
+
     def select_action(self, observation: dict) -> np.ndarray:
         if self.decoder is None:
             raise RuntimeError("call reset(observation, fpv) first")
-        dino, depth = self.extractor(self._image(observation)[None])
+        dino, depth = self.extractor(self._image(observation)[None],
+                                     self._depth(observation)[None] if self.rendered_depth else None)
         f = lambda k: torch.as_tensor(np.asarray(observation[k], np.float32), device=self.device)[None]
         a = self.decoder.step(f("position"), f("quat"), dino.to(self.device), depth.to(self.device))
         return self.norm.denormalise_motions(a[0]).double().cpu().numpy()

@@ -52,7 +52,7 @@ from train.checkpoint import (MARKER, WEIGHTS, flatten_optimizer, load_weights, 
                               rng_parts, unflatten_optimizer, write_checkpoint)
 from dataset.reader import Manifest
 from train.data import DataConfig, Normalizer, WindowDataset
-from train.features import DEPTH_REPO, DINO_REPO, FeatureExtractor, features_for
+from train.features import DEPTH_REPO, DINO_REPO, RENDERED, FeatureExtractor, features_for
 from train.model import DVGFormerConfig, parameter_count
 from train.registry import model_entry
 
@@ -90,7 +90,9 @@ class TrainConfig:
     dino: str = DINO_REPO
     """DINOv2 weights: a Hugging Face id (in the local cache) or a folder."""
     depth: str = DEPTH_REPO
-    """Depth-Anything-V2 weights: a Hugging Face id (in the local cache) or a folder."""
+    """Depth-Anything-V2 weights: a Hugging Face id (in the local cache) or a folder; or
+    ``rendered``: the depth stand-in, the renderer's own depth stored by ``pipeline synth``
+    (synthetic sets only; the simulator's policy then uses its observation's depth)."""
     tiny_hidden: int = 32
     """Width of the ``tiny`` backbones."""
     feature_cache: str = ""
@@ -276,15 +278,17 @@ class Trainer:
     def extractor(self) -> FeatureExtractor:
         cfg = self.config
         if cfg.backbones == "tiny":
-            return FeatureExtractor.tiny(cfg.seed, cfg.tiny_hidden)
+            return FeatureExtractor.tiny(cfg.seed, cfg.tiny_hidden, depth=cfg.depth)
         if cfg.backbones == "pretrained":
             return FeatureExtractor.pretrained(cfg.dino, cfg.depth)
         raise ValueError(f"backbones = {cfg.backbones!r}: pretrained or tiny")
 
     def backbone_spec(self) -> dict:
         cfg = self.config
-        return ({"kind": "tiny", "seed": cfg.seed, "hidden": cfg.tiny_hidden} if cfg.backbones == "tiny"
-                else {"kind": "pretrained", "dino": cfg.dino, "depth": cfg.depth})
+        if cfg.backbones == "tiny":
+            return {"kind": "tiny", "seed": cfg.seed, "hidden": cfg.tiny_hidden,
+                    **({"depth": RENDERED} if cfg.depth == RENDERED else {})}
+        return {"kind": "pretrained", "dino": cfg.dino, "depth": cfg.depth}
 
     def prepare_features(self, manifest: Manifest):
         """Rank 0 fills the cache; then every rank loads the table."""
