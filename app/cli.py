@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_commands.add_parsers(sub)
     from app import reference_commands
     reference_commands.add_parsers(sub)
-    from app import release
+    from app import import_release as release
     release.add_parsers(sub)
     from app import view
     view.add_parsers(sub)

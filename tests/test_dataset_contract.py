@@ -55,7 +55,7 @@ def test_no_frame_table_schema_image_store_or_relative_pose_code_outside_dataset
 
 
 def test_every_writer_builds_frames_with_the_one_sample_builder():
-    users = {"stages/normalize.py", "sim/synth.py", "app/release.py", "train/testing.py"}
+    users = {"stages/normalize.py", "sim/synth.py", "app/import_release.py", "train/testing.py"}
     for rel in users:
         text = (ROOT / rel).read_text()
         assert "from dataset.sample import" in text and "frame_table(" in text, rel

@@ -1,5 +1,5 @@
 """Interop with the authors' release (hou-yz/dvgformer): its DroneMotion-99k HDF5 → our final
-manifest (``app/release.py``), its DVGFormer checkpoint → our model (``train/release.py``).
+manifest (``app/import_release.py``), its DVGFormer checkpoint → our model (``train/release.py``).
 
 Neither file can be downloaded here, so the tests write small fixtures in the release's
 exact layout: an HDF5 whose members are files' bytes as uint8 datasets, trajectory CSVs
@@ -21,7 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
-import app.release as release
+import app.import_release as release
 import train.testing
 from app.cli import main
 from dataset.export import dataset_statistics, export_state
