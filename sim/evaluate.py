@@ -512,7 +512,12 @@ def paired_differences(records: list[dict], policies: list[str], samples: int = 
 def _cell(stat: dict, digits: int = 1) -> str:
     if not np.isfinite(stat["mean"]):
         return "–"
-    return f"{stat['mean']:.{digits}f} [{stat['low']:.{digits}f}, {stat['high']:.{digits}f}]"
+
+    def num(x: float) -> str:  # a difference of float dust reads 0.00, not -0.00
+        text = f"{x:.{digits}f}"
+        return text[1:] if text.startswith("-") and float(text) == 0 else text
+
+    return f"{num(stat['mean'])} [{num(stat['low'])}, {num(stat['high'])}]"
 
 
 def markdown_report(summary: dict, config: EvalConfig, command: str | None, timing: dict,
