@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from dataset.schema import FRAME_SCHEMA, MOTION_COLUMNS
+from dataset.schema import DEPTH_COLUMNS, FRAME_SCHEMA, MOTION_COLUMNS
 from poses.path import integrate
 from sim.env import load_world
 from sim.scenes import SceneConfig, SceneId, split_of
@@ -25,7 +25,7 @@ def test_pipeline_synth_writes_a_final_manifest_that_integrates_back(tmp_path):
     trajectories = pq.read_table(dataset / "trajectories.parquet").to_pylist()
     frames = pq.read_table(dataset / "frames")
     assert len(trajectories) == 4 and frames.num_rows == 4 * 45
-    assert frames.schema.names == FRAME_SCHEMA.names
+    assert frames.schema.names == FRAME_SCHEMA.names + list(DEPTH_COLUMNS)  # + the renderer's depth per image
     assert {t["source"] for t in trajectories} == {"synthetic"}
     assert all(t["preset"].split(":")[1] in FLIGHT_TYPES for t in trajectories)
     assert all(split_of(int(t["video_id"].rsplit("-", 1)[1])) == "train" for t in trajectories)
