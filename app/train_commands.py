@@ -18,7 +18,8 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("train", help="train DVGFormer or the RT-1 baseline on a final manifest",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", help="the final manifest folder (WORKDIR/dataset)")
-    p.add_argument("--model", choices=["dvgformer", "rt1"], help="default: the config's (dvgformer)")
+    p.add_argument("--model", help="a registered model (train.registry: dvgformer, rt1, ...); default: the "
+                                    "config's (dvgformer)")
     p.add_argument("--config", help="TOML file: TrainConfig fields, [data], [dvgformer], [rt1] tables")
     p.add_argument("--preset", choices=["paper", "cpu"], default=None,
                    help="cpu: the committed CPU run's sizes for 300 steps (minutes on 2 cores; README walk-through); "

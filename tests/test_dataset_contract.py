@@ -156,3 +156,29 @@ def test_one_image_route_gives_equal_features_for_the_export_and_the_policy(tmp_
     assert not torch.equal(raw[0], trained[0])
     with pytest.raises(ImageSizeError, match="render at 168x294"):
         observation(world.renderer.render(R, center, make_camera("225x400"))[0], (168, 294), 95)
+
+
+def test_a_learned_policy_is_one_module_and_one_registration(tmp_path, capsys):
+    """tests/toy_policy.py registers a model; `pipeline train --model toy` trains it and
+    `pipeline evaluate --policy toy:RUN/checkpoint` flies it, by name alone."""
+    import json
+
+    import tests.toy_policy  # noqa: F401  (the registration)
+    from app.cli import main
+    from train.testing import make_tiny_manifest
+
+    dataset = make_tiny_manifest(tmp_path / "w", videos=2, per_video=1, frames=(45, 40))
+    run = tmp_path / "toy"
+    args = ["train", "--dataset", str(dataset), "--model", "toy", "--out", str(run)]
+    for s in ("backbones=tiny", "batch_size=2", "grad_accum=1", "max_steps=2", "progress=false", "data.val_fraction=0"):
+        args += ["--set", s]
+    assert main(args) == 0
+    assert json.loads((run / "checkpoint" / "checkpoint.json").read_text())["model_kind"] == "toy"
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--policy", f"toy:{run / 'checkpoint'}", "--policy", "straight", "--scenes", "1",
+                 "--starts", "1", "--seconds", "1", "--kinds", "plain", "--jobs", "1", "--no-plots",
+                 "--no-progress", "--scene-size", "240", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    toy = [label for label in report["summary"]["policies"] if label.startswith("toy")]
+    assert toy and report["summary"]["policies"][toy[0]]["episodes"] == 1
+    assert toy[0] in report["learned"]

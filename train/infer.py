@@ -221,7 +221,10 @@ def fpv_code(model, fpv: bool | None) -> int:
 
 def make_decoder(model, normalizer: Normalizer, noise: torch.Tensor, fpv: bool | None = None,
                  use_cache: bool = True, chunk_step: int = CHUNK_STEP):
-    """A decoder for B = len(noise) paths of either model."""
+    """A decoder for B = len(noise) paths: a registered model's own (``model.make_decoder``,
+    ``train.registry``), else DVGFormer's or the baseline's."""
+    if hasattr(model, "make_decoder"):
+        return model.make_decoder(normalizer, noise, fpv, use_cache)
     if isinstance(model, RT1Baseline):
         return RT1Decoder(model, len(noise))
     code = torch.full((len(noise),), fpv_code(model, fpv), dtype=torch.long, device=noise.device)

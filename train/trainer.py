@@ -45,7 +45,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from pipeline.config import bounded, check_fields
+from pipeline.config import bounded, check_fields, parse_value
 from pipeline.lock import RunLock
 from train.baseline import RT1Config
 from train.checkpoint import (MARKER, WEIGHTS, flatten_optimizer, load_weights, read_checkpoint, restore_rng,
@@ -60,7 +60,7 @@ from train.registry import model_entry
 @dataclass
 class TrainConfig:
     model: str = "dvgformer"
-    """Which model: ``dvgformer`` or ``rt1`` (the RT-1-inspired baseline)."""
+    """Which model: ``dvgformer``, ``rt1`` (the RT-1-inspired baseline) or another name in ``train.registry``."""
     seed: int = 0
     """Seeds the initialisation, the window order and every augmentation draw."""
     batch_size: int = bounded(32, ge=1)
@@ -178,10 +178,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] = (), prese
         if "=" not in item:
             raise ValueError(f"--set {item!r}: expected KEY=VALUE")
         key, raw = item.split("=", 1)
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw
+        value = parse_value(raw)  # as the pipeline's --set: a TOML value, else the bare word
         *tables, name = key.strip().split(".")
         target = data
         for t in tables:
