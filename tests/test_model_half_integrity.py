@@ -234,6 +234,12 @@ def damaged_checkpoints(run: Path, root: Path) -> dict[str, Path]:
     data = json.loads(meta.read_text())
     data["model_config"]["hidden_size"] = 64
     meta.write_text(json.dumps(data))
+    from safetensors.torch import load_file, save_file
+
+    weights_file = copy("nan-weights") / "model.safetensors"  # a diverged run's weights
+    weights = load_file(str(weights_file))
+    weights[next(k for k, v in weights.items() if v.is_floating_point())].fill_(float("nan"))
+    save_file(weights, str(weights_file))
     (root / "empty-dir").mkdir()
     cases["empty-dir"] = root / "empty-dir"
     (root / "empty.pt").write_bytes(b"")
@@ -246,6 +252,8 @@ def test_damaged_checkpoints_are_exit_2_naming_the_file(run, dataset, tmp_path, 
         assert main(["evaluate", "--policy", f"dvgformer:{path}", "--out", str(tmp_path / "r")]) == 2, name
         err = error_of(capsys)
         assert str(path) in err and "Traceback" not in err, (name, err)
+        if name == "nan-weights":
+            assert "NaN or inf" in err, err
         if path.is_dir() and name not in ("empty-dir", "wrong-shape"):  # as a run to resume (it builds the model from its train config)
             out = tmp_path / f"resume-{name}"
             out.mkdir()
