@@ -189,6 +189,22 @@ def _inwards(world: World, p: np.ndarray, heading: float, margin_m: float = 45.0
     return heading + w * ((home - heading + math.pi) % (2 * math.pi) - math.pi)
 
 
+def _blocked_by(world: World, center: np.ndarray, heading: float, climb: float, reach_m: float) -> str:
+    """The material (``sim.scenes.MATERIAL_NAMES``) of the nearest surface a small fan of
+    rays meets within ``reach_m`` along a direction (axis, ±12° left/right/up/down), or
+    "beside" when the capsule was blocked by something off these rays (a wire to one side)."""
+    from sim.planner import direction
+    from sim.scenes import MATERIAL_NAMES
+
+    d = math.radians(12)
+    dirs = np.array([direction(heading + a, climb + b) for a, b in ((0, 0), (d, 0), (-d, 0), (0, d), (0, -d))])
+    hits = world.renderer.cast(np.broadcast_to(np.asarray(center, np.float32), dirs.shape), dirs.astype(np.float32))
+    if not np.any(hits.hit & (hits.t <= reach_m)):
+        return "beside"
+    prim = int(hits.prim[int(np.argmin(np.where(hits.hit, hits.t, np.inf)))])
+    return MATERIAL_NAMES[int(world.scene.materials[prim])]
+
+
 def plan_flight(kind: str, world: World, rng: np.random.Generator, seconds: float,
                 start=None, planner: PlannerConfig = PlannerConfig()) -> Flight:
     """A flight of this kind from a start of the evaluation's start distribution
@@ -304,6 +320,10 @@ def plan_flight(kind: str, world: World, rng: np.random.Generator, seconds: floa
         R = [_camera(_dir(a, b), r) for a, b, r in zip(yaw, pitch, roll)]
     quats = from_matrix(np.array(R))
     flight = Flight(kind, plan.centers, sign_continuous(quats), fpv, {k: float(v) for k, v in p.items()})
+    for event in plan.events:  # what it avoided, for synth_report.json
+        i = event["step"]
+        event["blocked_by"] = _blocked_by(world, plan.centers[i], plan.headings[i], plan.climbs[i],
+                                          planner.look_ahead_s * max(plan.speeds[i], 1.0) + planner.clearance_m + 3.0)
     flight.avoiding, flight.events = plan.avoiding, plan.events
     return flight
 
@@ -457,7 +477,11 @@ def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir
 def synth_report(flights: list[dict]) -> dict:
     """The summary of ``synth_report.json``: the share of flights with an avoidance
     manoeuvre, the smallest clearance of any flight, and metres per unit against the
-    simulator's (share within ±50 %), overall and per flight type."""
+    simulator's (share within ±50 %), the manoeuvres by kind and by what they avoided
+    (the material ahead: tree, building, metal = poles and wires, ground, …), overall and
+    per flight type."""
+    from collections import Counter
+
     def part(fs):
         if not fs:
             return {}
@@ -466,7 +490,9 @@ def synth_report(flights: list[dict]) -> dict:
                 "min_clearance_m": float(min(f["min_clearance_m"] for f in fs)),
                 "median_min_clearance_m": float(np.median([f["min_clearance_m"] for f in fs])),
                 "unit_ratio_median": float(np.median(ratio)), "unit_ratio_range": [float(ratio.min()), float(ratio.max())],
-                "unit_within_50pct_share": float(np.mean((ratio >= 0.5) & (ratio <= 1.5)))}
+                "unit_within_50pct_share": float(np.mean((ratio >= 0.5) & (ratio <= 1.5))),
+                "manoeuvres": dict(Counter(e["kind"] for f in fs for e in f["manoeuvres"])),
+                "manoeuvres_by_obstacle": dict(Counter(e.get("blocked_by", "?") for f in fs for e in f["manoeuvres"]))}
     types = sorted({f["type"] for f in flights})
     return {"summary": {**part(flights), "by_type": {t: part([f for f in flights if f["type"] == t]) for t in types}},
             "flights": flights}

@@ -62,6 +62,9 @@ def test_pipeline_synth_writes_a_final_manifest_that_integrates_back(tmp_path):
     summary = report["summary"]
     assert 0.0 <= summary["avoidance_share"] <= 1.0 and summary["unit_within_50pct_share"] == 1.0
     assert summary["min_clearance_m"] == min(f["min_clearance_m"] for f in report["flights"])
+    events = [e for f in report["flights"] for e in f["manoeuvres"]]
+    assert sum(summary["manoeuvres_by_obstacle"].values()) == len(events)
+    assert all(e["kind"] in ("turn", "climb", "turn+climb", "slow") and "blocked_by" in e for e in events)
     version = (dataset / "VERSION").read_text()
     assert main(["synth", "--flights", "4", "--workdir", str(work), "--seconds", "3", "--per-scene", "2",
                  "--scene-size", "160", "--jobs", "1", "--no-progress"]) == 0
