@@ -7,15 +7,22 @@ which rung, what it cost). Every (clip, preset) runs through the real pipeline u
 sfm stage in its own workdir; CPU-seconds are this process's plus its children's
 (getrusage), so decoding, keyframe tracking, every COLMAP child and every rung count.
 
-Per row: status, rung, registered fraction, translation ATE (% of path, Sim(3)-aligned),
-rotation error per 15-fps step (degrees: the relative rotation between consecutive frames
-against the true one; a path's orientation drift does not count twice), the observability
-verdict (``translation_observable``, when the sfm rows have it), whole-item CPU-s.
+Per row: status, rung, registered fraction, the share of 15-fps frames interpolated (not
+measured: ``interpolated_share``) and the frames mapped / localised in the map, translation
+ATE (% of path, Sim(3)-aligned), the relative pose error at one 15-fps step (RPE,
+``step_errors``: rotation error per step, the step's translation error relative to its
+length and its direction error), the |Δv| distribution per step over the mean speed
+(``delta_v_distribution``: near 0 where interpolated), the observability verdict
+(``translation_observable``, when the sfm rows have it), whole-item CPU-s and the CPU-s of
+localisation. ATE cannot see interpolation: linear interpolation between close keyframes
+keeps positions right while each step's motion is wrong; the RPE does.
 Summary: per preset, clips reconstructed and not suspect; per ladder rung, the clips it
 was tried on and reconstructed; whether the ladder covers the union of fast and paper;
 per kind and preset, whole-item CPU-s and paper's CPU over fast's and the ladder's
-(``per_kind``); issue 12's target on the forward flights (``targets_1080p``: CPU >= 10x
-below paper's with ATE <= 1.5x paper's, for fast and the ladder). The file also records
+(``per_kind``, with the worst clip's RPE and interpolated share); issue 12's target on the
+forward flights (``targets_1080p``: CPU >= 10x below paper's with ATE <= 1.5x paper's, for
+fast and the ladder); issue 21's (``targets_rpe``: the ladder's per-step errors within
+1.25x of paper's, at most 5 % of the frames interpolated). The file also records
 the command line, the run's wall time and stages/sfm.py's sha256.
 
 ``--decode``: the cost of getting the 15-fps frames of a 1080p clip to 360p the old way
@@ -66,28 +73,65 @@ def cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def rotation_error_per_step(trajectory_path: str, truth: dict) -> dict:
-    """Degrees between the estimated and the true rotation from each frame to the next
-    (15-fps frames that both have a pose, registered or interpolated)."""
+def step_errors(trajectory_path: str, truth: dict, scale: float) -> dict:
+    """Relative pose error at one 15-fps step (RPE) against the truth, over the steps whose
+    two frames both have a pose (registered or interpolated): the rotation error (degrees
+    between the estimated and the true rotation from one frame to the next); and the
+    translation of the step, in the first frame's camera axes (so the world frame does
+    not matter) and scaled by the path's Sim(3) ``scale``: its error relative to the true
+    step length and its direction error (degrees). Steps shorter than 1 mm are left out
+    of the translation numbers (hovers); pans' translation is unobservable anyway."""
     from poses.io import read_trajectory_table
     from poses.quaternion import camera_from_colmap, to_matrix
 
     table = read_trajectory_table(trajectory_path)
     frames = {f["frame"]: f for f in truth["frames"]}
-    errors = []
+    rot, rel, direction = [], [], []
     for k in range(len(table["t"]) - 1):
         a, b = int(table["video_frame"][k]), int(table["video_frame"][k + 1])
         if not (table["has_pose"][k] and table["has_pose"][k + 1] and a in frames and b in frames):
             continue
         est = to_matrix(table["quats"][[k, k + 1]])
-        _, q_true = camera_from_colmap([frames[a]["qvec"], frames[b]["qvec"]], [frames[a]["tvec"], frames[b]["tvec"]])
+        true_c, q_true = camera_from_colmap([frames[a]["qvec"], frames[b]["qvec"]],
+                                            [frames[a]["tvec"], frames[b]["tvec"]])
         true = to_matrix(q_true)
         delta = (est[0].T @ est[1]).T @ (true[0].T @ true[1])
-        errors.append(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
-    if not errors:
-        return {"rot_err_deg_per_step": None, "rot_err_deg_per_step_max": None}
-    return {"rot_err_deg_per_step": round(float(np.mean(errors)), 4),
-            "rot_err_deg_per_step_max": round(float(np.max(errors)), 4)}
+        rot.append(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
+        step_true = true[0].T @ (true_c[1] - true_c[0])
+        step_est = scale * (est[0].T @ (table["centers"][k + 1] - table["centers"][k]))
+        length = np.linalg.norm(step_true)
+        if length > 1e-3:
+            rel.append(np.linalg.norm(step_est - step_true) / length)
+            cos = step_est @ step_true / max(np.linalg.norm(step_est) * length, 1e-12)
+            direction.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+
+    def stat(values, fn):
+        return round(float(fn(values)), 4) if values else None
+
+    return {"rot_err_deg_per_step": stat(rot, np.mean), "rot_err_deg_per_step_median": stat(rot, np.median),
+            "rot_err_deg_per_step_max": stat(rot, np.max),
+            "rpe_trans_rel_mean": stat(rel, np.mean), "rpe_trans_rel_median": stat(rel, np.median),
+            "rpe_dir_deg_mean": stat(direction, np.mean), "rpe_dir_deg_median": stat(direction, np.median),
+            "rpe_steps": len(rot)}
+
+
+def delta_v_distribution(trajectory_path: str) -> dict:
+    """|Δv| per 15-fps step over the mean speed (v = the step's centre difference): where a
+    path is interpolated between keyframes the velocity is piecewise constant (|Δv| ≈ 0);
+    issue 21's measure on clips without truth. Also the share of steps below 1 %."""
+    from poses.io import read_trajectory_table
+
+    table = read_trajectory_table(trajectory_path)
+    v = np.diff(table["centers"], axis=0)
+    speed = np.nanmean(np.linalg.norm(v, axis=1))
+    dv = np.linalg.norm(np.diff(v, axis=0), axis=1) / max(speed, 1e-12)
+    dv = dv[np.isfinite(dv)]
+    if not len(dv):
+        return {}
+    q = np.quantile(dv, [0.1, 0.25, 0.5, 0.75, 0.9])
+    return {"p10": round(float(q[0]), 3), "p25": round(float(q[1]), 3), "median": round(float(q[2]), 3),
+            "p75": round(float(q[3]), 3), "p90": round(float(q[4]), 3),
+            "share_below_1pct": round(float((dv < 0.01).mean()), 3), "steps": int(len(dv))}
 
 
 def run_clip(video: Path, truth: dict | None, preset: str, threads: int) -> list[dict]:
@@ -114,13 +158,17 @@ def run_clip(video: Path, truth: dict | None, preset: str, threads: int) -> list
             if row["trajectory_path"]:  # ok, or dropped as suspect (still measured)
                 entry.update(frames=row["frames"], reconstructed=row["reconstructed"], registered=row["registered"],
                              registered_fraction=row["registered_fraction"], mapper=row["mapper"],
-                             focal_px=round(row["focal_px"], 1), suspect=json.loads(row["suspect_reasons"]))
+                             mapped=row.get("mapped"), localised=row.get("localised"),
+                             interpolated_share=row.get("interpolated_share"),
+                             localise_cpu_s=timings.get("localise_cpu_s"),
+                             focal_px=round(row["focal_px"], 1), suspect=json.loads(row["suspect_reasons"]),
+                             delta_v_over_speed=delta_v_distribution(row["trajectory_path"]))
                 if "translation_observable" in row:
                     entry["translation_observable"] = row["translation_observable"]
                 if truth:
                     acc = accuracy_against(row["trajectory_path"], truth)
                     entry.update(ate_pct=round(acc["ate_pct"], 4), rot_err_deg=round(acc["rot_err_deg"], 3),
-                                 **rotation_error_per_step(row["trajectory_path"], truth),
+                                 **step_errors(row["trajectory_path"], truth, acc["scale"]),
                                  focal_true_px=round(truth["K"][0][0], 1))
             else:
                 entry["error"] = f"{row['error_class']}: {row['error_message']}"
@@ -235,6 +283,7 @@ def summarise(rows: list[dict]) -> dict:
                                        for p in ("fast", "ladder")}
     out["per_kind"] = per_kind(rows)
     out["targets_1080p"] = targets_1080p(out["per_kind"])
+    out["targets_rpe"] = targets_rpe(out["per_kind"])
     return out
 
 
@@ -252,13 +301,54 @@ def per_kind(rows: list[dict]) -> dict:
                 "clips": len(mine), "status": [r["status"] for r in mine], "rung": [r["rung"] for r in mine],
                 "cpu_s": round(sum(r["cpu_s"] for r in mine), 1),
                 # a clip with no model has no ATE: the kind then has none either
-                "ate_pct": None if None in ates else max(ates)}
+                "ate_pct": None if None in ates else max(ates),
+                # per 15-fps step (worst clip of the kind), and how much of it was interpolated
+                **{k: _worst([r.get(k) for r in mine]) for k in RPE_KEYS},
+                "interpolated_share": _worst([r.get("interpolated_share") for r in mine]),
+                "localise_cpu_s": round(sum(r.get("localise_cpu_s") or 0 for r in mine), 2)}
         entry = {"presets": presets}
         if "paper" in presets:
             entry["cpu_ratio_paper_over"] = {
                 p: round(presets["paper"]["cpu_s"] / max(presets[p]["cpu_s"], 1e-9), 2)
                 for p in ("fast", "ladder") if p in presets}
         out[kind] = entry
+    return out
+
+
+RPE_KEYS = ("rot_err_deg_per_step", "rpe_trans_rel_median", "rpe_dir_deg_median")
+TARGET_RPE_RATIO = 1.25       # issue 21: the default's per-step errors within 1.25x of paper's ...
+RPE_NOISE_FLOOR = {"rot_err_deg_per_step": 0.05, "rpe_trans_rel_median": 0.05, "rpe_dir_deg_median": 3.0}
+"""... unless both are below these (a ratio of two tiny errors compares noise)."""
+TARGET_INTERPOLATED_SHARE = 0.05  # ... with at most 5 % of the frames interpolated
+
+
+def _worst(values):
+    """The largest value, None if any clip has none (no model, no truth)."""
+    return None if not values or None in values else max(values)
+
+
+def targets_rpe(kinds: dict) -> dict:
+    """Issue 21's targets per kind for the ladder (the default): each per-step error within
+    ``TARGET_RPE_RATIO`` of paper's (or under the noise floor), interpolated share at most
+    ``TARGET_INTERPOLATED_SHARE``."""
+    out = {}
+    for kind, entry in kinds.items():
+        presets = entry["presets"]
+        if "ladder" not in presets:
+            continue
+        mine, paper = presets["ladder"], presets.get("paper")
+        result = {"interpolated_share": mine["interpolated_share"],
+                  "interpolated_ok": (mine["interpolated_share"] is not None
+                                      and mine["interpolated_share"] <= TARGET_INTERPOLATED_SHARE)}
+        if paper is not None:
+            for key in RPE_KEYS:
+                a, b = mine.get(key), paper.get(key)
+                if a is None or b is None:
+                    result[key] = None
+                    continue
+                ok = a <= max(TARGET_RPE_RATIO * b, RPE_NOISE_FLOOR[key])
+                result[key] = {"ladder": a, "paper": b, "ratio": round(a / max(b, 1e-9), 2), "ok": bool(ok)}
+        out[kind] = result
     return out
 
 
@@ -360,8 +450,9 @@ def main() -> int:
                 entry["kind"] = kind
                 rows.append(entry)
                 print(json.dumps({k: entry.get(k) for k in (
-                    "kind", "preset", "status", "rung", "registered_fraction", "ate_pct",
-                    "rot_err_deg_per_step", "translation_observable", "cpu_s")}), flush=True)
+                    "kind", "preset", "status", "rung", "registered_fraction", "interpolated_share", "ate_pct",
+                    "rot_err_deg_per_step", "rpe_trans_rel_median", "rpe_dir_deg_median", "translation_observable",
+                    "cpu_s", "localise_cpu_s")}), flush=True)
 
     summary = {"size": args.size, "seconds": args.seconds, "fps": args.fps, "threads": args.threads,
                "command": [Path(sys.executable).name, *sys.argv],
@@ -386,7 +477,8 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1))
     for key in ("sound_per_preset", "cpu_s_per_preset", "ladder_rungs",
-                "ladder_covers_union_of_fast_and_paper", "cpu_ratio_paper_over", "per_kind", "targets_1080p"):
+                "ladder_covers_union_of_fast_and_paper", "cpu_ratio_paper_over", "per_kind", "targets_1080p",
+                "targets_rpe"):
         print(key, json.dumps(summary.get(key)))
     return 0
 

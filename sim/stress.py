@@ -22,6 +22,20 @@ kind            motion (scene; heights above the highest surface under the path)
 ``snow``        8 m/s, 30 m over arctic ice and snow (bright, low contrast)
 ==============  ================================================================
 
+Shaken kinds (a realistic high-frequency motion on top of a path):
+
+- ``gimbal_jitter``: 8 m/s ahead, 30 m up, the camera shaking 0.5–2° at 2–8 Hz on each
+  axis (a loose or badly tuned gimbal);
+- ``wind_sway``: drifting 3 m/s and yawing 5°/s, 40 m up, gusts swaying the drone
+  ±0.5 m at 0.4–1.5 Hz and tilting the camera ±1° at 0.5–3 Hz (a gimbal lagging the wind);
+- ``fpv_vibration``: FPV lens, 12 m/s over a forest, 20 m up, no gimbal: ±0.8° of
+  propeller vibration at 8–14 Hz (aliased at 15 fps) on ±1.5° at 2–4 Hz.
+
+These carry high-frequency motion: between keyframes half a second apart it
+is invisible to interpolation, so only a pose measured at every 15-fps frame holds it
+(issue 21). Their shake is drawn after the rest of the path, so the other kinds fly the
+same poses as before it existed.
+
 The path does not depend on the size (the same kind, seed, length and frame rate fly the
 same poses at any resolution). Through the whole pipeline the FPV roll's barrel roll reads
 as a cut to shot-split, so that clip becomes two.
@@ -92,6 +106,13 @@ class StressMotion:
     (``WATER_VIEW_FRACTION``; sky is left out); ``land``: no sampled view ray does."""
     fpv: bool = False
     """The FPV lens (12 mm on 36 mm: 112.6° horizontal) instead of the 24-mm one (73.7°)."""
+    shake: tuple = ()
+    """Camera shake on top of the path: ``(degrees, low Hz, high Hz)`` terms, each a sum of
+    sines on every camera axis with about that peak amplitude and frequencies drawn in
+    the band (``_shake``)."""
+    sway_m: float = 0.0
+    """Wind sway: position amplitude on each axis (metres), at ``sway_hz``."""
+    sway_hz: tuple = (0.4, 1.5)
 
 
 STRESS = {
@@ -106,6 +127,12 @@ STRESS = {
     "fpv_roll": StressMotion("fpv_roll", "forest", speed_mps=12.0, height_m=15.0, pitch_deg=-30.0, fpv=True),
     "water": StressMotion("forward", "coast", speed_mps=8.0, height_m=25.0, pitch_deg=-35.0, surface="water"),
     "snow": StressMotion("forward", "arctic", speed_mps=8.0, height_m=30.0, pitch_deg=-30.0, surface="land"),
+    "gimbal_jitter": StressMotion("forward", "river", speed_mps=8.0, height_m=30.0, pitch_deg=-25.0,
+                                  shake=((1.25, 2.0, 8.0),)),
+    "wind_sway": StressMotion("pan", "river", speed_mps=3.0, yaw_rate_dps=5.0, height_m=40.0, pitch_deg=-30.0,
+                              shake=((1.0, 0.5, 3.0),), sway_m=0.5),
+    "fpv_vibration": StressMotion("forward", "forest", speed_mps=12.0, height_m=20.0, pitch_deg=-25.0, fpv=True,
+                                  shake=((0.8, 8.0, 14.0), (1.5, 2.0, 4.0))),
 }
 STRESS_KINDS = tuple(STRESS)
 """Names of the stress clips ``render_stress_clip`` renders."""
@@ -236,6 +263,20 @@ def _wobble(rng: np.random.Generator, t: np.ndarray, amplitude: float, freq=(0.1
     return out
 
 
+def _shake(rng: np.random.Generator, t: np.ndarray, terms) -> np.ndarray:
+    """(N, 3, 3) small camera-frame rotations: per ``(degrees, low, high)`` term and camera
+    axis, two sines of half that amplitude at frequencies drawn in [low, high] Hz."""
+    from scipy.spatial.transform import Rotation
+
+    rotvec = np.zeros((len(t), 3))
+    for degrees, low, high in terms:
+        for axis in range(3):
+            for _ in range(2):
+                rotvec[:, axis] += (math.radians(degrees) / 2
+                                    * np.sin(2 * np.pi * rng.uniform(low, high) * t + rng.uniform(0, 2 * np.pi)))
+    return Rotation.from_rotvec(rotvec).as_matrix()
+
+
 def _smoothstep(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3 - 2 * x)
@@ -336,6 +377,11 @@ def plan_stress_path(kind: str, renderer: SceneRenderer, camera: Camera, n: int,
     fast = m.motion in ("forward", "fpv_roll") and m.surface == "any"
     for _ in range(PLACEMENT_TRIES):
         xy, dz, rotations, anchor = _plan(m, t, rng, 0.5 * half if fast else half)
+        # shake and sway are drawn after the path (kinds without them draw nothing more)
+        shake = _shake(rng, t, m.shake) if m.shake else None
+        if m.sway_m:
+            xy = xy + np.stack([_wobble(rng, t, m.sway_m, m.sway_hz) for _ in range(2)], 1)
+            dz = dz + _wobble(rng, t, m.sway_m, m.sway_hz)
         try:
             if np.abs(xy).max() > renderer.scene.size_m / 2 - SCENE_MARGIN_M:
                 raise _Placement("leaves the scene")
@@ -351,6 +397,8 @@ def plan_stress_path(kind: str, renderer: SceneRenderer, camera: Camera, n: int,
                 R = rotations((target, z))
             else:
                 R = rotations(z)
+            if shake is not None:  # camera→world, turned about the camera's own axes
+                R = R @ shake
             centers = np.c_[xy, z]
             if m.surface in ("water", "land"):
                 seen_water = _view_surfaces(renderer, camera, centers, R)
@@ -375,7 +423,7 @@ def clip_name(kind: str, seconds: float, fps: int, size: tuple[int, int], seed: 
 def _spec(kind, seconds, fps, size, seed) -> dict:
     return {"kind": kind, "seconds": float(seconds), "fps": int(fps), "size": [int(size[0]), int(size[1])],
             "seed": int(seed), "stress_version": STRESS_VERSION, "render_version": RENDER_VERSION,
-            "motion": asdict(STRESS[kind])}
+            "motion": json.loads(json.dumps(asdict(STRESS[kind])))}  # tuples as the file has them
 
 
 def render_stress_clip(kind: str, out_dir: str | Path, *, seconds: float = 5.0, fps: int = 30,

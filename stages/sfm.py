@@ -401,9 +401,12 @@ class ClipFrames:
 
 # -- COLMAP (runs in the child process) ---------------------------------------------------
 def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
-               image_names: list[str] | None = None, step: float = 1) -> dict:
-    """Extract, match, (calibrate,) map; ``step``: 15-fps frames per reconstructed frame
-    (on average), so the matching window spans the same time whatever the subsampling."""
+               image_names: list[str] | None = None, step: float = 1,
+               clip_names: list[str] | None = None) -> dict:
+    """Extract, match, (calibrate,) map, then localise in the map every frame of
+    ``clip_names`` (all the clip's 15-fps frames, in time order) that it did not register
+    (``localise_frames``); ``step``: 15-fps frames per reconstructed frame (on average),
+    so the matching window spans the same time whatever the subsampling."""
     import pycolmap
 
     # Fixed seeds: the same clip gives the same poses run after run (RANSAC and mappers
@@ -527,9 +530,125 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         best.write(model_dir)
         result["model_dir"] = str(model_dir)
     timings["map_cpu_s"] = time.process_time() - started - timings["extract_cpu_s"] - timings["match_cpu_s"]
+    if models and clip_names:
+        localise_started = time.process_time()
+        result["localised"], result["localisation"] = localise_frames(
+            db, image_dir, work, best, extraction, clip_names)
+        timings["localise_cpu_s"] = time.process_time() - localise_started
     timings["wall_s"] = time.perf_counter() - wall
     result["timings"] = timings
     return result
+
+
+# -- localisation: a pose for every 15-fps frame the map left out (child process) -------
+LOCALISE_NEIGHBOURS = 2
+"""A frame is matched against this many map frames on each side of it (in time)."""
+LOCALISE_RATIO = 0.8
+"""Lowe's ratio test on SIFT descriptors (COLMAP's own matcher: 0.8)."""
+LOCALISE_MAX_ERROR_PX = 4.0
+"""RANSAC inlier threshold for the absolute pose (frames are ≤ 360p here; COLMAP's mapper
+uses 12 px at any size)."""
+LOCALISE_MIN_INLIERS = 30
+LOCALISE_MIN_INLIER_RATIO = 0.25
+"""A frame is localised only with at least this many PnP inliers and this share of its
+2-D–3-D matches (COLMAP's mapper registers an image on 30 and 0.25 alike)."""
+MAX_INTERPOLATED_RUN = 3
+"""More consecutive 15-fps frames than this without a measured pose are a gap, not an
+interpolation (0.2 s: at most what ``fast``'s stride of 4 leaves between its frames)."""
+
+
+def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip_names: list[str]) -> tuple[dict, dict]:
+    """Register each frame of ``clip_names`` that the model ``rec`` has no pose for into
+    the model, which stays fixed: its SIFT features (``extraction``, as the map's) are
+    matched against the keypoints with a 3-D point of the ``LOCALISE_NEIGHBOURS`` nearest
+    registered map frames on either side, then pycolmap's LO-RANSAC absolute pose (P3P)
+    with non-linear refinement of the pose on the inliers
+    (``estimate_and_refine_absolute_pose``), with the map's camera. A frame without enough
+    inliers (``LOCALISE_MIN_INLIERS``, ``LOCALISE_MIN_INLIER_RATIO``: a black or noise
+    frame, a blur, no overlap) stays without a pose; the stage interpolates it or, in a long
+    run, leaves a gap. Why not the incremental mapper's own image registration: it
+    triangulates and bundle-adjusts as it goes, so the keyframe map (and its consistency
+    checks) would change under the frames it localises, at several times the cost.
+    Returns the poses (``qvec``/``tvec`` world→camera, ``inliers``, ``matches``) by name
+    and a summary (``tried``, ``localised``, median inliers, the failures' reasons)."""
+    import cv2
+    import pycolmap
+
+    mapped = {img.name: img for img in rec.images.values() if img.has_pose}
+    order = {name: k for k, name in enumerate(clip_names)}
+    todo = [n for n in clip_names if n not in mapped]
+    summary = {"tried": len(todo), "localised": 0}
+    if not todo or not mapped:
+        return {}, summary
+    local_db = work / "localise.db"
+    local_db.unlink(missing_ok=True)
+    pycolmap.extract_features(local_db, image_dir, image_names=todo, camera_mode=pycolmap.CameraMode.SINGLE,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    camera = next(iter(rec.cameras.values()))  # one camera for the clip (CameraMode.SINGLE)
+    keys = sorted((order[n], n) for n in mapped if n in order)
+    key_index = np.array([k for k, _ in keys])
+    map_features: dict[str, tuple] = {}
+
+    def features_of(database, name):
+        image = database.read_image_with_name(name)
+        return (database.read_keypoints(image.image_id)[:, :2].astype(np.float64),
+                np.asarray(database.read_descriptors(image.image_id).data, np.float32))
+
+    def map_frame(name):
+        # keypoints of a map frame that have a 3-D point: their descriptors and the points
+        if name not in map_features:
+            image = mapped[name]
+            with_point = [(j, p.point3D_id) for j, p in enumerate(image.points2D) if p.has_point3D()]
+            _, descriptors = features_of(main, name)
+            index = np.array([j for j, _ in with_point], int)
+            xyz = np.array([rec.points3D[pid].xyz for _, pid in with_point]).reshape(-1, 3)
+            map_features[name] = (descriptors[index], xyz, np.array([pid for _, pid in with_point], np.int64))
+        return map_features[name]
+
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.max_error = LOCALISE_MAX_ERROR_PX
+    estimation.ransac.random_seed = 0
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    poses, inliers_seen, failures = {}, [], {}
+    main, local = pycolmap.Database.open(db), pycolmap.Database.open(local_db)
+    try:
+        for name in todo:
+            keypoints, descriptors = features_of(local, name)
+            at = np.searchsorted(key_index, order[name])
+            neighbours = [n for _, n in keys[max(0, at - LOCALISE_NEIGHBOURS):at + LOCALISE_NEIGHBOURS]]
+            best: dict[int, tuple] = {}  # query keypoint -> (distance, xyz): each keypoint once
+            for neighbour in neighbours if len(descriptors) else []:
+                map_desc, xyz, _ = map_frame(neighbour)
+                if len(map_desc) < 2:
+                    continue
+                for pair in matcher.knnMatch(descriptors, map_desc, k=2):
+                    if len(pair) == 2 and pair[0].distance < LOCALISE_RATIO * pair[1].distance:
+                        m = pair[0]
+                        if m.queryIdx not in best or m.distance < best[m.queryIdx][0]:
+                            best[m.queryIdx] = (m.distance, xyz[m.trainIdx])
+            if len(best) < LOCALISE_MIN_INLIERS:
+                failures[name] = f"{len(best)} matches"
+                continue
+            query = np.array(sorted(best))
+            found = pycolmap.estimate_and_refine_absolute_pose(
+                keypoints[query], np.array([best[q][1] for q in query]), camera, estimation)
+            inliers = int(found["num_inliers"]) if found else 0
+            if inliers < LOCALISE_MIN_INLIERS or inliers < LOCALISE_MIN_INLIER_RATIO * len(query):
+                failures[name] = f"{inliers} inliers of {len(query)} matches"
+                continue
+            pose = found["cam_from_world"]
+            x, y, z, w = pose.rotation.quat  # [x, y, z, w]
+            poses[name] = {"qvec": [float(w), float(x), float(y), float(z)],
+                           "tvec": [float(v) for v in pose.translation],
+                           "inliers": inliers, "matches": len(query)}
+            inliers_seen.append(inliers)
+    finally:
+        main.close()
+        local.close()
+    summary.update(localised=len(poses),
+                   median_inliers=float(np.median(inliers_seen)) if inliers_seen else None,
+                   failed=dict(list(failures.items())[:20]))
+    return poses, summary
 
 
 FOCAL_SWEEP = (0.2, 2.5, 48)
@@ -686,15 +805,16 @@ def suspect_reasons(summary: dict) -> list[str]:
 
 def reconstruct_images(image_dir: Path, work: Path, preset: Preset, threads: int = 1,
                        timeout_s: float = 1800.0, image_names: list[str] | None = None,
-                       step: float = 1) -> dict:
-    """Run COLMAP on a folder of images in a child process; raises TimeoutError."""
+                       step: float = 1, clip_names: list[str] | None = None) -> dict:
+    """Run COLMAP on a folder of images in a child process (``run_colmap``: ``clip_names``
+    are localised in the map); raises TimeoutError."""
     work.mkdir(parents=True, exist_ok=True)
     spec = work / "spec.json"
     out = work / "result.json"
     out.unlink(missing_ok=True)
     spec.write_text(json.dumps({"image_dir": str(image_dir), "work": str(work), "preset": asdict(preset),
                                 "threads": threads, "image_names": image_names, "step": step,
-                                "out": str(out)}))
+                                "clip_names": clip_names, "out": str(out)}))
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
@@ -715,7 +835,11 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset (or a suspect threshold) is code: editing one must re-run the clips it made.
-    code_version = "8-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+    code_version = "9-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+                                       # every frame localised in the map (issue 21)
+                                       "localise": [LOCALISE_NEIGHBOURS, LOCALISE_RATIO, LOCALISE_MAX_ERROR_PX,
+                                                    LOCALISE_MIN_INLIERS, LOCALISE_MIN_INLIER_RATIO,
+                                                    MAX_INTERPOLATED_RUN],
                                        "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
                                        "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS],
@@ -732,6 +856,10 @@ class Sfm(Stage):
     columns = {
         "preset": pa.string(), "pycolmap_version": pa.string(), "frames": pa.int32(),
         "reconstructed": pa.int32(), "registered": pa.int32(), "registered_fraction": pa.float64(),
+        # the frames the mapper reconstructed (keyframes, stride, all), registered there, and
+        # localised in its map afterwards; the share of the clip's frames interpolated
+        "mapped": pa.int32(), "map_registered": pa.int32(), "localised": pa.int32(),
+        "interpolated_share": pa.float64(), "localisation": pa.string(),
         "frame_gaps": pa.string(), "models": pa.int32(), "round": pa.int32(), "mapper": pa.string(),
         "points": pa.int32(), "reproj_error": pa.float64(), "track_length": pa.float64(),
         "focal_px": pa.float64(), "camera_model": pa.string(), "camera_params": pa.string(),
@@ -777,9 +905,12 @@ class Sfm(Stage):
             return ok([failed({**base, "timings": json.dumps(_rounded(timings))}, *error)])
         rung, selected, result = chosen["rung"], chosen["selected"], chosen["result"]
         records = [{**r, "written": r["frame"] in set(selected)} for r in frames.records]
-        names = [frames.records[k]["name"] for k in selected]
-        registered = len(result["poses"])
-        table, gaps = trajectory_table(records, result["poses"])
+        localised = result.get("localised") or {}
+        # measured poses: the map's frames and those localised in it; the rest interpolated
+        # across short runs (MAX_INTERPOLATED_RUN), gaps otherwise
+        table, gaps = trajectory_table(records, {**result["poses"], **localised}, max_run=MAX_INTERPOLATED_RUN)
+        registered = int(np.sum(table["registered"].to_numpy(zero_copy_only=False)))
+        interpolated = int(np.sum(table["interpolated"].to_numpy(zero_copy_only=False)))
         staging, out_dir = ctx.staging_dir(), ctx.output_dir
         pq.write_table(table, staging / "trajectory.parquet")
         has_pose = np.asarray(table["qw"].is_valid())
@@ -791,8 +922,12 @@ class Sfm(Stage):
         timings.update(result["timings"])
         focal = result.get("focal_calibration") or {}
         payload = {**base, "sfm_rung": rung,
-                   "reconstructed": len(names), "registered": registered,
-                   "registered_fraction": round(registered / len(names), 4),
+                   # every frame is mapped or localised: registered = frames with a measured pose
+                   "reconstructed": len(records), "registered": registered,
+                   "registered_fraction": round(registered / len(records), 4),
+                   "mapped": len(selected), "map_registered": len(result["poses"]), "localised": len(localised),
+                   "interpolated_share": round(interpolated / len(records), 4),
+                   "localisation": json.dumps(result.get("localisation")),
                    "frame_gaps": json.dumps(gaps), "models": result["models"],
                    "round": result["round"], "mapper": result["mapper"], "points": result["points"],
                    "reproj_error": result["reproj_error"], "track_length": result["track_length"],
@@ -849,7 +984,7 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
         except CorruptVideo as exc:
             return {"corrupt": str(exc), "attempts": attempts, "chosen": None}
         selected = frames.select(preset)
-        attempt["reconstructed"] = len(selected)
+        attempt["mapped"] = len(selected)
         remaining = params.timeout_s - (time.perf_counter() - started)
         if len(selected) < 3:
             attempt.update(outcome="failed", detail=f"only {len(selected)} frames decoded")
@@ -861,7 +996,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
         names = [frames.records[k]["name"] for k in selected]
         try:
             result = reconstruct_images(image_dir, scratch / f"colmap-{rung}", preset, params.threads,
-                                        remaining, names, len(frames.records) / len(selected))
+                                        remaining, names, len(frames.records) / len(selected),
+                                        clip_names=[r["name"] for r in frames.records])
         except TimeoutError as exc:
             attempt.update(outcome="timeout", detail=str(exc), cpu_s=_children_cpu_s() - cpu0)
             return {"attempts": attempts, "chosen": None}  # the clip's time is spent
@@ -869,8 +1005,12 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
             attempt.update(outcome="error", detail=str(exc), cpu_s=_children_cpu_s() - cpu0)
             continue
         attempt["cpu_s"] = _children_cpu_s() - cpu0
-        registered = len(result.get("poses", {}))
-        attempt.update(registered=registered, mapper=result["mapper"], matcher=result.get("matcher"),
+        registered = len(result.get("poses", {}))  # in the map: decides whether the rung failed
+        localised = len(result.get("localised") or {})
+        # reconstructed: every frame SfM was asked to pose, mapped or localised in the map
+        attempt.update(mapped=len(selected), reconstructed=len(frames.records), map_registered=registered,
+                       localised=localised, registered=registered + localised,
+                       mapper=result["mapper"], matcher=result.get("matcher"),
                        focal_calibration=result.get("focal_calibration"))
         if result.get("fixed_intrinsics"):
             attempt["fixed_intrinsics"] = result["fixed_intrinsics"]
@@ -897,12 +1037,16 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def trajectory_table(records: list[dict], poses: dict, step: int | None = None) -> tuple[pa.Table, list]:
-    """One row per 15-fps frame. A frame not reconstructed (``written`` false: left out by
-    the stride or the keyframe choice) is interpolated between its registered neighbours
-    when no reconstructed frame between them failed to register (and, given ``step``,
-    they are at most that far apart); anything else is a gap."""
-    known = [(r, poses[r["name"]]) for r in records if r["written"] and r["name"] in poses]
+def trajectory_table(records: list[dict], poses: dict, step: int | None = None,
+                     max_run: int | None = None) -> tuple[pa.Table, list]:
+    """One row per 15-fps frame. A frame with a pose in ``poses`` (reconstructed in the map
+    or localised in it) is ``registered``. Any other frame is interpolated between its
+    registered neighbours when, given ``max_run``, at most that many frames without a pose
+    lie between them (every frame was tried: a short run is a frame SfM could not measure,
+    e.g. a black one); without ``max_run``, when no reconstructed frame (``written``) between
+    them failed to register (the others were never tried) and, given ``step``, they are at
+    most that far apart. Anything else is a gap."""
+    known = [(r, poses[r["name"]]) for r in records if r["name"] in poses]
     t_known = np.array([r["t"] for r, _ in known])
     centers, q_c2w = camera_from_colmap(np.array([p["qvec"] for _, p in known]),
                                         np.array([p["tvec"] for _, p in known]))
@@ -917,7 +1061,10 @@ def trajectory_table(records: list[dict], poses: dict, step: int | None = None) 
             before, after = index_known[pos - 1], index_known[pos]
             # reconstructed frames strictly between the two: any of them is unregistered
             between = np.searchsorted(index_written, after) - np.searchsorted(index_written, before, side="right")
-            inside = between == 0 and (step is None or after - before <= step)
+            if max_run is not None:
+                inside = after - before - 1 <= max_run
+            else:
+                inside = between == 0 and (step is None or after - before <= step)
         if exact or inside:
             if exact:
                 c, q = centers[pos], q_c2w[pos]
@@ -945,7 +1092,8 @@ def trajectory_table(records: list[dict], poses: dict, step: int | None = None) 
 def _child_main(spec_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
     result = run_colmap(Path(spec["image_dir"]), Path(spec["work"]), Preset(**spec["preset"]),
-                        spec["threads"], spec.get("image_names"), spec.get("step", 1))
+                        spec["threads"], spec.get("image_names"), spec.get("step", 1),
+                        spec.get("clip_names"))
     tmp = Path(spec["out"] + ".tmp")
     tmp.write_text(json.dumps(result))
     os.replace(tmp, spec["out"])

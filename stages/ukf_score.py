@@ -30,8 +30,8 @@ class UkfScore(Stage):
     Params = ScoreParams
     libraries = ("filterpy",)
     carry = ("video_id", "title", "video_path", "width", "height", "clip_id", "start_s",
-             "duration_s", "preset", "sfm_rung", "registered_fraction", "reproj_error", "focal_px",
-             *OBSERVABILITY_MEASURES)  # parallax numbers, for ukf-threshold's observability rule
+             "duration_s", "preset", "sfm_rung", "registered_fraction", "interpolated_share", "reproj_error",
+             "focal_px", *OBSERVABILITY_MEASURES)  # parallax numbers, for ukf-threshold's observability rule
     columns = {
         "segment_start": pa.int32(), "segment_frames": pa.int32(), "segment_duration_s": pa.float64(),
         "segment_path": pa.string(), "segment_sha256": pa.string(), "static": pa.bool_(),

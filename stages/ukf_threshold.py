@@ -23,8 +23,8 @@ class UkfThreshold(Stage):
     code_version = "5"
     Params = RuleParams
     carry = ("video_id", "title", "video_path", "width", "height", "clip_id", "start_s",
-             "duration_s", "preset", "sfm_rung", "registered_fraction", "reproj_error", "focal_px",
-             "segment_path", "segment_sha256", "segment_frames", "scale", "max_speed_ratio",
+             "duration_s", "preset", "sfm_rung", "registered_fraction", "interpolated_share", "reproj_error",
+             "focal_px", "segment_path", "segment_sha256", "segment_frames", "scale", "max_speed_ratio",
              "ukf_score", *OBSERVABILITY_MEASURES)
     columns = {"drop_rule": pa.string(), "translation_observable": pa.bool_()}
 

@@ -1,0 +1,192 @@
+"""Every 15-fps frame gets a measured pose (issue 21): the ladder's cheap rungs map only
+keyframes (or a stride), then localise every other frame in that map (stages.sfm
+``localise_frames``). Only a frame that cannot be localised is interpolated, flagged,
+counted in ``interpolated_share`` and left out of the motion statistics."""
+import json
+from fractions import Fraction
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.config import RunConfig
+from pipeline.runner import Pipeline
+from poses.quaternion import camera_from_colmap, to_matrix
+from stages import default_stages
+
+QUIET = {"progress": False, "log": lambda *a: None}
+
+
+def step_rotation_errors(trajectory_path, truth) -> np.ndarray:
+    """Degrees between the estimated and true rotation of each 15-fps step."""
+    table = pq.read_table(trajectory_path).to_pylist()
+    frames = {f["frame"]: f for f in truth["frames"]}
+
+    def rotation(qvec, tvec):
+        return to_matrix(camera_from_colmap([qvec], [tvec])[1])[0]  # camera→world
+
+    errors = []
+    for a, b in zip(table, table[1:]):
+        est = [rotation([r["qw"], r["qx"], r["qy"], r["qz"]], [r["tx"], r["ty"], r["tz"]]) for r in (a, b)]
+        true = [rotation(frames[r["video_frame"]]["qvec"], frames[r["video_frame"]]["tvec"]) for r in (a, b)]
+        delta = (est[0].T @ est[1]).T @ (true[0].T @ true[1])
+        errors.append(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
+    return np.array(errors)
+
+
+def interpolation_rotation_errors(truth, every: int) -> np.ndarray:
+    """What the 15-fps steps' rotation error would be if only every ``every``-th true pose
+    were known and the rest slerped (the keyframe rung before localisation, exact keyframes)."""
+    from poses.path import interpolate
+
+    frames = truth["frames"]
+    t = np.array([f["t"] for f in frames])
+    centers, quats = camera_from_colmap([f["qvec"] for f in frames], [f["tvec"] for f in frames])
+    keys = sorted(set(range(0, len(frames), every)) | {len(frames) - 1})
+    _, q = interpolate(t[keys], centers[keys], quats[keys], t)
+    est, true = to_matrix(q), to_matrix(quats)
+    errors = []
+    for k in range(len(frames) - 1):
+        delta = (est[k].T @ est[k + 1]).T @ (true[k].T @ true[k + 1])
+        errors.append(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
+    return np.array(errors)
+
+
+def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(tmp_path):
+    """Gimbal jitter (0.5–2° at 2–8 Hz) on an 8 m/s flight: the default ladder's row
+    measures at least 95 % of the 15-fps poses, and each step's rotation is right to a
+    fraction of what interpolating between keyframes would miss."""
+    from sim.stress import render_stress_clip
+
+    clip = render_stress_clip("gimbal_jitter", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
+    config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(clip.video)], workers=1,
+                       stages={"sfm": {"threads": 1}})
+    pipe = Pipeline(default_stages(), config)
+    pipe.run(until="sfm", **QUIET)
+    [row] = pipe.current_view("sfm").to_pylist()
+    assert row["status"] == "ok", (row["error_message"], row["reason"])
+    print(row["sfm_rung"], row["mapped"], row["localised"], row["localisation"])
+    assert row["frames"] == 45 and row["interpolated_share"] <= 0.05
+    assert row["registered"] >= 0.95 * row["frames"] and row["registered_fraction"] == pytest.approx(
+        row["registered"] / row["frames"], abs=1e-4)
+    if row["mapped"] < row["frames"]:  # a cheap rung: the rest were localised in its map
+        assert row["localised"] >= row["registered"] - row["map_registered"] > 0
+    table = pq.read_table(row["trajectory_path"])
+    assert sum(table["interpolated"].to_pylist()) == round(row["interpolated_share"] * row["frames"])
+    errors = step_rotation_errors(row["trajectory_path"], clip.truth())
+    missed = interpolation_rotation_errors(clip.truth(), 8)  # keyframes at most 8 steps apart
+    print(f"per-step rotation error: mean {errors.mean():.3f}°, max {errors.max():.3f}°; "
+          f"interpolating every 8th true pose: mean {missed.mean():.3f}°")
+    assert errors.mean() < 0.2 and errors.max() < 1.0
+    assert missed.mean() > 3 * 0.2  # the bound is far below what interpolation would give
+
+
+def corrupt(video, out, frames: dict):
+    """A copy of ``video`` with the given frames replaced: ``black`` or ``noise``."""
+    import av
+
+    rng = np.random.default_rng(0)
+    with av.open(str(video)) as src, av.open(str(out), "w") as dst:
+        stream = src.streams.video[0]
+        enc = dst.add_stream("libx264", rate=Fraction(15, 1))
+        enc.width, enc.height, enc.pix_fmt = stream.width, stream.height, "yuv420p"
+        enc.options = {"crf": "18", "x264-params": "bframes=0"}
+        for i, frame in enumerate(src.decode(stream)):
+            image = frame.to_ndarray(format="rgb24")
+            if frames.get(i) == "black":
+                image = np.zeros_like(image)
+            elif frames.get(i) == "noise":
+                image = rng.integers(0, 256, image.shape, dtype=np.uint8)
+            new = av.VideoFrame.from_ndarray(image, format="rgb24")
+            new.pts = i
+            for packet in enc.encode(new):
+                dst.mux(packet)
+        for packet in enc.encode():
+            dst.mux(packet)
+
+
+def test_frames_that_cannot_be_localised_are_interpolated_flagged_and_left_out_of_the_statistics(tmp_path, flight):
+    """One black and one noise frame in a rendered flyover: no pose can be measured for
+    them, so they are interpolated (a single frame is no gap), flagged in the trajectory
+    and in the final frame table, counted in ``interpolated_share`` all the way to the
+    final manifest, and the steps touching them are not in stats.json's motion numbers."""
+    video, _ = flight
+    bad = {12: "black", 30: "noise"}
+    corrupted = tmp_path / "corrupted.mp4"
+    corrupt(video, corrupted, bad)
+    config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(corrupted)], workers=1,
+                       # a noise frame reads as a cut to shot-split: here it must stay in the clip;
+                       # the UKF threshold is not under test
+                       stages={"shot-split": {"threshold": 1000.0}, "sfm": {"threads": 1},
+                               "ukf-threshold": {"threshold": 100.0}})
+    pipe = Pipeline(default_stages(), config)
+    pipe.run(**QUIET)
+    [row] = pipe.current_view("sfm").to_pylist()
+    assert row["status"] == "ok", (row["error_message"], row["reason"])
+    table = pq.read_table(row["trajectory_path"]).to_pylist()
+    assert [r["frame"] for r in table if r["interpolated"]] == sorted(bad)
+    assert all(r["registered"] for r in table if r["frame"] not in bad)
+    assert all(r["qw"] is not None for r in table) and json.loads(row["frame_gaps"]) == []
+    assert row["registered"] == row["frames"] - 2
+    assert row["interpolated_share"] == pytest.approx(2 / row["frames"], abs=1e-4)
+    failed = json.loads(row["localisation"])["failed"]
+    assert {f"{k:05d}.jpg" for k in bad} <= set(failed) or row["mapped"] == row["frames"], failed
+
+    dataset = tmp_path / "w" / "dataset"
+    [trajectory] = pq.read_table(dataset / "trajectories.parquet").to_pylist()
+    assert trajectory["interpolated_share"] == row["interpolated_share"]
+    frames = pq.read_table(dataset / "frames").to_pylist()
+    [ukf_row] = pipe.current_view("ukf-score").to_pylist()
+    start = ukf_row["segment_start"]  # the trajectory's first frame in the clip's table
+    flagged = [f["frame"] for f in frames if f["interpolated"]]
+    assert [k + start for k in flagged] == [k for k in sorted(bad) if 0 <= k - start < len(frames)]
+    stats = json.loads((dataset / "stats.json").read_text())
+    # steps into and out of each flagged frame (the last frame has no step)
+    touching = {j for k in flagged for j in (k - 1, k) if 0 <= j < len(frames) - 1}
+    assert stats["motion_steps_interpolated"] == len(touching) > 0
+    assert stats["motion_steps"] == len(frames) - 1 - len(touching)
+    measured = [f["vx"] for i, f in enumerate(frames[:-1]) if i not in touching]
+    assert stats["motion_mean"][0] == pytest.approx(np.mean(measured), rel=1e-9, abs=1e-12)
+
+def test_motion_statistics_are_over_measured_steps_only():
+    """dataset_statistics on a frame table whose interpolated steps move 100× faster: the
+    mean and spread are those of the measured steps."""
+    from dataset.export import dataset_statistics
+    from dataset.schema import FRAME_SCHEMA, MOTION_COLUMNS
+
+    n = 20
+    interpolated = np.zeros(n, bool)
+    interpolated[[5, 6, 14]] = True
+    touches = interpolated | np.r_[interpolated[1:], False]
+    vx = np.where(touches, 100.0, 1.0)
+    vx[-1] = np.nan
+    columns = {name: pa.nulls(n, FRAME_SCHEMA.field(name).type) for name in FRAME_SCHEMA.names}
+    columns.update({"trajectory_id": pa.array(["a"] * n), "frame": pa.array(np.arange(n), pa.int32()),
+                    "interpolated": pa.array(interpolated)})
+    for c in MOTION_COLUMNS:
+        values = vx if c == "vx" else np.where(np.isnan(vx), np.nan, 0.0)
+        columns[c] = pa.array(values, pa.float64(), mask=np.isnan(values))
+    frames = pa.Table.from_pydict(columns, schema=FRAME_SCHEMA)
+    rows = pa.table({"video_id": ["v"], "trajectory_duration_s": [n / 15], "num_images": [4], "fpv": [False],
+                     "max_speed_ratio": [1.0], "ukf_score": [0.1]})
+    stats = dataset_statistics(rows, [frames])
+    assert stats["motion_steps"] == n - 1 - 5 and stats["motion_steps_interpolated"] == 5  # steps 4 5 6 13 14
+    assert stats["motion_mean"][0] == pytest.approx(1.0) and stats["motion_std"][0] == pytest.approx(0.0)
+
+
+def test_a_long_run_without_a_measured_pose_is_a_gap():
+    """Every frame is tried: runs of at most MAX_INTERPOLATED_RUN unmeasured frames are
+    interpolated (whether they were keyframes or not), longer ones are gaps."""
+    from stages.sfm import MAX_INTERPOLATED_RUN, trajectory_table
+
+    records = [{"frame": k, "t": k / 15, "video_frame": k, "name": f"{k:05d}.jpg", "written": k % 4 == 0}
+               for k in range(20)]
+    missing = {4, 5, 6} | set(range(10, 10 + MAX_INTERPOLATED_RUN + 1))  # 4 is a keyframe
+    poses = {f"{k:05d}.jpg": {"qvec": [1, 0, 0, 0], "tvec": [-float(k), 0, 0]} for k in range(20) if k not in missing}
+    table, gaps = trajectory_table(records, poses, max_run=MAX_INTERPOLATED_RUN)
+    rows = table.to_pylist()
+    assert [r["frame"] for r in rows if r["interpolated"]] == [4, 5, 6]
+    assert rows[5]["cx"] == pytest.approx(5.0)
+    assert gaps == [[10, 10 + MAX_INTERPOLATED_RUN + 1]]
+    assert [r["registered"] for r in rows] == [k not in missing for k in range(20)]
