@@ -154,6 +154,12 @@ per 15-fps frame; these speeds make one unit ≈ the simulator's metres per unit
 relative to the scene it was seen at (issue 19: a 1-m/s pan was flown 8× too fast)."""
 
 
+TYPE_WEIGHTS = {"city": {"street": 3.0}, "forest": {"follow_terrain": 3.0}, "plain": {"follow_terrain": 2.0}}
+"""Relative odds of a flight type per scene kind (1 otherwise): low flights along city
+streets (past poles, across the wires at every cross street) and among the trees of
+forests and plains are where a drone has to avoid things."""
+
+
 def _ground(world: World, x: float, y: float) -> float:
     """Height of the ground (terrain, road, water) below (x, y), under any tree, rock,
     building or pole: what a low flight keeps its height above."""
@@ -437,7 +443,8 @@ def scene_flights(world: World, scene: SceneId, indices: list[int], config: Synt
     --via-pipeline`` fly the same paths for the same arguments."""
     for index in indices:
         rng = np.random.default_rng([config.seed, scene.seed, index, 0x5717])
-        preferred = config.types[int(rng.integers(len(config.types)))]
+        weights = np.array([TYPE_WEIGHTS.get(scene.kind, {}).get(t, 1.0) for t in config.types])
+        preferred = config.types[int(rng.choice(len(config.types), p=weights / weights.sum()))]
         flight = draw_flight(world, rng, config, preferred)
         spec = {"synth": SYNTH_VERSION, "render": RENDER_VERSION, "scene": str(scene), "index": index,
                 "seed": config.seed, "seconds": config.seconds, "resolution": config.resolution,
