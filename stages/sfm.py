@@ -403,9 +403,9 @@ class ClipFrames:
 def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                image_names: list[str] | None = None, step: float = 1,
                clip_names: list[str] | None = None) -> dict:
-    """Extract, match, (calibrate,) map, then localise in the map every frame of
-    ``clip_names`` (all the clip's 15-fps frames, in time order) that it did not register
-    (``localise_frames``); ``step``: 15-fps frames per reconstructed frame (on average),
+    """Extract, match, (calibrate,) map, then, unless the map is suspect, localise in it
+    every frame of ``clip_names`` (all the clip's 15-fps frames, in time order) that it did
+    not register (``localise_frames``); ``step``: 15-fps frames per reconstructed frame (on average),
     so the matching window spans the same time whatever the subsampling."""
     import pycolmap
 
@@ -530,7 +530,9 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         best.write(model_dir)
         result["model_dir"] = str(model_dir)
     timings["map_cpu_s"] = time.process_time() - started - timings["extract_cpu_s"] - timings["match_cpu_s"]
-    if models and clip_names:
+    if models and clip_names and not result["suspect_reasons"]:
+        # a suspect map is not localised into: the ladder moves on or drops the row, and on
+        # the rendered hover localising into paper's suspect map cost 26 CPU-s for nothing
         localise_started = time.process_time()
         result["localised"], result["localisation"] = localise_frames(
             db, image_dir, work, best, extraction, clip_names)
@@ -835,7 +837,7 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset (or a suspect threshold) is code: editing one must re-run the clips it made.
-    code_version = "9-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+    code_version = "10-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
                                        # every frame localised in the map (issue 21)
                                        "localise": [LOCALISE_NEIGHBOURS, LOCALISE_RATIO, LOCALISE_MAX_ERROR_PX,
                                                     LOCALISE_MIN_INLIERS, LOCALISE_MIN_INLIER_RATIO,
