@@ -65,6 +65,9 @@ class Manifest:
         self.position = np.stack([col(c) for c in "xyz"], 1)
         self.quat = np.stack([col(c) for c in ("qw", "qx", "qy", "qz")], 1)
         self.motion = np.stack([col(c) for c in MOTION_COLUMNS], 1)  # NaN where null
+        # a frame whose pose SfM did not measure (interpolated between measured ones)
+        self.interpolated = (frames["interpolated"].fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+                             if "interpolated" in frames.column_names else np.zeros(len(ids), bool))
         sha = frames["image_sha256"]
         has_image = pc.is_valid(sha).to_numpy(zero_copy_only=False)
         self.image_sha256 = sha.filter(has_image).to_numpy(zero_copy_only=False)

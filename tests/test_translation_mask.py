@@ -203,3 +203,35 @@ def test_the_trainer_says_how_many_trajectories_it_masked(manifests, features, f
     trainer.run()
     assert "translation loss masked on 1 training trajectories" in lines[0]
     assert np.isfinite(trainer.history[0][1])
+
+
+def test_steps_from_or_to_an_interpolated_frame_leave_the_loss(tmp_path):
+    """Issue 21: a step that starts or ends at a pose SfM did not measure (the frame table's
+    ``interpolated``) counts nowhere in the loss (``data.mask_interpolated_steps``, on by
+    default) but stays in the model's input; off, it counts like the others."""
+    import pyarrow.parquet as pq
+
+    from dataset.reader import Manifest
+    from train.testing import make_tiny_manifest
+
+    dataset = make_tiny_manifest(tmp_path / "w", videos=2, per_video=1, frames=(40, 30))
+    real = sorted((dataset / "frames").glob("*.parquet"))[0].resolve()
+    table = pq.read_table(real)
+    flags = table["interpolated"].to_numpy(zero_copy_only=False).copy()
+    first = np.flatnonzero(table["trajectory_id"].to_numpy(zero_copy_only=False) == "traj000")
+    flags[first[[7, 8]]] = True  # frames 7 and 8 of the first trajectory: steps 6, 7, 8 touch them
+    import os
+    os.chmod(real, 0o644)
+    pq.write_table(table.set_column(table.schema.get_field_index("interpolated"), "interpolated",
+                                    pa.array(flags)), real)
+    m = Manifest(dataset)
+    norm = Normalizer.from_stats(m.stats, 0.02)
+    config = DataConfig(frames=8, val_fraction=0.0, flip_prob=0.0)
+    k = int(np.flatnonzero(m.trajectory_id == "traj000")[0])
+    masked = WindowDataset(m, "all", config, norm).batch([k])
+    counted = masked["loss_mask"][0].reshape(-1, 6)[:, 0].numpy()
+    assert not counted[[6, 7, 8]].any() and counted[[5, 9]].all() and counted[:39].sum() == 39 - 3
+    assert masked["motion_mask"][0].reshape(-1)[[6, 7, 8]].all()  # still the model's input
+    plain = WindowDataset(m, "all", DataConfig(frames=8, val_fraction=0.0, flip_prob=0.0,
+                                               mask_interpolated_steps=False), norm).batch([k])
+    assert plain["loss_mask"][0].reshape(-1, 6)[:39, 0].all()

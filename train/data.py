@@ -17,6 +17,8 @@ Augmentation: the horizontal flip of ``poses.path.flip_horizontal`` on poses and
 motions, with the feature of the mirrored image (the feature cache holds both).
 
 Loss mask: ``loss_mask`` (B, T, 5, 6) says which motion *components* count in the L1.
+Steps from or to an interpolated frame (a pose SfM did not measure) count nowhere
+(``mask_interpolated_steps``).
 Padding counts nowhere (as ``motion_mask``); on a trajectory whose manifest row says
 ``translation_observable = false`` (a pan or hover kept by ukf-threshold's
 ``unobservable = "mark"``: rotations sound, positions SfM could not know) the translation
@@ -56,6 +58,11 @@ class DataConfig:
     """Share of *videos* held out for validation (all clips of a video on one side)."""
     targets_per_window: int = 8
     """RT-1 baseline: frames per window used as training targets (each is one 2-s context)."""
+    mask_interpolated_steps: bool = True
+    """Leave the motions of steps that start or end at an interpolated frame (a pose SfM
+    did not measure, the frame table's ``interpolated``) out of the loss: an interpolated
+    step describes the interpolator, not the flight. They stay in the model's input. Off:
+    they count like measured ones (the behaviour before the switch)."""
     mask_unobservable_translation: bool = True
     """Leave the translation components (vx vy vz) of trajectories with
     ``translation_observable = false`` out of the loss, keeping their rotations (ωx ωy ωz).
@@ -199,6 +206,9 @@ class WindowDataset:
         translation_counts = m.translation_observable[traj] | (not c.mask_unobservable_translation)  # (B,)
         counted = ~TRANSLATION_COMPONENTS[None] | translation_counts[:, None]  # (B, 6)
         loss_mask = motion_mask[..., None] & counted[:, None]  # (B, T·K, 6)
+        if c.mask_interpolated_steps:  # a step from or to a pose SfM did not measure
+            next_row = np.minimum(row + 1, len(m.interpolated) - 1)
+            loss_mask &= ~(m.interpolated[row] | m.interpolated[next_row])[..., None]
         pose = np.where(frame_mask[..., None], self.norm.pose_tokens(positions, quats), 0.0)
         image_id = np.where(frame_mask, m.image_id[image_row], -1)
 

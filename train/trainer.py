@@ -398,7 +398,8 @@ class Trainer:
     def _check_same_config(self, saved: dict) -> None:
         now = json.loads(json.dumps(self.config.to_dict()))  # as the checkpoint stores it (tuples are lists)
         # checkpoints from before the translation mask trained every translation
-        saved = {**saved, "data": {"mask_unobservable_translation": False, **(saved.get("data") or {})}}
+        saved = {**saved, "data": {"mask_unobservable_translation": False, "mask_interpolated_steps": False,
+                                   **(saved.get("data") or {})}}
         # DVGFormer checkpoints from before residual motions predicted motions directly
         # (an RT-1 run's unused [dvgformer] table takes today's values)
         old_dvgformer = ({"residual_motion": False, "release_layout": False} if saved.get("model") == "dvgformer"
