@@ -40,12 +40,13 @@ def checkpoint_motion_mean(arg: str) -> tuple:
 
 
 def add_parsers(sub) -> None:
-    from sim.evaluate import register_policy
+    from sim.evaluate import POLICIES, register_policy
     from train.registry import model_names
 
     # the app is where the simulator meets the model half (neither imports the other)
-    for kind in model_names():
-        register_policy(kind, partial(learned_factory, kind), motion_mean=checkpoint_motion_mean)
+    for kind in model_names():  # every registered model flies as NAME:CKPT (a policy of that name stays)
+        if kind not in POLICIES:
+            register_policy(kind, partial(learned_factory, kind), motion_mean=checkpoint_motion_mean)
     s = sub.add_parser("synth", help="render synthetic cinematic flights as a final manifest (WORKDIR/dataset)",
                        description="Cinematic flights (flyover, orbit, reveal, pan, follow-terrain, FPV dive) "
                                    "through training-only procedural scenes, written as the final manifest "

@@ -159,8 +159,8 @@ def test_one_image_route_gives_equal_features_for_the_export_and_the_policy(tmp_
 
 
 def test_a_learned_policy_is_one_module_and_one_registration(tmp_path, capsys):
-    """tests/toy_policy.py registers a model; `pipeline train --model toy` trains it and
-    `pipeline evaluate --policy toy:RUN/checkpoint` flies it, by name alone."""
+    """tests/toy_policy.py registers a model; `pipeline train --model linear_toy` trains it
+    and `pipeline evaluate --policy linear_toy:RUN/checkpoint` flies it, by name alone."""
     import json
 
     import tests.toy_policy  # noqa: F401  (the registration)
@@ -169,13 +169,13 @@ def test_a_learned_policy_is_one_module_and_one_registration(tmp_path, capsys):
 
     dataset = make_tiny_manifest(tmp_path / "w", videos=2, per_video=1, frames=(45, 40))
     run = tmp_path / "toy"
-    args = ["train", "--dataset", str(dataset), "--model", "toy", "--out", str(run)]
+    args = ["train", "--dataset", str(dataset), "--model", "linear_toy", "--out", str(run)]
     for s in ("backbones=tiny", "batch_size=2", "grad_accum=1", "max_steps=2", "progress=false", "data.val_fraction=0"):
         args += ["--set", s]
     assert main(args) == 0
-    assert json.loads((run / "checkpoint" / "checkpoint.json").read_text())["model_kind"] == "toy"
+    assert json.loads((run / "checkpoint" / "checkpoint.json").read_text())["model_kind"] == "linear_toy"
     out = tmp_path / "eval"
-    assert main(["evaluate", "--policy", f"toy:{run / 'checkpoint'}", "--policy", "straight", "--scenes", "1",
+    assert main(["evaluate", "--policy", f"linear_toy:{run / 'checkpoint'}", "--policy", "straight", "--scenes", "1",
                  "--starts", "1", "--seconds", "1", "--kinds", "plain", "--jobs", "1", "--no-plots",
                  "--no-progress", "--scene-size", "240", "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())

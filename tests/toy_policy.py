@@ -18,7 +18,7 @@ class ToyConfig(ModelConfig):
 
 
 class ToyPolicy(nn.Module):
-    kind = "toy"
+    kind = "linear_toy"
 
     def __init__(self, config: ToyConfig):
         super().__init__()
@@ -51,4 +51,4 @@ class ToyDecoder:
         return self.model.predict(dino, depth)
 
 
-register_model("toy", ToyConfig, ToyPolicy)
+register_model("linear_toy", ToyConfig, ToyPolicy)
