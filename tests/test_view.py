@@ -2,10 +2,12 @@
 recording and read back with the SDK's own reader (rerun.chunk.RrdReader).
 
 The clip: a rendered 3-s flyover at 320×180 with three frames blurred beyond recognition,
-through the real pipeline to sfm (keyframes preset, one thread): the blurred frames get
-no measured pose, so the path has interpolated ones to colour apart. Whether this CPU's
-SfM calls the model sound or suspect does not matter here: the recording must hold what
-the row, its COLMAP model and its trajectory.parquet hold."""
+through the real pipeline to sfm (one thread, the ladder keyframes → fast → dense): the
+blurred frames get no measured pose, so the path has interpolated ones to colour apart.
+Whether this CPU's SfM calls the model sound or suspect does not matter here: the
+recording must hold what the row, its COLMAP model and its trajectory.parquet hold. The
+ladder, not keyframes alone: on one CI machine's CPU keyframes registered only 3 of this
+clip's 19 keyframes (a failed row, so no recording to test), where here it registers all."""
 import json
 import sys
 
@@ -47,7 +49,7 @@ def workdir(tmp_path_factory):
         for packet in out.encode():
             dst.mux(packet)
     config = RunConfig(workdir=str(root / "w"), sources=[str(video)], workers=1,
-                       stages={"sfm": {"preset": "keyframes", "threads": 1}})
+                       stages={"sfm": {"threads": 1, "ladder": ["keyframes", "fast", "dense"]}})
     pipe = Pipeline(default_stages(), config)
     pipe.run(until="sfm", progress=False, log=lambda *a: None)
     [row] = pipe.current_view("sfm").to_pylist()
@@ -127,7 +129,8 @@ def test_the_recording_holds_frames_path_points_and_rung(workdir, tmp_path, caps
         assert np.abs(image.astype(float) - decoded[k]).mean() < 6  # JPEG at quality 85
 
     # the rung that made it, readable and as a value
-    assert column(entities, "/clip", "sfm_rung")[0] == [row["sfm_rung"]] == ["keyframes"]
+    assert column(entities, "/clip", "sfm_rung")[0] == [row["sfm_rung"]]
+    assert row["sfm_rung"] in ("keyframes", "fast", "dense")
     text = column(entities, "/clip", "TextDocument:text")[0][0]
     assert f"rung: **{row['sfm_rung']}**" in text and row["clip_id"] in text and f"sfm: **{row['status']}**" in text
 
