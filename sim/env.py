@@ -58,7 +58,7 @@ class StartConfig:
     """Camera pitch at the start (negative: looking down); roll is 0, yaw uniform. The
     training flights' range (``pipeline synth`` starts every flight from this same
     sampler; its cameras look ≈ 25° down): an evaluation start looks like a training
-    flight's first frame. Before issue 19 it was 0–20° down (the committed eval110 report),
+    flight's first frame. Before issue 19 it was 0–20° down (the issue-13 run's eval110 report, in git history),
     from where the training set's mean motion climbed away from everything."""
     clear_ahead_m: float = 20.0
     """Free distance along the optical axis and 15° to either side of it."""

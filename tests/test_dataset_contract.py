@@ -110,6 +110,18 @@ def test_any_image_rate_trains_on_the_right_image_rows(tmp_path, image_fps):
     trainer = Trainer(dataset, tmp_path / "run", load_config(None, settings), log=lambda *a: None)
     trainer.run()
     assert trainer.config.data.motions_per_frame == per_image == trainer.model.config.motions_per_frame
+    # the simulator flies 5 motions per image: a model of another rate is refused by name, not flown
+    from app.cli import main
+    from train.infer import LearnedPolicy
+
+    checkpoint = tmp_path / "run" / "checkpoint"
+    if per_image == 5:
+        assert LearnedPolicy.from_checkpoint(checkpoint).model.config.motions_per_frame == 5
+    else:
+        with pytest.raises(ValueError, match=f"predicts {per_image} motions per image"):
+            LearnedPolicy.from_checkpoint(checkpoint)
+        assert main(["evaluate", "--policy", f"dvgformer:{checkpoint}", "--out", str(tmp_path / "r")]) == 2
+        assert not (tmp_path / "r").exists()
 
 
 def test_a_manifest_whose_images_disagree_with_its_stats_is_refused(tmp_path):

@@ -30,7 +30,7 @@ import torch
 from train.baseline import RT1Baseline
 from dataset.images import JPEG_QUALITY, depth_map
 from dataset.images import observation as image_observation
-from dataset.schema import IMAGE_SIZE
+from dataset.schema import IMAGE_SIZE, MOTIONS_PER_IMAGE
 from train.checkpoint import CheckpointError
 from train.checkpoint import load_model as load_checkpoint_folder
 from dataset.reader import FPV_CODES
@@ -281,6 +281,13 @@ class LearnedPolicy:
 
     def __init__(self, model, normalizer: Normalizer, extractor, seed: int = 0, use_cache: bool = True,
                  images: dict | None = None):
+        per_image = getattr(model.config, "motions_per_frame", MOTIONS_PER_IMAGE)
+        if per_image != MOTIONS_PER_IMAGE:
+            # the simulator steps 3 images a second, 5 motions each (sim.policy): a model of
+            # another image rate would fly its motions against the wrong frames
+            raise ValueError(f"the model predicts {per_image} motions per image (trained on an export with "
+                             f"an image every {per_image} frames); the simulator flies {MOTIONS_PER_IMAGE} per "
+                             "image (3 images a second): it cannot fly this model")
         self.model, self.norm, self.extractor = model.eval(), normalizer, extractor
         self.seed, self.use_cache = seed, use_cache
         # how the training images were stored: observations take the same route (dataset.images)
