@@ -37,14 +37,17 @@ def tiny_model(seed=0, head=1.0, **kw):
     return model
 
 
-def decoding_model(residual: bool):
-    """For open-loop generation: a residual head making corrections of the size a trained
-    one makes (the change from one 15-fps motion to the next), not ones that random-walk
-    the motions to ±100 in 150 steps."""
-    return tiny_model(residual_motion=residual, head=0.1 if residual else 1.0)
+def decoding_model(residual):
+    """For open-loop generation (``residual``: False, True or a ``residual_base``): a
+    residual head making corrections of the size a trained one makes (the change from one
+    15-fps motion to the next), not ones that random-walk the motions to ±100 in 150 steps;
+    smaller still on the linear base, whose corrections accumulate twice."""
+    base = residual if isinstance(residual, str) else "previous"
+    head = 1.0 if not residual else (0.1 if base == "previous" else 0.002)
+    return tiny_model(residual_motion=bool(residual), residual_base=base, head=head)
 
 
-BOTH = pytest.mark.parametrize("residual", [True, False], ids=["residual", "direct"])
+BOTH = pytest.mark.parametrize("residual", [True, "linear", False], ids=["residual", "residual-linear", "direct"])
 
 
 def random_batch(B=3, T=30, C=32, d=48, seed=0):
@@ -122,6 +125,23 @@ def test_residual_motion_starts_as_copy_previous_and_boa_sees_the_previous_motio
     assert torch.equal(tokens(direct, b2), tokens(direct, b))  # the paper's <BoA>: a constant token
 
 
+def test_the_linear_base_starts_as_the_linear_reference_predictor():
+    from train.model import motion_base
+    from train.reference import reference_predictions
+
+    b = random_batch(B=2, T=4)
+    linear = motion_base(b["motion"], "linear")
+    flat, motion = linear.flatten(1, 2), b["motion"].flatten(1, 2)
+    assert not flat[:, 0].any() and torch.equal(flat[:, 1], motion[:, 0])
+    assert torch.allclose(flat[:, 7], 2 * motion[:, 6] - motion[:, 5])  # across a frame boundary too (k = 0 of frame 1: 7 = 5 + 2)
+    assert torch.equal(linear, reference_predictions(b["motion"], np.zeros(6))["linear"])
+    model = tiny_model(residual_motion=True, residual_base="linear", head=None)
+    with torch.no_grad():
+        assert torch.equal(model(b)["pred"], linear)  # untrained: exactly the linear predictor
+    with pytest.raises(ValueError, match="residual_base"):
+        motion_base(b["motion"], "cubic")
+
+
 def test_a_config_saved_before_residual_motion_keeps_direct_prediction():
     saved = DVGFormerConfig(**TINY).to_dict()
     del saved["residual_motion"], saved["release_layout"]  # a checkpoint's model_config from before the fields
@@ -162,6 +182,12 @@ def test_vectorised_integration_matches_the_pose_library():
     np.testing.assert_allclose(np.abs((tq.numpy() * q).sum(1)), 1, atol=1e-12)
 
 
+def close(a, b, tol):
+    """|a − b| ≤ tol · (1 + |b|) everywhere: float32 rounding grows with the motions' size
+    (the linear base's open-loop motions reach ≈ 20 in 150 steps)."""
+    return bool(((a - b).abs() <= tol * (1 + b.abs())).all())
+
+
 def fixed_features(n, B, C=32, seed=0):
     g = torch.Generator().manual_seed(seed)
     dino, depth = torch.randn(n, B, 45, C, generator=g), torch.rand(n, B, 5, 9, generator=g) + 0.1
@@ -175,7 +201,7 @@ def test_kv_cache_generation_equals_full_recomputation_and_teacher_forcing(resid
     noise = torch.randn(2, 48, generator=torch.Generator().manual_seed(1))
     cached = generate(model, NORM, features, 30, noise, fpv=True)
     full = generate(model, NORM, features, 30, noise, fpv=True, use_cache=False)
-    assert (cached["motions"] - full["motions"]).abs().max() < 1e-5
+    assert close(cached["motions"], full["motions"], 1e-5)
     # and decoding follows the training layout: teacher forcing reproduces every motion
     pose = NORM.pose_tokens(cached["positions"][:, :-1:5], cached["quats"][:, :-1:5])
     dino = torch.stack([features(t, None, None)[0] for t in range(30)], 1)
@@ -183,7 +209,7 @@ def test_kv_cache_generation_equals_full_recomputation_and_teacher_forcing(resid
     batch = {"pose": pose, "dino": dino, "depth": depth, "motion": cached["motions"], "noise": noise,
              "motion_mask": torch.ones(2, 30, 5, dtype=torch.bool), "fpv": torch.tensor([1, 1])}
     with torch.no_grad():
-        assert (model(batch)["pred"] - cached["motions"]).abs().max() < 1e-5
+        assert close(model(batch)["pred"], cached["motions"], 1e-5)
 
 
 def test_cond_noise_controls_the_path():
@@ -223,7 +249,7 @@ def test_chunked_twenty_seconds_are_continuous_at_the_chunk_boundary(residual):
              "motion_mask": torch.ones(1, 30, 5, dtype=torch.bool), "noise": noise, "fpv": torch.tensor([2])}
     with torch.no_grad():
         pred = model(batch)["pred"]
-    assert (pred[:, 15:] - out["motions"][:, start + 15:]).abs().max() < 1e-4
+    assert close(pred[:, 15:], out["motions"][:, start + 15:], 1e-4)
 
 
 def test_rt1_sees_six_frames_of_images_only():

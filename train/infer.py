@@ -36,7 +36,7 @@ from train.checkpoint import load_model as load_checkpoint_folder
 from dataset.reader import FPV_CODES
 from train.data import Normalizer
 from train.geometry import integrate, rereference
-from train.model import DVGFormer
+from train.model import DVGFormer, next_base
 
 CHUNK_STEP = 15
 """Frames dropped from the context when it is full (release: chunk 30, step 15)."""
@@ -156,16 +156,24 @@ class DVGFormerDecoder:
             self._restart_chunk()
         self.frames.append({"position": position, "quat": quat, "dino": dino, "depth": depth})
         t = len(self.frames) - 1 - self.chunk_start  # position in the context
-        # the motion before this frame's first, in the context (zero at its first frame, as
-        # a training window starts): what <BoA> sees and a residual prediction adds to
-        previous = self.frames[-2]["motion"][:, -1] if t > 0 else position.new_zeros(len(position), c.motion_dim)
+        # the last two motions of the context (none at its first frame, as a training window
+        # starts): the one before this frame's first is what <BoA> sees; a residual
+        # prediction adds its correction to their motion_base
+        context = [f["motion"][:, j] for f in self.frames[self.chunk_start:-1][-2:]
+                   for j in range(f["motion"].shape[1])][-2:]
+        zero = position.new_zeros(len(position), c.motion_dim)
+        kind = getattr(c, "residual_base", "previous")
+        base = lambda: zero if not context else next_base(context, kind)
+        previous = context[-1] if context else zero
         x = m.partial_frame_tokens(t, pose=self._pose_tokens(position[:, None], quat[:, None])[:, 0], dino=dino,
                                    depth=depth, previous=previous)
         parts = ([m.prefix_tokens(self.noise, self.fpv)] if self.cache is None and self.tokens is None else [])
         parts += ([self.pending] if self.pending is not None else []) + [x]
-        motions = [self._feed(torch.cat(parts, 1), previous)]
+        motions = [self._feed(torch.cat(parts, 1), base())]
+        context.append(motions[-1])
         for k in range(c.motions_per_frame - 1):
-            motions.append(self._feed(m.partial_frame_tokens(t, motion=motions[-1], k=k), motions[-1]))
+            motions.append(self._feed(m.partial_frame_tokens(t, motion=motions[-1], k=k), base()))
+            context.append(motions[-1])
         self.pending = m.partial_frame_tokens(t, motion=motions[-1], k=c.motions_per_frame - 1)
         out = torch.stack(motions, 1)
         self.frames[-1]["motion"] = out

@@ -42,6 +42,7 @@ The frozen backbones are not part of this module: their pooled outputs come cach
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import torch
 import torch.nn as nn
@@ -97,6 +98,12 @@ class DVGFormerConfig(ModelConfig):
     """Predict each motion as the one before it plus a correction (head zero-initialised),
     and give ``<BoA>`` the previous motion as input. A saved config without this field
     (checkpoints from before it) means False: ``DVGFormerConfig.from_dict``."""
+    residual_base: Literal["previous", "linear"] = "previous"
+    """With ``residual_motion``, what the correction is added to: ``previous``, the motion
+    before (an untrained model copies it); ``linear``, the linear extrapolation
+    2 a₋₁ − a₋₂ of the two before (the previous one for a window's second motion, zero for
+    its first: ``motion_base``), so that an untrained model predicts what the ``linear``
+    reference predictor does. ``<BoA>``'s input is the previous motion either way."""
     release_layout: bool = False
     """The release's prefix order ``[drone type, noise]``, both LayerNorm'd, and raw pooled
     depth (no division by its mean): set by ``--init-from-release`` (with residual_motion
@@ -119,7 +126,7 @@ class DVGFormerConfig(ModelConfig):
     def from_dict(cls, data: dict) -> "DVGFormerConfig":
         """The config a checkpoint stores. Fields added later take the value that gives the
         behaviour the checkpoint was trained with, not today's default."""
-        return super().from_dict({"residual_motion": False, **data})
+        return super().from_dict({"residual_motion": False, "residual_base": "previous", **data})
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -281,7 +288,7 @@ class DVGFormer(nn.Module):
         hidden = hidden[:, PREFIX:].reshape(B, T, c.tokens_per_frame, -1)
         # <BoA> predicts a^0, a^k predicts a^{k+1}: the 5 outputs before the last token;
         # with residual motions each is the correction to the motion before it
-        previous = previous_motions(batch["motion"]) if c.residual_motion else None
+        previous = motion_base(batch["motion"], c.residual_base) if c.residual_motion else None
         pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame], previous)
         return masked_l1(pred, batch["motion"], loss_mask(batch, c.motion_dim))
 
@@ -297,6 +304,32 @@ def previous_motions(motion: torch.Tensor) -> torch.Tensor:
     B, T, K, D = motion.shape
     flat = motion.reshape(B, T * K, D)
     return torch.cat([flat.new_zeros(B, 1, D), flat[:, :-1]], 1).reshape(B, T, K, D)
+
+
+def motion_base(motion: torch.Tensor, kind: str = "previous") -> torch.Tensor:
+    """(B, T, K, 6) motions of a window → what a residual prediction of each adds its
+    correction to: ``previous``, the motion before it (``previous_motions``); ``linear``,
+    2 a₋₁ − a₋₂ from the two before it in the window, the motion before for the window's
+    second motion and zero for its first (``train.reference``'s ``linear`` predictor)."""
+    previous = previous_motions(motion)
+    if kind == "previous":
+        return previous
+    if kind != "linear":
+        raise ValueError(f"residual_base: 'previous' or 'linear', got {kind!r}")
+    B, T, K, _ = motion.shape
+    index = torch.arange(T * K, device=motion.device).reshape(1, T, K, 1)  # the motion's place in its window
+    return torch.where(index >= 2, 2 * previous - previous_motions(previous), previous)
+
+
+def next_base(context: list[torch.Tensor], kind: str = "previous") -> torch.Tensor | None:
+    """``motion_base`` for the next motion of a window decoded one motion at a time:
+    ``context`` the window's motions so far, each (B, 6); None when there are none (the
+    caller's zero)."""
+    if not context:
+        return None
+    if kind == "previous" or len(context) == 1:
+        return context[-1]
+    return 2 * context[-1] - context[-2]
 
 
 def loss_mask(batch: dict, motion_dim: int) -> torch.Tensor:

@@ -12,10 +12,11 @@ motion targets and the same ``loss_mask`` (real motions; no translation on
   constant with the least L1 on the training motions; counted components only);
 - ``copy_previous``: each motion predicted as the one before it in the window — the
   previous motion token within a frame, the previous frame's last motion at k = 0, zero
-  (the mean motion) for the window's first: ``train.model.previous_motions``, the base a
-  residual DVGFormer adds its correction to, so the model sees the same history;
+  (the mean motion) for the window's first: ``train.model.motion_base(…, "previous")``,
+  the base a residual DVGFormer adds its correction to, so the model sees the same history;
 - ``linear``: linear extrapolation 2 a₋₁ − a₋₂ from the two motions before it in the
-  window (copy-previous for the window's second motion, zero for its first).
+  window (copy-previous for the window's second motion, zero for its first):
+  ``motion_base(…, "linear")``, the base with ``dvgformer.residual_base = "linear"``.
 
 ``reference_l1`` also breaks each L1 down by the motion's index k in its frame (k = 0 is
 predicted at ``<BoA>``); given a model, it scores the model the same way beside them.
@@ -31,7 +32,7 @@ import numpy as np
 import torch
 
 from train.data import TRANSLATION_COMPONENTS, WindowDataset
-from train.model import previous_motions
+from train.model import motion_base
 
 PREDICTORS = ("constant", "copy_previous", "linear")
 
@@ -59,12 +60,8 @@ def training_median(train_set: WindowDataset) -> np.ndarray:
 
 def reference_predictions(motion: torch.Tensor, median: np.ndarray) -> dict[str, torch.Tensor]:
     """Each predictor's (B, T, 5, 6) predictions of a window batch's ``motion`` (normalised)."""
-    previous = previous_motions(motion)
-    before_previous = previous_motions(previous)
-    B, T, K, _ = motion.shape
-    index = torch.arange(T * K).reshape(1, T, K, 1)  # the motion's place in its window
-    linear = torch.where(index >= 2, 2 * previous - before_previous, previous)
-    return {"constant": motion.new_tensor(median).expand_as(motion), "copy_previous": previous, "linear": linear}
+    return {"constant": motion.new_tensor(median).expand_as(motion), "copy_previous": motion_base(motion, "previous"),
+            "linear": motion_base(motion, "linear")}
 
 
 class _L1:
