@@ -127,6 +127,12 @@ def test_pipeline_train_writes_the_report_and_the_command_gives_the_same(dataset
     # the model scored beside the references is scored exactly as validation scores it
     assert report["model"]["kind"] == "dvgformer"
     assert report["model"]["l1"] == pytest.approx(final_val, rel=1e-5)
+    # and against each predictor on the same windows, with a paired interval around the difference
+    for name in ("constant", "copy_previous", "linear"):
+        minus = report["model"]["minus"][name]
+        assert minus["difference"] == pytest.approx(report["model"]["l1"] - report[name]["l1"], abs=1e-6)
+        assert minus["interval95"][0] <= minus["difference"] <= minus["interval95"][1]
+        assert minus["windows"] == report["val_windows"]
     capsys.readouterr()
     assert main(["reference-l1", "--dataset", str(dataset), "--out", str(tmp_path / "ref.json"), *args]) == 0
     alone = json.loads(capsys.readouterr().out)
@@ -135,3 +141,18 @@ def test_pipeline_train_writes_the_report_and_the_command_gives_the_same(dataset
         assert alone[name] == report[name]
     assert main(["reference-l1", "--dataset", str(dataset), "--set", "data.val_fraction=0"]) == 2
     assert "no validation windows" in capsys.readouterr().err
+
+
+def test_the_paired_interval_resamples_windows_and_cancels_their_difficulty():
+    from train.reference import paired_l1_difference
+
+    rng = np.random.default_rng(0)
+    count = rng.integers(50, 100, 40).astype(float)
+    hard = rng.uniform(0.1, 10.0, 40) * count  # windows of very different difficulty
+    better = paired_l1_difference(0.9 * hard, hard, count)  # a: 10 % less error on every window
+    assert better["difference"] == pytest.approx(-0.1 * hard.sum() / count.sum())
+    assert better["interval95"][1] < 0 and better["windows"] == 40  # paired: clearly below 0
+    same = paired_l1_difference(hard, hard, count)
+    assert same["difference"] == 0 and same["interval95"] == [0.0, 0.0]
+    noise = paired_l1_difference(hard + rng.normal(0, 1, 40) * count, hard, count)
+    assert noise["interval95"][0] < 0 < noise["interval95"][1]  # zero-mean noise: the interval straddles 0

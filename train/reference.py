@@ -19,7 +19,9 @@ motion targets and the same ``loss_mask`` (real motions; no translation on
   ``motion_base(…, "linear")``, the base with ``dvgformer.residual_base = "linear"``.
 
 ``reference_l1`` also breaks each L1 down by the motion's index k in its frame (k = 0 is
-predicted at ``<BoA>``); given a model, it scores the model the same way beside them.
+predicted at ``<BoA>``); given a model, it scores the model the same way beside them, and
+gives L1(model) − L1(predictor) for each with a 95 % paired bootstrap interval over the
+validation windows (``model.minus``).
 ``pipeline train`` writes the report beside ``metrics.csv`` at the end of training
 (``reference_l1.json``); ``pipeline reference-l1 --dataset D`` computes it alone.
 """
@@ -65,19 +67,38 @@ def reference_predictions(motion: torch.Tensor, median: np.ndarray) -> dict[str,
 
 
 class _L1:
-    """Σ |error| and count over the counted components, overall and per index k in the frame."""
+    """Σ |error| and count over the counted components, overall, per index k in the frame
+    and per window (for the paired interval)."""
 
     def __init__(self, k: int):
         self.err, self.count = np.zeros(k), np.zeros(k)
+        self.window_err: list[np.ndarray] = []
+        self.window_count: list[np.ndarray] = []
 
     def add(self, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> None:
         err = torch.where(mask, (pred.float() - target.float()).abs(), 0.0)
         self.err += err.sum((0, 1, 3)).double().cpu().numpy()
         self.count += mask.sum((0, 1, 3)).double().cpu().numpy()
+        self.window_err.append(err.sum((1, 2, 3)).double().cpu().numpy())
+        self.window_count.append(mask.sum((1, 2, 3)).double().cpu().numpy())
 
     def result(self) -> dict:
         return {"l1": float(self.err.sum() / max(self.count.sum(), 1)),
                 "l1_by_k": [float(e / max(c, 1)) for e, c in zip(self.err, self.count)]}
+
+
+def paired_l1_difference(err_a: np.ndarray, err_b: np.ndarray, count: np.ndarray, samples: int = 2000,
+                         seed: int = 0) -> dict:
+    """L1(a) − L1(b) over windows that count the same components (per window: Σ |error|
+    of a and of b, and the count), with a 95 % percentile bootstrap interval that resamples
+    windows (paired: a window's difficulty cancels). An interval below 0 means a is the
+    better predictor on these windows."""
+    err_a, err_b, count = (np.asarray(x, float) for x in (err_a, err_b, count))
+    point = float((err_a.sum() - err_b.sum()) / max(count.sum(), 1))
+    idx = np.random.default_rng(seed).integers(0, len(count), (samples, len(count)))
+    boot = (err_a[idx].sum(1) - err_b[idx].sum(1)) / np.maximum(count[idx].sum(1), 1)
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return {"difference": point, "interval95": [float(lo), float(hi)], "windows": int(len(count))}
 
 
 def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, device="cpu",
@@ -108,6 +129,11 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
               **{name: s.result() for name, s in scores.items()}}
     if model is not None:
         report["model"]["kind"] = model.kind
+        # the model against each predictor on the same windows: L1(model) − L1(predictor)
+        model_err = np.concatenate(scores["model"].window_err)
+        count = np.concatenate(scores["model"].window_count)
+        report["model"]["minus"] = {name: paired_l1_difference(model_err, np.concatenate(scores[name].window_err), count)
+                                    for name in PREDICTORS}
     return report
 
 
@@ -121,6 +147,10 @@ def write_reference_l1(path: str | Path, train_set: WindowDataset, val_set: Wind
     Path(path).write_text(json.dumps(report, indent=1))
     names = (("model",) if model is not None else ()) + PREDICTORS
     log("validation L1: " + ", ".join(f"{n} {report[n]['l1']:.4f}" for n in names) + f" ({path})")
+    if model is not None:
+        log("model − predictor (95 % paired bootstrap over windows): " + ", ".join(
+            f"{n} {d['difference']:+.4f} [{d['interval95'][0]:+.4f}, {d['interval95'][1]:+.4f}]"
+            for n, d in report["model"]["minus"].items()))
     return report
 
 
