@@ -57,6 +57,9 @@ def add_parsers(sub) -> None:
     s.add_argument("--seconds", type=float, default=10.0, help="length of each flight (default 10)")
     s.add_argument("--per-scene", type=int, default=10, help="flights per scene (default 10)")
     s.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    s.add_argument("--obstacle-share", type=float, default=0.0, metavar="P",
+                   help="share of flights with a block placed 10-40 m ahead of their start (the obstacle-ahead "
+                        "evaluation's block, in training scenes) that they must fly past (default 0)")
     s.add_argument("--scene-size", type=float, default=None, help="scene side in metres (default 480)")
     s.add_argument("--types", help="comma-separated flight types (default: all of "
                                    "flyover,orbit,reveal,pan,follow_terrain,fpv_dive)")
@@ -130,6 +133,7 @@ class SynthArgs(SimArgs):
     flights: int = bounded(1, ge=1, le=10_000_000)
     per_scene: int = bounded(10, ge=1, le=100_000)
     video_fps: int = bounded(30, ge=1, le=240)
+    obstacle_share: float = bounded(0.0, ge=0, le=1)
 
 
 @dataclass
@@ -184,7 +188,8 @@ def cmd_synth(args) -> int:
     from sim.synth import FLIGHT_TYPES, SynthConfig, synthesize
 
     check_arguments(SynthArgs, {"flights": args.flights, "seconds": args.seconds, "per_scene": args.per_scene,
-                                "jobs": args.jobs, "scene_size": args.scene_size, "video_fps": args.video_fps})
+                                "jobs": args.jobs, "scene_size": args.scene_size, "video_fps": args.video_fps,
+                                "obstacle_share": args.obstacle_share})
     types = tuple(t.strip() for t in args.types.split(",") if t.strip()) if args.types else FLIGHT_TYPES
     unknown = [t for t in types if t not in FLIGHT_TYPES]
     if unknown or not types:
@@ -203,7 +208,8 @@ def cmd_synth(args) -> int:
         return 2
     config = SynthConfig(flights=args.flights, seconds=args.seconds, seed=args.seed, flights_per_scene=args.per_scene,
                          jobs=args.jobs, types=types, scene=_scene_config(args.scene_size),
-                         video_resolution=f"{height}x{width}", video_fps=args.video_fps)
+                         video_resolution=f"{height}x{width}", video_fps=args.video_fps,
+                         obstacle_share=args.obstacle_share)
     if not args.via_pipeline:
         from dataset.export import check_export_target
         from pipeline.lock import RunLock

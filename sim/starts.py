@@ -94,18 +94,14 @@ def with_obstacle(world: World, tris: np.ndarray, color) -> World:
     return World(combined, CombinedRenderer(world.renderer, combined), CombinedCollider(world.collider, V, F))
 
 
-def episode_start(world: World, scene_id: SceneId, start: int, fpv: bool, start_set: str = "training",
-                  start_config: StartConfig | None = None,
-                  obstacle: ObstacleConfig = ObstacleConfig()) -> tuple[World, tuple[np.ndarray, np.ndarray], dict]:
-    """(world to fly, (centre, camera→world quat), what was placed) of start #``start`` in a
-    start set. The pose is the ``training`` set's start #``start`` in every set."""
-    if start_set not in START_SETS:
-        raise ValueError(f"unknown start set {start_set!r}; one of {', '.join(START_SETS)}")
+def place_obstacle(world: World, center: np.ndarray, quat: np.ndarray, rng: np.random.Generator,
+                   obstacle: ObstacleConfig = ObstacleConfig()) -> tuple[World, dict]:
+    """The world with a block across the view of a camera at (``center``, camera→world
+    ``quat``), and its description: ``obstacle-ahead``'s block, also what ``pipeline synth
+    --obstacle-share`` places ahead of some training flights (so that avoiding one is in
+    the training data, not only in the evaluation)."""
     from poses.quaternion import to_matrix
 
-    center, quat, _ = sample_start(world, start_rng(scene_id, start, fpv), start_config)
-    if start_set == "training":
-        return world, (center, quat), {}
     top = float(world.scene.vertices[:, 2].max()) + 10.0
 
     def ground(xy):
@@ -113,6 +109,21 @@ def episode_start(world: World, scene_id: SceneId, start: int, fpv: bool, start_
         hits = world.renderer.cast(origins, np.broadcast_to(np.array([0, 0, -1.0], np.float32), origins.shape))
         return np.where(hits.hit, top - hits.t, np.nan)
 
-    tris, info = obstacle_triangles(center, to_matrix(quat)[:, 2], ground, obstacle_rng(scene_id, start, fpv), obstacle)
-    color = (0.62, 0.60, 0.58) if scene_id.kind == "city" else STYLES.get(scene_id.kind, STYLES["plain"]).rock
-    return with_obstacle(world, tris, color), (center, quat), {"obstacle": info}
+    tris, info = obstacle_triangles(center, to_matrix(quat)[:, 2], ground, rng, obstacle)
+    kind = world.scene.kind
+    color = (0.62, 0.60, 0.58) if kind == "city" else STYLES.get(kind, STYLES["plain"]).rock
+    return with_obstacle(world, tris, color), info
+
+
+def episode_start(world: World, scene_id: SceneId, start: int, fpv: bool, start_set: str = "training",
+                  start_config: StartConfig | None = None,
+                  obstacle: ObstacleConfig = ObstacleConfig()) -> tuple[World, tuple[np.ndarray, np.ndarray], dict]:
+    """(world to fly, (centre, camera→world quat), what was placed) of start #``start`` in a
+    start set. The pose is the ``training`` set's start #``start`` in every set."""
+    if start_set not in START_SETS:
+        raise ValueError(f"unknown start set {start_set!r}; one of {', '.join(START_SETS)}")
+    center, quat, _ = sample_start(world, start_rng(scene_id, start, fpv), start_config)
+    if start_set == "training":
+        return world, (center, quat), {}
+    placed, info = place_obstacle(world, center, quat, obstacle_rng(scene_id, start, fpv), obstacle)
+    return placed, (center, quat), {"obstacle": info}

@@ -60,6 +60,7 @@ from sim.paths import look_rotation
 from sim.planner import Intent, PlannerConfig, ReactivePlanner
 from sim.render import RENDER_VERSION, ShadingConfig, make_camera, parse_resolution
 from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
+from sim.starts import ObstacleConfig, place_obstacle
 
 FLIGHT_TYPES = ("flyover", "orbit", "reveal", "pan", "follow_terrain", "street", "fpv_dive")
 SYNTH_VERSION = "2"
@@ -96,6 +97,13 @@ class SynthConfig:
     jobs: int = 2
     start: StartConfig = field(default_factory=StartConfig)
     """Where flights start: the evaluation's own start distribution (``sim.env.sample_start``)."""
+    obstacle_share: float = 0.0
+    """Share of flights with a block placed 10–40 m ahead of their start (``obstacle``,
+    the ``obstacle-ahead`` evaluation's block, drawn from the flight's own seed in a
+    training scene): the planner must turn or climb past it, so avoiding what stands
+    ahead is in the training data and not left to chance. A flight drawn without one is
+    the same flight (same folder) as at a share of 0."""
+    obstacle: ObstacleConfig = field(default_factory=ObstacleConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     shading: ShadingConfig = field(default_factory=ShadingConfig)
@@ -120,6 +128,11 @@ class Flight:
     """(N,) bool: the reactive planner's manoeuvre was active at this step."""
     events: list = field(default_factory=list)
     """The manoeuvres the planner started (step, kind, offsets)."""
+    world: World | None = None
+    """The world it was planned, checked and is rendered in: the scene's own, or the scene
+    with a block placed ahead of its start (``obstacle``)."""
+    obstacle: dict | None = None
+    """The placed block (``sim.starts.obstacle_triangles``'s description), if any."""
 
 
 # ---------------------------------------------------------------- camera paths
@@ -212,14 +225,15 @@ def _blocked_by(world: World, center: np.ndarray, heading: float, climb: float, 
 
 
 def plan_flight(kind: str, world: World, rng: np.random.Generator, seconds: float,
-                start=None, planner: PlannerConfig = PlannerConfig()) -> Flight:
+                start=None, planner: PlannerConfig = PlannerConfig(), start_pose=None) -> Flight:
     """A flight of this kind from a start of the evaluation's start distribution
-    (``sim.env.sample_start``: the same sampler as every evaluation start), planned by the
+    (``sim.env.sample_start``: the same sampler as every evaluation start; or
+    ``start_pose``, a (centre, quat) drawn from it already), planned by the
     reactive planner (``sim.planner``): it turns, climbs or slows for whatever is in its
     way and resumes its intention after. Not yet checked for collisions."""
     n = int(round(seconds * FPS))
     t = np.arange(n) / FPS
-    center0, quat0, _ = sample_start(world, rng, start or StartConfig())
+    center0, quat0 = start_pose if start_pose is not None else sample_start(world, rng, start or StartConfig())[:2]
     forward = to_matrix(quat0)[:, 2]
     yaw0 = math.atan2(forward[1], forward[0])
     pitch0 = math.asin(float(np.clip(forward[2], -1, 1)))
@@ -330,7 +344,7 @@ def plan_flight(kind: str, world: World, rng: np.random.Generator, seconds: floa
         i = event["step"]
         event["blocked_by"] = _blocked_by(world, plan.centers[i], plan.headings[i], plan.climbs[i],
                                           planner.look_ahead_s * max(plan.speeds[i], 1.0) + planner.clearance_m + 3.0)
-    flight.avoiding, flight.events = plan.avoiding, plan.events
+    flight.avoiding, flight.events, flight.world = plan.avoiding, plan.events, world
     return flight
 
 
@@ -356,15 +370,25 @@ def flight_is_valid(world: World, flight: Flight, config: SynthConfig) -> str | 
     return None
 
 
-def draw_flight(world: World, rng: np.random.Generator, config: SynthConfig, preferred: str) -> Flight:
-    """A valid flight, preferably of type ``preferred`` (others when it cannot fit here)."""
+def draw_flight(world: World, rng: np.random.Generator, config: SynthConfig, preferred: str,
+                obstacle_rng: np.random.Generator | None = None) -> Flight:
+    """A valid flight, preferably of type ``preferred`` (others when it cannot fit here);
+    with ``obstacle_rng``, each try places a new block ahead of its start
+    (``sim.starts.place_obstacle``) and the flight must get past it."""
     order = [preferred] + [k for k in config.types if k != preferred]
     for kind in order:
         for _ in range(config.tries):
-            flight = plan_flight(kind, world, rng, config.seconds, config.start, config.planner)
-            if flight_is_valid(world, flight, config) is None:
+            flown, placed, pose = world, None, None
+            if obstacle_rng is not None:
+                center, quat, _ = sample_start(world, rng, config.start)
+                flown, placed = place_obstacle(world, center, quat, obstacle_rng, config.obstacle)
+                pose = (center, quat)
+            flight = plan_flight(kind, flown, rng, config.seconds, config.start, config.planner, start_pose=pose)
+            if flight_is_valid(flown, flight, config) is None:
+                flight.obstacle = placed
                 return flight
-    raise RuntimeError(f"no valid flight in {world.scene.kind}-{world.scene.seed}")
+    raise RuntimeError(f"no valid flight in {world.scene.kind}-{world.scene.seed}"
+                       + (" with a block ahead" if obstacle_rng is not None else ""))
 
 
 # ---------------------------------------------------------------- writing
@@ -445,13 +469,16 @@ def scene_flights(world: World, scene: SceneId, indices: list[int], config: Synt
         rng = np.random.default_rng([config.seed, scene.seed, index, 0x5717])
         weights = np.array([TYPE_WEIGHTS.get(scene.kind, {}).get(t, 1.0) for t in config.types])
         preferred = config.types[int(rng.choice(len(config.types), p=weights / weights.sum()))]
-        flight = draw_flight(world, rng, config, preferred)
+        blocked = np.random.default_rng([config.seed, scene.seed, index, 0x0B57AC1E])
+        ahead = config.obstacle_share > 0 and float(blocked.uniform()) < config.obstacle_share
+        flight = draw_flight(world, rng, config, preferred, blocked if ahead else None)
         spec = {"synth": SYNTH_VERSION, "render": RENDER_VERSION, "scene": str(scene), "index": index,
                 "seed": config.seed, "seconds": config.seconds, "resolution": config.resolution,
                 "jpeg_quality": config.jpeg_quality, "clearance_m": config.clearance_m, "type": flight.kind,
                 **({"depth": DEPTH_SIZE} if config.depth else {}),
                 "scene_config": asdict(config.scene), "shading": asdict(config.shading),
-                "start": asdict(config.start), "planner": asdict(config.planner)}
+                "start": asdict(config.start), "planner": asdict(config.planner),
+                **({"obstacle": asdict(config.obstacle)} if ahead else {})}
         yield index, flight, json_safe(spec)
 
 
@@ -468,7 +495,8 @@ def flight_summary(world: World, flight: Flight, row: dict) -> dict:
             "manoeuvres": flight.events, "min_clearance_m": float(clearance),
             "metres_per_unit": float(steps.mean()), "metres_per_unit_target": target,
             "unit_ratio": float(steps.mean() / target), "mean_speed_mps": float(steps.mean() * FPS),
-            "start_height_m": flight.params.get("start_height"), "start_pitch_deg": flight.params.get("start_pitch_deg")}
+            "start_height_m": flight.params.get("start_height"), "start_pitch_deg": flight.params.get("start_pitch_deg"),
+            "obstacle_ahead": flight.obstacle}
 
 
 def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[tuple[dict, dict]]:
@@ -476,8 +504,9 @@ def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir
     world = load_world(scene, config.scene, config.shading, config.clearance_m)
     out = []
     for _, flight, spec in scene_flights(world, scene, indices, config):
-        row = write_flight(world, flight, spec, Path(workdir), config)
-        out.append((row, flight_summary(world, flight, row)))
+        flown = flight.world or world  # with the block ahead of its start, if it has one
+        row = write_flight(flown, flight, spec, Path(workdir), config)
+        out.append((row, flight_summary(flown, flight, row)))
     return out
 
 
@@ -493,7 +522,11 @@ def synth_report(flights: list[dict]) -> dict:
         if not fs:
             return {}
         ratio = np.array([f["unit_ratio"] for f in fs])
+        blocked = [f for f in fs if f.get("obstacle_ahead")]
         return {"flights": len(fs), "avoidance_share": float(np.mean([f["avoided"] for f in fs])),
+                "obstacle_ahead_share": len(blocked) / len(fs),
+                "avoidance_share_with_obstacle_ahead": (float(np.mean([f["avoided"] for f in blocked]))
+                                                       if blocked else None),
                 "min_clearance_m": float(min(f["min_clearance_m"] for f in fs)),
                 "median_min_clearance_m": float(np.median([f["min_clearance_m"] for f in fs])),
                 "unit_ratio_median": float(np.median(ratio)), "unit_ratio_range": [float(ratio.min()), float(ratio.max())],
@@ -582,7 +615,7 @@ def video_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir
         video, truth_path = videos / f"{name}.mp4", truths / f"{name}.json"
         if not (video.is_file() and truth_path.is_file()):
             started = time.perf_counter()
-            truth = render_flight_video(world, flight, video, config.video_resolution, config.video_fps,
+            truth = render_flight_video(flight.world or world, flight, video, config.video_resolution, config.video_fps,
                                         config.video_crf)
             truth.update({"name": name, "spec": spec, "type": flight.kind, "params": flight.params,
                           "video": video.name, "video_sha256": sha256_file(video),

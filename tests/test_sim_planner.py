@@ -107,3 +107,45 @@ def test_no_frame_shows_past_the_scene_edge(kind):
         cam = make_camera("48x80", flight.fpv)
         for i in range(0, len(flight.centers), 5):
             assert below_horizon_misses(world.renderer, flight.centers[i], to_matrix(flight.quats[i]), cam) == 0
+
+
+def test_flights_with_a_block_ahead_see_it_fly_past_it_and_the_others_stay_the_same_flights():
+    """``SynthConfig.obstacle_share``: the evaluation's obstacle-ahead block in front of a
+    training flight's start. The block is in the images (the depth straight ahead is the
+    block's distance), flying on blind would hit it, the flight never touches it, and a
+    flight drawn without a block is the very flight (same spec, same path) of share 0."""
+    from sim.synth import scene_flights
+
+    scene = SceneId("plain", 4)
+    world = load_world(scene, SMALL)
+    plain = SynthConfig(seconds=7.0, scene=SMALL, tries=60, types=("flyover", "street", "follow_terrain"))
+    mixed = SynthConfig(**{**plain.__dict__, "obstacle_share": 0.5})
+    before = {i: (f, spec) for i, f, spec in scene_flights(world, scene, list(range(8)), plain)}
+    blocked, reached, avoided = 0, [], []
+    for i, flight, spec in scene_flights(world, scene, list(range(8)), mixed):
+        if flight.obstacle is None:  # drawn without a block: the share-0 flight
+            assert spec == before[i][1] and np.allclose(flight.centers, before[i][0].centers)
+            continue
+        blocked += 1
+        assert spec["obstacle"]["distance_m"] == [10.0, 40.0] and spec != before[i][1]
+        flown = flight.world
+        assert flown is not world and flight_is_valid(flown, flight, mixed) is None
+        assert flight_is_valid(world, flight, mixed) is None  # and clear of the scene itself
+        s = flight_summary(flown, flight, {"clip_id": f"{scene}/{i}", "trajectory_id": "x"})
+        assert s["min_clearance_m"] >= mixed.clearance_m - 1e-3 and s["obstacle_ahead"] == flight.obstacle
+        # seen: straight ahead the first image's depth is the block's near face (10–40 m)
+        c0, R0 = flight.centers[0], to_matrix(flight.quats[0])
+        _, depth = flown.renderer.render(R0, c0, make_camera("48x80"))
+        ahead = float(np.median(depth[20:28, 36:44]))
+        d = flight.obstacle["distance_m"]
+        assert d - 1.0 <= ahead * math.cos(math.asin(min(1.0, abs(R0[2, 2])))) <= d + 6.0, (ahead, d)
+        # in the way: the start's level heading, flown on blind for 45 m, meets it
+        heading = R0[:, 2] * [1, 1, 0] / np.linalg.norm(R0[:2, 2])
+        assert flown.collider.segment_hits(c0, c0 + 45.0 * heading, 1.0)
+        assert not world.collider.segment_hits(c0, c0 + min(d - 1.0, 9.0) * heading, 1.0)
+        travelled = float(np.linalg.norm(np.diff(flight.centers, axis=0), axis=1).sum())
+        reached.append(travelled > d + 10.0)
+        avoided.append(s["avoided"])
+    assert 2 <= blocked <= 6
+    # every flight that got as far as the block made a manoeuvre for it (turned, climbed or slowed)
+    assert sum(reached) >= 2 and all(a for a, r in zip(avoided, reached) if r), (avoided, reached)
