@@ -310,6 +310,8 @@ def test_an_out_that_is_a_file_or_under_one_is_exit_2(dataset, tmp_path, capsys)
     (["synth", "--flights", "1", "--seconds", "inf"], "--seconds: Input should be a finite number"),
     (["synth", "--flights", "1", "--scene-size", "nan"], "--scene-size: Input should be a finite number"),
     (["synth", "--flights", "0"], "--flights: Input should be greater than or equal to 1"),
+    (["synth", "--flights", "1", "--obstacle-share", "1.5"], "--obstacle-share: Input should be less than or equal to 1"),
+    (["synth", "--flights", "1", "--obstacle-share", "nan"], "--obstacle-share: Input should be a finite number"),
     (["evaluate", "--policy", "straight", "--seconds", "inf"], "--seconds: Input should be a finite number"),
     (["evaluate", "--policy", "orbit:0"], "--policy orbit:0: orbit:RADIUS must be a finite number > 0"),
     (["evaluate", "--policy", "straight:nan"], "--policy straight:nan: straight:SPEED must be a finite number"),
