@@ -1,0 +1,4 @@
+cd /work/main
+/usr/bin/time -v .venv/bin/pipeline train --dataset /work/r8/W/dataset --model dvgformer --preset cpu \
+  --set depth=rendered --set dvgformer.residual_base=linear --set max_steps=1200 --set eval_every=100 \
+  --set checkpoint_every=100 --set progress=false --out /work/r8/runs/dvgformer-rd
