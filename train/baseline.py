@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from train.model import ImageTokenizer, ModelConfig, gpt2, loss_mask, masked_l1
+from train.model import ImageTokenizer, ModelConfig, gpt2, loss_mask, masked_l1, weighted_count
 
 
 @dataclass
@@ -96,9 +96,15 @@ class RT1Baseline(nn.Module):
         pred = self.predict(dino, depth, valid).reshape(B, K, self.config.motions_per_frame, -1)
         b = torch.arange(B, device=frames.device)[:, None].expand_as(frames)
         mask = loss_mask(batch, self.config.motion_dim)[b, frames]  # (B, K, 5, 6): as DVGFormer's
-        return masked_l1(pred, batch["motion"][b, frames], mask)
+        return masked_l1(pred, batch["motion"][b, frames], mask, target_weight(batch, b, frames))
 
     def count_targets(self, batch: dict) -> torch.Tensor:
         frames = batch["targets"]
         b = torch.arange(frames.shape[0], device=frames.device)[:, None].expand_as(frames)
-        return loss_mask(batch, self.config.motion_dim)[b, frames].sum()
+        return weighted_count(loss_mask(batch, self.config.motion_dim)[b, frames], target_weight(batch, b, frames))
+
+
+def target_weight(batch: dict, b: torch.Tensor, frames: torch.Tensor) -> torch.Tensor | None:
+    """The target frames' ``loss_weight`` (B, K, 5), when the batch has one."""
+    weight = batch.get("loss_weight")
+    return None if weight is None else weight[b, frames]

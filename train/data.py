@@ -19,6 +19,8 @@ motions, with the feature of the mirrored image (the feature cache holds both).
 Loss mask: ``loss_mask`` (B, T, 5, 6) says which motion *components* count in the L1.
 Steps from or to an interpolated frame (a pose SfM did not measure) count nowhere
 (``mask_interpolated_steps``).
+With ``surprise_weight`` > 0, training batches also carry ``loss_weight`` (B, T, 5):
+how many times each motion counts (``DataConfig.surprise_weight``).
 Padding counts nowhere (as ``motion_mask``); on a trajectory whose manifest row says
 ``translation_observable = false`` (a pan or hover kept by ukf-threshold's
 ``unobservable = "mark"``: rotations sound, positions SfM could not know) the translation
@@ -32,6 +34,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from pipeline.config import bounded
 from dataset.reader import Manifest  # noqa: F401  (re-exported: the reader lives with the manifest)
 from dataset.schema import MOTION_COLUMNS
 from poses.path import flip_horizontal, relative_to
@@ -69,6 +72,15 @@ class DataConfig:
     Such rows are pans/hovers kept by ukf-threshold ``unobservable = "mark"``: SfM could not
     measure their positions, so their velocities are noise. Off: every real motion counts
     in full, whatever the manifest says (the behaviour before the column existed)."""
+    surprise_weight: float = bounded(0.0, ge=0)
+    """Training only: extra L1 weight on the motions that depart from linear extrapolation
+    along their trajectory. A motion counts 1 + surprise_weight × min(s, 1) times, s being
+    its largest component of |a − (2a₋₁ − a₋₂)| in units of the dataset's motion std (0 for
+    a trajectory's first two). Why: nearly every 15-fps step continues the two before it
+    (s < 0.3 on 97 % of the 1,600-flight set's steps), so a model trained on the plain L1
+    learns to extrapolate and can ignore the few steps where a flight starts to turn or
+    climb away from something (issue 19). 0: every motion counts once. Validation and the
+    reference predictors never weight."""
 
 
 @dataclass
@@ -209,6 +221,9 @@ class WindowDataset:
         if c.mask_interpolated_steps:  # a step from or to a pose SfM did not measure
             next_row = np.minimum(row + 1, len(m.interpolated) - 1)
             loss_mask &= ~(m.interpolated[row] | m.interpolated[next_row])[..., None]
+        weighted = random["target_u"] is not None and c.surprise_weight > 0  # training batches only
+        if weighted:
+            weight = 1.0 + c.surprise_weight * np.minimum(self.surprise(row, local, motion_mask), 1.0)
         pose = np.where(frame_mask[..., None], self.norm.pose_tokens(positions, quats), 0.0)
         image_id = np.where(frame_mask, m.image_id[image_row], -1)
 
@@ -229,6 +244,20 @@ class WindowDataset:
             "flip": torch.from_numpy(flip),
             "targets": torch.from_numpy(targets),                                    # (B, K) RT-1
         }
+        if weighted:
+            out["loss_weight"] = torch.from_numpy(weight.reshape(B, T, K).astype(np.float32))  # (B, T, 5)
         if self.features is not None:
             out["dino"], out["depth"] = self.features.gather(out["image_id"], out["flip"])
         return out
+
+    def surprise(self, row: np.ndarray, local: np.ndarray, motion_mask: np.ndarray) -> np.ndarray:
+        """(B, T·K): how far each motion departs from linear extrapolation of the two before
+        it in its trajectory, max over components, in motion-std units; 0 where there are not
+        two real motions before it. A flip only negates components: the same before and after."""
+        m = self.m
+        motion = np.nan_to_num(m.motion)
+        before1, before2 = np.maximum(row - 1, 0), np.maximum(row - 2, 0)
+        departure = np.abs(motion[row] - 2 * motion[before1] + motion[before2]) / np.asarray(self.norm.motion_std)
+        known = (motion_mask & (local >= 2) & ~np.isnan(m.motion[before1]).any(-1)
+                 & ~np.isnan(m.motion[before2]).any(-1))
+        return np.where(known, departure.max(-1), 0.0)

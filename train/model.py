@@ -290,12 +290,12 @@ class DVGFormer(nn.Module):
         # with residual motions each is the correction to the motion before it
         previous = motion_base(batch["motion"], c.residual_base) if c.residual_motion else None
         pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame], previous)
-        return masked_l1(pred, batch["motion"], loss_mask(batch, c.motion_dim))
+        return masked_l1(pred, batch["motion"], loss_mask(batch, c.motion_dim), batch.get("loss_weight"))
 
     def count_targets(self, batch: dict) -> torch.Tensor:
         """What ``forward``'s ``count`` will be, without running it (loss normalisation
         across accumulation steps and processes)."""
-        return loss_mask(batch, self.config.motion_dim).sum()
+        return weighted_count(loss_mask(batch, self.config.motion_dim), batch.get("loss_weight"))
 
 
 def previous_motions(motion: torch.Tensor) -> torch.Tensor:
@@ -342,13 +342,27 @@ def loss_mask(batch: dict, motion_dim: int) -> torch.Tensor:
     return mask[..., None].expand(*mask.shape, motion_dim)
 
 
-def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> dict:
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+              weight: torch.Tensor | None = None) -> dict:
     """L1 over the components ``mask`` (shaped like ``pred``) lets count: the others (padding,
     unobservable translation) add nothing to the sum or the count, whatever their target
-    holds (``where``, not a product, so that even a NaN target stays out)."""
-    err = torch.where(mask, (pred - target.float()).abs(), 0.0)
-    err_sum, count = err.sum(), mask.sum()
+    holds (``where``, not a product, so that even a NaN target stays out). ``weight``
+    (shaped like ``pred`` without its last axis): how many times each motion counts
+    (``train.data``'s ``loss_weight``); then ``count`` is the weighted count and ``loss``
+    the weighted mean."""
+    err = (pred - target.float()).abs()
+    if weight is not None:
+        err = err * weight[..., None]
+    err_sum = torch.where(mask, err, 0.0).sum()
+    count = weighted_count(mask, weight)
     return {"pred": pred, "err_sum": err_sum, "count": count, "loss": err_sum / count.clamp_min(1)}
+
+
+def weighted_count(mask: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """How many components ``mask`` lets count, each counted ``weight`` times (per motion)."""
+    if weight is None:
+        return mask.sum()
+    return torch.where(mask, weight[..., None].float(), 0.0).sum()
 
 
 def parameter_count(model: nn.Module, trainable: bool = True) -> int:

@@ -97,6 +97,11 @@ class TrainConfig:
     """Width of the ``tiny`` backbones."""
     feature_cache: str = ""
     """Feature cache root (default: ``features/`` beside the ``dataset`` link, i.e. WORKDIR/features)."""
+    init_from: str = ""
+    """Start from this checkpoint's weights (a run's ``checkpoint`` folder, or the run
+    folder) with a fresh optimizer and schedule: fine-tuning, e.g. with another
+    ``data.surprise_weight``. Its model kind and architecture must be this run's and its
+    normalisation this dataset's. Empty: a fresh initialisation."""
     device: str = "auto"
     """``auto`` (CUDA when there is one), ``cpu`` or ``cuda``."""
     progress: bool = True
@@ -355,6 +360,8 @@ class Trainer:
         self.val_set = WindowDataset(manifest, "val", cfg.data, self.normalizer, features, noise_dim=d)
         if not len(self.train_set):
             raise ValueError(f"{self.dataset}: no training windows")
+        if cfg.init_from and saved is None:  # a resume restores its own weights below
+            self._init_from(model, cfg.init_from)
         model.fpv_seen.copy_(torch.tensor(self.train_set.fpv_counts()))
         self.model = model.to(self.device)
         torch.manual_seed(cfg.seed + 1 + self.rank)  # dropout differs across processes
@@ -394,6 +401,24 @@ class Trainer:
                 self.log(f"data.mask_unobservable_translation is off: the translation of "
                          f"{self.train_set.unobservable_trajectories} training trajectories with "
                          "translation_observable = false is trained as if SfM had measured it")
+
+    def _init_from(self, model, path: str) -> None:
+        """Load ``init_from``'s weights into ``model`` (the same kind, architecture and
+        normalisation, each a clear error naming the checkpoint otherwise)."""
+        ckpt = read_checkpoint(path)
+        where = ckpt.path / MARKER
+        if ckpt.kind != model.kind:
+            raise ValueError(f"init_from: {where} holds a {ckpt.kind} model, this run trains {model.kind}")
+        mine = json.loads(json.dumps(model.config.to_dict()))
+        diff = [f"{k}: checkpoint {ckpt.meta['model_config'].get(k)!r}, now {v!r}"
+                for k, v in mine.items() if ckpt.meta["model_config"].get(k) != v]
+        if diff:
+            raise ValueError(f"init_from: {where} has another architecture ({'; '.join(diff)})")
+        if ckpt.meta.get("normalizer") != self.normalizer.to_dict():
+            raise ValueError(f"init_from: {where} was trained with normalisation {ckpt.meta.get('normalizer')}, "
+                             f"{self.dataset}/stats.json gives {self.normalizer.to_dict()}")
+        load_weights(model, ckpt.weights, ckpt.path / WEIGHTS)
+        self.log(f"init_from: weights of {ckpt.path} (step {ckpt.meta.get('step')}); fresh optimizer and schedule")
 
     def _check_same_config(self, saved: dict) -> None:
         now = json.loads(json.dumps(self.config.to_dict()))  # as the checkpoint stores it (tuples are lists)

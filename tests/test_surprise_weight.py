@@ -1,0 +1,162 @@
+"""``data.surprise_weight`` (motions that depart from linear extrapolation count more in
+training) and ``init_from`` (fine-tuning from a checkpoint's weights).
+
+Issue 19: nearly every 15-fps step continues the two before it, so a plain L1 lets a
+model extrapolate and ignore the steps where a flight starts to avoid something. The
+weight is checked against values computed by hand from the manifest's motions; the
+validation L1 must stay unweighted (the reference predictors are scored on it).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import train.testing
+from train.baseline import RT1Baseline, RT1Config
+from train.checkpoint import read_checkpoint
+from train.data import DataConfig, Manifest, Normalizer, WindowDataset
+from train.model import DVGFormer, DVGFormerConfig, masked_l1
+from train.testing import make_tiny_manifest
+from train.trainer import Trainer, load_config
+
+FRAMES = (60, 45, 50, 40)
+TINY = dict(hidden_size=48, n_layer=2, n_head=2, dino_dim=32, dropout=0.0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    yield from train.testing.one_thread()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_tiny_manifest(tmp_path_factory.mktemp("work"), videos=2, per_video=2, frames=FRAMES)
+
+
+def window_set(dataset, weight: float, split: str = "train") -> WindowDataset:
+    """Short windows (6 images) so that they start inside their trajectories; ``train``
+    holds every trajectory, ``val`` half the videos."""
+    manifest = Manifest(dataset)
+    config = DataConfig(val_fraction=0.0 if split == "train" else 0.5, surprise_weight=weight, frames=6)
+    return WindowDataset(manifest, split, config, Normalizer.from_stats(manifest.stats, config.position_scale),
+                         noise_dim=48)
+
+
+def training_batch(ds: WindowDataset, start_u: float = 0.0, flip: bool = False) -> dict:
+    n = len(ds)
+    random = {"start_u": np.full(n, start_u), "flip": np.full(n, flip), "noise": np.zeros((n, 48), np.float32),
+              "target_u": np.zeros((n, ds.config.targets_per_window))}
+    return ds.batch(np.arange(n), random)
+
+
+def test_the_weight_is_one_plus_the_clipped_departure_from_linear_extrapolation(dataset):
+    ds = window_set(dataset, weight=4.0)
+    m, std = ds.m, np.asarray(ds.norm.motion_std)
+    batch = training_batch(ds, start_u=0.5)  # windows that start inside their trajectory
+    weight = batch["loss_weight"].numpy()
+    K = ds.config.motions_per_frame
+    checked = departures = 0
+    for b, traj in enumerate(ds.window_traj):
+        n_images = m.n_images[traj]
+        first = int(np.floor(0.5 * max(n_images - ds.config.frames + 1, 1))) * K  # the window's first frame
+        for j in range(ds.config.frames * K):
+            local = first + j
+            if local >= m.n_frames[traj]:
+                assert weight[b].reshape(-1)[j] == 1.0  # padding (its mask keeps it out anyway)
+                continue
+            rows = m.offset[traj] + local - np.arange(3)  # this motion and the two before it
+            if local < 2 or np.isnan(m.motion[rows]).any():
+                expected = 1.0
+            else:
+                a, a1, a2 = m.motion[rows]
+                s = float(np.max(np.abs(a - (2 * a1 - a2)) / std))
+                expected = 1.0 + 4.0 * min(s, 1.0)
+                departures += s > 1e-3
+            assert weight[b].reshape(-1)[j] == pytest.approx(expected, rel=1e-5)
+            checked += 1
+    assert checked > 100 and departures > 0  # the tiny flights do bend
+    # a window's first two motions still get their trajectory's departure (not a restart at 0)
+    assert (weight[:, 0, :2] > 1.0).any()
+    # the flip negates components: the weights are the same
+    np.testing.assert_allclose(training_batch(ds, 0.5, flip=True)["loss_weight"].numpy(), weight)
+
+
+def test_validation_and_the_default_never_weight(dataset):
+    assert "loss_weight" not in training_batch(window_set(dataset, weight=0.0))
+    val = window_set(dataset, weight=4.0, split="val")
+    assert "loss_weight" not in val.batch(np.arange(len(val)))
+
+
+def test_the_weighted_l1_is_the_weighted_mean_over_what_counts():
+    pred = torch.tensor([[[1.0, 0.0], [2.0, 2.0], [0.0, 0.0]]])   # (1, 3 motions, 2 components)
+    target = torch.tensor([[[0.0, 0.0], [0.0, 1.0], [9.0, 9.0]]])
+    mask = torch.tensor([[[True, True], [True, False], [False, False]]])
+    weight = torch.tensor([[1.0, 3.0, 5.0]])
+    out = masked_l1(pred, target, mask, weight)
+    # counted: (motion 0: |1|, |0|) × 1, (motion 1: |2|) × 3 → (1 + 0 + 6) / (1 + 1 + 3)
+    assert float(out["err_sum"]) == pytest.approx(7.0)
+    assert float(out["count"]) == pytest.approx(5.0)
+    assert float(out["loss"]) == pytest.approx(7.0 / 5.0)
+    same = masked_l1(pred, target, mask, torch.ones(1, 3))
+    plain = masked_l1(pred, target, mask)
+    assert float(same["loss"]) == pytest.approx(float(plain["loss"]))
+
+
+@pytest.mark.parametrize("model_class, config_class", [(DVGFormer, DVGFormerConfig), (RT1Baseline, RT1Config)])
+def test_each_model_counts_what_it_sums(dataset, model_class, config_class):
+    """``count_targets`` (the trainer's global normalisation) equals ``forward``'s count, and
+    the weighted loss is above the plain one where departures are badly predicted."""
+    from train.features import FeatureExtractor, features_for
+
+    ds = window_set(dataset, weight=4.0)
+    ds.features = features_for(ds.m, FeatureExtractor.tiny(seed=0, hidden=32), dataset.parent / "features",
+                               log=lambda *a: None)
+    torch.manual_seed(0)
+    model = model_class(config_class(**TINY, max_frames=6) if model_class is DVGFormer
+                        else config_class(**TINY)).eval()
+    batch = training_batch(ds, start_u=0.5)
+    with torch.no_grad():
+        weighted = model(batch)
+        plain = model({k: v for k, v in batch.items() if k != "loss_weight"})
+    assert float(model.count_targets(batch)) == pytest.approx(float(weighted["count"]))
+    assert float(weighted["count"]) > float(plain["count"])
+    torch.testing.assert_close(weighted["pred"], plain["pred"])  # the weight changes the loss only
+
+
+def settings(**extra) -> list[str]:
+    base = {"model": "dvgformer", "backbones": "tiny", "batch_size": 4, "grad_accum": 1, "progress": "false",
+            "log_every": 1, "eval_every": 1000, "checkpoint_every": 1000, "data.val_fraction": 0.0,
+            "dvgformer.hidden_size": 48, "dvgformer.n_layer": 2, "dvgformer.n_head": 2, "dvgformer.dropout": 0.0}
+    base.update(extra)
+    return [f"{k}={v}" for k, v in base.items()]
+
+
+def test_init_from_starts_from_the_checkpoints_weights(dataset, tmp_path):
+    first = tmp_path / "first"
+    Trainer(dataset, first, load_config(None, settings(max_steps=3, lr=1e-3)), log=lambda *a: None).run()
+    # lr 0: the fine-tuning run's one step changes nothing, so its checkpoint is its start
+    logs = []
+    tuned = load_config(None, settings(max_steps=1, lr=0.0, init_from=str(first / "checkpoint"),
+                                       **{"data.surprise_weight": 4.0}))
+    Trainer(dataset, tmp_path / "tuned", tuned, log=logs.append).run()
+    a, b = read_checkpoint(first / "checkpoint"), read_checkpoint(tmp_path / "tuned" / "checkpoint")
+    assert a.weights.keys() == b.weights.keys()
+    for name in a.weights:
+        torch.testing.assert_close(b.weights[name], a.weights[name], msg=name)
+    assert b.meta["step"] == 1 and any("init_from" in line for line in logs)
+    # and a fresh start differs
+    fresh = tmp_path / "fresh"
+    Trainer(dataset, fresh, load_config(None, settings(max_steps=1, lr=0.0, seed=5)), log=lambda *a: None).run()
+    assert any(not torch.equal(read_checkpoint(fresh / "checkpoint").weights[k], a.weights[k]) for k in a.weights)
+
+
+def test_init_from_another_architecture_or_kind_names_the_checkpoint(dataset, tmp_path):
+    first = tmp_path / "first"
+    Trainer(dataset, first, load_config(None, settings(max_steps=1)), log=lambda *a: None).run()
+    wider = load_config(None, settings(max_steps=1, init_from=str(first), **{"dvgformer.hidden_size": 64}))
+    with pytest.raises(ValueError, match=r"init_from: .*checkpoint.json has another architecture.*hidden_size"):
+        Trainer(dataset, tmp_path / "wider", wider, log=lambda *a: None).run()
+    rt1 = load_config(None, settings(max_steps=1, model="rt1", init_from=str(first)))
+    with pytest.raises(ValueError, match=r"init_from: .* holds a dvgformer model, this run trains rt1"):
+        Trainer(dataset, tmp_path / "rt1", rt1, log=lambda *a: None).run()
