@@ -43,7 +43,7 @@ class RT1Baseline(nn.Module):
         super().__init__()
         self.config = c = config
         d = c.hidden_size
-        self.image_tokenizer = ImageTokenizer(c.dino_dim, d, c.image_grid)
+        self.image_tokenizer = ImageTokenizer(c.dino_dim, d, c.image_grid, depth_scale_m=c.depth_scale_m)
         self.no_image = nn.Parameter(torch.randn(d) * 0.02)
         self.queries = nn.Parameter(torch.randn(c.motions_per_frame, d) * 0.02)
         self.frame_pe = nn.Embedding(c.history + 1, d // 2)  # row `history`: the queries

@@ -47,6 +47,8 @@ from typing import Literal
 import torch
 import torch.nn as nn
 
+from pipeline.config import bounded
+
 PREFIX = 2
 """``<Cond>`` and ``<FPV>``."""
 
@@ -71,6 +73,13 @@ class ModelConfig:
     """Motion: v (3) and ω (3) in the current camera's frame."""
     dropout: float = 0.1
     """GPT-2's residual, embedding and attention dropout."""
+    depth_scale_m: float = bounded(0.0, ge=0)
+    """How the pooled depth enters the depth branch. 0: divided by the image's mean
+    (Depth-Anything's relative depth has an arbitrary scale per image, so only the map's
+    shape counts). > 0: metric inverse depth (1/m, the rendered stand-in's
+    ``depth = "rendered"``) times this many metres, so that it says how near things are:
+    with 10, something 10 m away reads 1. Why: divided by its mean, a block that fills the
+    view reads like open ground (issue 19)."""
 
     @property
     def image_tokens(self) -> int:
@@ -140,10 +149,12 @@ def mlp(sizes: list[int]) -> nn.Sequential:
 class ImageTokenizer(nn.Module):
     """Cached DINOv2 and depth features of one frame → 45 tokens (the two branches added)."""
 
-    def __init__(self, dino_dim: int, d: int, grid: tuple, scale_invariant_depth: bool = True):
+    def __init__(self, dino_dim: int, d: int, grid: tuple, scale_invariant_depth: bool = True,
+                 depth_scale_m: float = 0.0):
         super().__init__()
         self.grid = tuple(grid)
-        self.scale_invariant_depth = scale_invariant_depth
+        self.scale_invariant_depth = scale_invariant_depth and not depth_scale_m
+        self.depth_scale_m = depth_scale_m
         self.dino = mlp([dino_dim, d, d])
         self.depth = nn.Sequential(nn.Conv2d(1, d, 3, padding=1), nn.GELU(),
                                    nn.Conv2d(d, d, 3, padding=1), nn.GELU(),
@@ -157,6 +168,8 @@ class ImageTokenizer(nn.Module):
         # release feeds it raw: off in its layout).
         if self.scale_invariant_depth:
             depth = depth / depth.mean((-2, -1), keepdim=True).abs().clamp_min(1e-20)
+        elif self.depth_scale_m:  # metric inverse depth (``ModelConfig.depth_scale_m``)
+            depth = depth * self.depth_scale_m
         z = self.depth(depth.reshape(-1, 1, *self.grid)).flatten(2).transpose(1, 2)
         return self.dino(dino) + z.reshape(*lead, -1, z.shape[-1])
 
@@ -186,7 +199,8 @@ class DVGFormer(nn.Module):
         self.pose_tokenizer = mlp([c.pose_dim, d, d, d])
         self.motion_tokenizer = mlp([c.motion_dim, d, d, d])
         self.image_tokenizer = ImageTokenizer(c.dino_dim, d, c.image_grid,
-                                              scale_invariant_depth=not c.release_layout)
+                                              scale_invariant_depth=not c.release_layout,
+                                              depth_scale_m=c.depth_scale_m)
         self.boa = nn.Parameter(torch.randn(d) * 0.02)
         self.fpv_embedding = nn.Embedding(3, d)  # 0 non-FPV, 1 FPV, 2 unknown (train.data.FPV_CODES)
         self.prefix_pe = nn.Parameter(torch.randn(PREFIX, d) * 0.02)

@@ -355,6 +355,9 @@ class Trainer:
             self._check_same_data(saved.meta)
         self.feature_extractor, features = self.prepare_features(manifest)
         model = self.build_model(self.feature_extractor.dino_dim)
+        if model.config.depth_scale_m and cfg.depth != RENDERED:
+            raise ValueError(f"{cfg.model}.depth_scale_m = {model.config.depth_scale_m}: metric depth needs "
+                             f"depth = \"{RENDERED}\" (Depth-Anything's depth is relative; set it to 0)")
         d = model.config.hidden_size
         self.train_set = WindowDataset(manifest, "train", cfg.data, self.normalizer, features, noise_dim=d)
         self.val_set = WindowDataset(manifest, "val", cfg.data, self.normalizer, features, noise_dim=d)
@@ -430,6 +433,8 @@ class Trainer:
         old_dvgformer = ({"residual_motion": False, "release_layout": False} if saved.get("model") == "dvgformer"
                          else now.get("dvgformer") or {})
         saved["dvgformer"] = {**old_dvgformer, **(saved.get("dvgformer") or {})}
+        for table in ("dvgformer", "rt1"):  # saved before depth_scale_m: depth divided by its mean
+            saved[table] = {"depth_scale_m": 0.0, **(saved.get(table) or {})}
         diff = []
         for k in sorted(set(now) | set(saved)):
             a, b = saved.get(k), now.get(k)

@@ -1,5 +1,6 @@
-"""``data.surprise_weight`` (motions that depart from linear extrapolation count more in
-training) and ``init_from`` (fine-tuning from a checkpoint's weights).
+"""Training levers of issue 19: ``data.surprise_weight`` (motions that depart from linear
+extrapolation count more in training), ``init_from`` (fine-tuning from a checkpoint's
+weights) and ``depth_scale_m`` (metric depth into the depth branch).
 
 Issue 19: nearly every 15-fps step continues the two before it, so a plain L1 lets a
 model extrapolate and ignore the steps where a flight starts to avoid something. The
@@ -16,7 +17,7 @@ import train.testing
 from train.baseline import RT1Baseline, RT1Config
 from train.checkpoint import read_checkpoint
 from train.data import DataConfig, Manifest, Normalizer, WindowDataset
-from train.model import DVGFormer, DVGFormerConfig, masked_l1
+from train.model import DVGFormer, DVGFormerConfig, ImageTokenizer, masked_l1
 from train.testing import make_tiny_manifest
 from train.trainer import Trainer, load_config
 
@@ -160,3 +161,26 @@ def test_init_from_another_architecture_or_kind_names_the_checkpoint(dataset, tm
     rt1 = load_config(None, settings(max_steps=1, model="rt1", init_from=str(first)))
     with pytest.raises(ValueError, match=r"init_from: .* holds a dvgformer model, this run trains rt1"):
         Trainer(dataset, tmp_path / "rt1", rt1, log=lambda *a: None).run()
+
+
+def test_metric_depth_says_how_near_and_the_default_only_the_shape():
+    torch.manual_seed(0)
+    depth = torch.rand(2, 5, 9) * 0.1 + 0.02  # inverse depth, 1/m: things 8-50 m away
+    dino = torch.zeros(2, 45, 32)
+    relative = ImageTokenizer(32, 16, (5, 9))
+    metric = ImageTokenizer(32, 16, (5, 9), depth_scale_m=10.0)
+    metric.load_state_dict(relative.state_dict())
+    with torch.no_grad():
+        # twice as near everywhere: the same shape, so the same tokens by default
+        torch.testing.assert_close(relative(dino, 2 * depth), relative(dino, depth))
+        assert not torch.allclose(metric(dino, 2 * depth), metric(dino, depth))
+        # metric: the branch reads depth × 10 m (what the plain branch reads, unnormalised)
+        raw = ImageTokenizer(32, 16, (5, 9), scale_invariant_depth=False)
+        raw.load_state_dict(relative.state_dict())
+        torch.testing.assert_close(metric(dino, depth), raw(dino, 10 * depth))
+
+
+def test_metric_depth_without_the_rendered_stand_in_is_refused(dataset, tmp_path):
+    config = load_config(None, settings(max_steps=1, **{"dvgformer.depth_scale_m": 10}))
+    with pytest.raises(ValueError, match=r'dvgformer.depth_scale_m = 10.0: metric depth needs depth = "rendered"'):
+        Trainer(dataset, tmp_path / "metric", config, log=lambda *a: None).run()
