@@ -184,3 +184,37 @@ def test_metric_depth_without_the_rendered_stand_in_is_refused(dataset, tmp_path
     config = load_config(None, settings(max_steps=1, **{"dvgformer.depth_scale_m": 10}))
     with pytest.raises(ValueError, match=r'dvgformer.depth_scale_m = 10.0: metric depth needs depth = "rendered"'):
         Trainer(dataset, tmp_path / "metric", config, log=lambda *a: None).run()
+
+
+def test_the_blindfolded_score_is_the_model_on_another_windows_images(dataset):
+    """``reference_l1``'s ``model.other_images``: the same windows with the images of the
+    window half the set away. A model that cannot see (a fresh residual DVGFormer: its
+    head is zero, so it copies the previous motion) loses nothing; one that reads its
+    images scores exactly what a hand-built blindfolded batch gives."""
+    from train.features import FeatureExtractor, features_for
+    from train.reference import reference_l1
+
+    manifest = Manifest(dataset)
+    config, norm = DataConfig(val_fraction=0.5, frames=6), Normalizer.from_stats(manifest.stats, 0.02)
+    train_set = WindowDataset(manifest, "train", config, norm, noise_dim=48)
+    val_set = WindowDataset(manifest, "val", config, norm, noise_dim=48)
+    val_set.features = features_for(val_set.m, FeatureExtractor.tiny(seed=0, hidden=32), dataset.parent / "features",
+                                    log=lambda *a: None)
+    n = len(val_set)
+    assert n >= 4
+    torch.manual_seed(0)
+    copying = DVGFormer(DVGFormerConfig(**TINY, max_frames=6)).eval()
+    blind = reference_l1(train_set, val_set, copying)["model"]
+    assert blind["other_images"]["l1"] == blind["l1"]
+    assert blind["other_images"]["minus_own"]["difference"] == 0.0
+
+    seeing = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, residual_motion=False)).eval()
+    report = reference_l1(train_set, val_set, seeing, batch_size=3)["model"]
+    own = val_set.batch(np.arange(n))
+    other = val_set.batch((np.arange(n) + n // 2) % n)
+    with torch.no_grad():
+        by_hand = seeing({**own, "dino": other["dino"], "depth": other["depth"], "image_id": other["image_id"]})
+    assert report["other_images"]["l1"] == pytest.approx(float(by_hand["loss"]), rel=1e-5)
+    assert report["other_images"]["minus_own"]["difference"] == pytest.approx(
+        float(by_hand["loss"]) - report["l1"], abs=1e-6)
+    assert report["other_images"]["l1"] != report["l1"]

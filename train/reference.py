@@ -21,7 +21,13 @@ motion targets and the same ``loss_mask`` (real motions; no translation on
 ``reference_l1`` also breaks each L1 down by the motion's index k in its frame (k = 0 is
 predicted at ``<BoA>``); given a model, it scores the model the same way beside them, and
 gives L1(model) − L1(predictor) for each with a 95 % paired bootstrap interval over the
-validation windows (``model.minus``).
+validation windows (``model.minus``). It also scores the model blind-folded:
+``model.other_images`` is its L1 when each window's images (DINO and depth features) are
+those of the window half the validation set away, its poses and motions its own, with
+L1(other images) − L1(own) and its interval (``minus_own``). A model that uses what it
+sees gets worse; one that only extrapolates its history does not (issue 19: the
+1,200-step obstacle run's DVGFormer lost 0.1 % — it flew into a block as if it were not
+there).
 ``pipeline train`` writes the report beside ``metrics.csv`` at the end of training
 (``reference_l1.json``); ``pipeline reference-l1 --dataset D`` computes it alone.
 """
@@ -107,7 +113,7 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
     ``forward`` on the same batches, which needs ``val_set`` with features)."""
     median = training_median(train_set)
     K = val_set.config.motions_per_frame
-    scores = {name: _L1(K) for name in PREDICTORS + (("model",) if model is not None else ())}
+    scores = {name: _L1(K) for name in PREDICTORS + (("model", "other_images") if model is not None else ())}
     counted = 0
     was_training = model.training if model is not None else False
     if model is not None:
@@ -122,6 +128,9 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
             if model is not None:
                 out = model({k: v.to(device) for k, v in batch.items()})
                 scores["model"].add(out["pred"].cpu(), motion, mask)
+                blind = {**batch, **other_images(val_set, start, len(motion))}
+                scores["other_images"].add(model({k: v.to(device) for k, v in blind.items()})["pred"].cpu(),
+                                           motion, mask)
     if model is not None and was_training:
         model.train()
     report = {"val_windows": len(val_set), "counted_components": counted,
@@ -134,7 +143,19 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
         count = np.concatenate(scores["model"].window_count)
         report["model"]["minus"] = {name: paired_l1_difference(model_err, np.concatenate(scores[name].window_err), count)
                                     for name in PREDICTORS}
+        report["model"]["other_images"] = {
+            **report.pop("other_images"),
+            "minus_own": paired_l1_difference(np.concatenate(scores["other_images"].window_err), model_err, count)}
     return report
+
+
+def other_images(val_set: WindowDataset, start: int, n: int) -> dict:
+    """The image features (``dino``, ``depth``, ``image_id``) of the windows half the set
+    away from windows ``start`` … ``start + n − 1``: what a model that did not look would
+    not miss."""
+    shifted = (np.arange(start, start + n) + len(val_set) // 2) % len(val_set)
+    other = val_set.batch(shifted)
+    return {k: other[k] for k in ("dino", "depth", "image_id") if k in other}
 
 
 def write_reference_l1(path: str | Path, train_set: WindowDataset, val_set: WindowDataset, model=None,
@@ -151,6 +172,10 @@ def write_reference_l1(path: str | Path, train_set: WindowDataset, val_set: Wind
         log("model − predictor (95 % paired bootstrap over windows): " + ", ".join(
             f"{n} {d['difference']:+.4f} [{d['interval95'][0]:+.4f}, {d['interval95'][1]:+.4f}]"
             for n, d in report["model"]["minus"].items()))
+        blind = report["model"]["other_images"]
+        log(f"model with another window's images: L1 {blind['l1']:.4f}, minus its own "
+            f"{blind['minus_own']['difference']:+.5f} [{blind['minus_own']['interval95'][0]:+.5f}, "
+            f"{blind['minus_own']['interval95'][1]:+.5f}] (above 0: it uses what it sees)")
     return report
 
 
