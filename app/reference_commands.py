@@ -2,16 +2,21 @@
 
     pipeline reference-l1 --dataset W/dataset [--config train.toml] [--set KEY=VALUE ...]
                           [--out FILE]
+    pipeline reference-l1 --dataset W/dataset --checkpoint RUN/checkpoint [--out FILE]
 
 Constant (the training median), copy-previous and linear extrapolation, scored on the
 validation windows, targets and ``loss_mask`` that ``pipeline train`` scores the models
 on — the same ones for the same ``[data]`` settings (``--config`` / ``--set``, as for
 ``pipeline train``). ``pipeline train`` writes the same report, with the model's own L1
-beside them, as ``OUT/reference_l1.json`` at the end of training.
+beside them, as ``OUT/reference_l1.json`` at the end of training; ``--checkpoint`` gives that report for
+any saved checkpoint (a committed one, a step kept from a run), on the windows of the
+config it was trained with, its own L1 and blindfolded L1 (``model.other_images``) included.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+import tempfile
 from pathlib import Path
 
 
@@ -22,6 +27,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--config", help="the training TOML whose [data] settings pick the windows")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a setting, e.g. --set data.val_fraction=0.2")
+    p.add_argument("--checkpoint", help="also score this checkpoint (the windows of its training config; "
+                   "--config/--set are not used then)")
     p.add_argument("--out", help="also write the JSON report to this file")
     p.set_defaults(func=cmd_reference_l1)
 
@@ -30,9 +37,35 @@ def cmd_reference_l1(args) -> int:
     from train.reference import reference_report_for
     from train.trainer import load_config
 
-    report = reference_report_for(args.dataset, load_config(args.config, args.set))
+    if args.checkpoint:
+        if args.config or args.set:
+            raise ValueError("--checkpoint scores the windows of the checkpoint's own training config: "
+                             "leave out --config and --set")
+        report = checkpoint_report(args.dataset, args.checkpoint)
+    else:
+        report = reference_report_for(args.dataset, load_config(args.config, args.set))
     text = json.dumps(report, indent=1)
     if args.out:
         Path(args.out).write_text(text)
     print(text)
     return 0
+
+
+def checkpoint_report(dataset: str, checkpoint: str, log=lambda *a: None) -> dict:
+    """``reference_l1`` with the checkpoint's model, set up as its training run was (its
+    config, features and split; the dataset's normalisation must be the checkpoint's)."""
+    from train.checkpoint import read_checkpoint
+    from train.reference import reference_l1
+    from train.registry import model_entry
+    from train.trainer import Trainer, config_from_dict
+
+    ckpt = read_checkpoint(checkpoint)
+    saved = dict(ckpt.meta.get("train_config") or {"model": ckpt.kind})
+    # the architecture as the checkpoint stores it (fields added since take the value it was trained with)
+    saved[ckpt.kind] = dataclasses.asdict(model_entry(ckpt.kind).config_class.from_dict(ckpt.meta["model_config"]))
+    config = config_from_dict({**saved, "init_from": str(ckpt.path), "progress": False, "device": "cpu"},
+                              str(ckpt.path))
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(dataset, Path(tmp) / "run", config, log=log)
+        trainer.setup()
+        return reference_l1(trainer.train_set, trainer.val_set, trainer.model, trainer.device)

@@ -141,6 +141,13 @@ def test_pipeline_train_writes_the_report_and_the_command_gives_the_same(dataset
         assert alone[name] == report[name]
     assert main(["reference-l1", "--dataset", str(dataset), "--set", "data.val_fraction=0"]) == 2
     assert "no validation windows" in capsys.readouterr().err
+    # a saved checkpoint re-scored later: the report training wrote, blindfolded score included
+    assert main(["reference-l1", "--dataset", str(dataset), "--checkpoint", str(out / "checkpoint")]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["model"]["l1"] == pytest.approx(report["model"]["l1"], rel=1e-5)
+    assert again["model"]["other_images"]["l1"] == pytest.approx(report["model"]["other_images"]["l1"], rel=1e-5)
+    assert main(["reference-l1", "--dataset", str(dataset), "--checkpoint", str(out / "checkpoint"), *args]) == 2
+    assert "leave out --config and --set" in capsys.readouterr().err
 
 
 def test_the_paired_interval_resamples_windows_and_cancels_their_difficulty():

@@ -413,8 +413,9 @@ class Trainer:
         if ckpt.kind != model.kind:
             raise ValueError(f"init_from: {where} holds a {ckpt.kind} model, this run trains {model.kind}")
         mine = json.loads(json.dumps(model.config.to_dict()))
-        diff = [f"{k}: checkpoint {ckpt.meta['model_config'].get(k)!r}, now {v!r}"
-                for k, v in mine.items() if ckpt.meta["model_config"].get(k) != v]
+        # the saved architecture with the fields added since at the values it was trained with
+        theirs = json.loads(json.dumps(type(model.config).from_dict(ckpt.meta["model_config"]).to_dict()))
+        diff = [f"{k}: checkpoint {theirs.get(k)!r}, now {v!r}" for k, v in mine.items() if theirs.get(k) != v]
         if diff:
             raise ValueError(f"init_from: {where} has another architecture ({'; '.join(diff)})")
         if ckpt.meta.get("normalizer") != self.normalizer.to_dict():
