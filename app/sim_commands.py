@@ -47,6 +47,14 @@ def add_parsers(sub) -> None:
     for kind in model_names():  # every registered model flies as NAME:CKPT (a policy of that name stays)
         if kind not in POLICIES:
             register_policy(kind, partial(learned_factory, kind), motion_mean=checkpoint_motion_mean)
+    r = sub.add_parser("reaction", help="did each policy react to the block? obstacle-ahead vs training, start by start",
+                       description="Pair each obstacle-ahead episode with the same start flown without the block "
+                                   "(a training-set evaluation of the same policies, scenes and starts) and report "
+                                   "how far apart the two paths are before contact (sim/reaction.py).")
+    r.add_argument("blocked", help="report.json of `pipeline evaluate --start-set obstacle-ahead`")
+    r.add_argument("clear", help="report.json of the same evaluation with --start-set training")
+    r.add_argument("--out", help="also write the JSON report to this file")
+    r.set_defaults(func=cmd_reaction)
     s = sub.add_parser("synth", help="render synthetic cinematic flights as a final manifest (WORKDIR/dataset)",
                        description="Cinematic flights (flyover, orbit, reveal, pan, follow-terrain, FPV dive) "
                                    "through training-only procedural scenes, written as the final manifest "
@@ -236,6 +244,26 @@ def cmd_synth(args) -> int:
     except LockedError as exc:
         print(f"pipeline synth: {exc}", file=sys.stderr)
         return 3
+    return 0
+
+
+def cmd_reaction(args) -> int:
+    import json
+
+    from sim.reaction import reaction_report, summary_lines
+
+    reports = []
+    for name in (args.blocked, args.clear):
+        try:
+            reports.append(json.loads(Path(name).read_text()))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{name}: not a readable evaluation report ({exc})") from None
+        if not isinstance(reports[-1], dict) or "episodes" not in reports[-1] or "config" not in reports[-1]:
+            raise ValueError(f"{name}: not a `pipeline evaluate` report.json (no config or episodes)")
+    report = reaction_report(*reports)
+    if args.out:
+        Path(args.out).write_text(json.dumps(report, indent=1))
+    print("\n".join(summary_lines(report)))
     return 0
 
 
