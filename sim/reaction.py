@@ -12,7 +12,8 @@ Per policy, over the pairs: the gap between the two paths (metres, same step) 1 
 the blocked episode ends (at its collision, or at the end of the flight) and the largest
 gap up to then, each with a bootstrap interval of the mean; the share of pairs whose gap
 1 s before the end is at least ``REACTED_M``; and, for scale, the collision rates of
-both. A blind policy (``straight``, ``constant``) gives exactly 0.
+both. A blind policy (``straight``, ``constant``) gives exactly 0. A policy flown in only one
+of the two evaluations is listed (``unpaired_policies``), not paired.
 
     pipeline reaction BLOCKED/report.json CLEAR/report.json [--out reaction.json]
 """
@@ -41,8 +42,13 @@ def reaction_report(blocked: dict, clear: dict) -> dict:
     if differ:
         raise ValueError(f"the two evaluations differ in {differ}: their starts are not twins")
     twins = {(e["policy"], e["scene"], e["start"]): e for e in clear["episodes"]}
+    both = {e["policy"] for e in blocked["episodes"]} & {e["policy"] for e in clear["episodes"]}
+    if not both:
+        raise ValueError("the two reports have no policy in common")
     per_policy: dict[str, list] = {}
     for e in blocked["episodes"]:
+        if e["policy"] not in both:  # flown in one evaluation only: listed, not paired
+            continue
         key = (e["policy"], e["scene"], e["start"])
         twin = twins.get(key)
         if twin is None:
@@ -69,7 +75,8 @@ def reaction_report(blocked: dict, clear: dict) -> dict:
             "collision_blocked": float(np.mean([p["blocked_collided"] for p in pairs])),
             "collision_clear": float(np.mean([p["clear_collided"] for p in pairs])),
         }
-    return {"before_end_steps": BEFORE_END_STEPS, "reacted_m": REACTED_M, "policies": out}
+    only = sorted({e["policy"] for e in blocked["episodes"] + clear["episodes"]} - both)
+    return {"before_end_steps": BEFORE_END_STEPS, "reacted_m": REACTED_M, "policies": out, "unpaired_policies": only}
 
 
 def summary_lines(report: dict) -> list[str]:

@@ -103,3 +103,12 @@ def test_reports_that_are_not_twins_are_refused_with_the_reason():
     missing["episodes"][0]["start"] = 1
     with pytest.raises(ValueError, match="start 0: no episode in the training report"):
         reaction_report(blocked, missing)
+    stranger = copy.deepcopy(clear)
+    stranger["episodes"][0]["policy"] = "q"
+    with pytest.raises(ValueError, match="no policy in common"):
+        reaction_report(blocked, stranger)
+    # a policy flown in one evaluation only is listed, the others paired
+    extra = copy.deepcopy(blocked)
+    extra["episodes"].append({**extra["episodes"][0], "policy": "only-blocked"})
+    report = reaction_report(extra, clear)
+    assert set(report["policies"]) == {"p"} and report["unpaired_policies"] == ["only-blocked"]
