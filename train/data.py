@@ -255,9 +255,8 @@ class WindowDataset:
         it in its trajectory, max over components, in motion-std units; 0 where there are not
         two real motions before it. A flip only negates components: the same before and after."""
         m = self.m
-        motion = np.nan_to_num(m.motion)
-        before1, before2 = np.maximum(row - 1, 0), np.maximum(row - 2, 0)
-        departure = np.abs(motion[row] - 2 * motion[before1] + motion[before2]) / np.asarray(self.norm.motion_std)
-        known = (motion_mask & (local >= 2) & ~np.isnan(m.motion[before1]).any(-1)
-                 & ~np.isnan(m.motion[before2]).any(-1))
+        # gather the batch's rows first: no copy of the whole manifest per batch
+        a, a1, a2 = (m.motion[r] for r in (row, np.maximum(row - 1, 0), np.maximum(row - 2, 0)))
+        known = motion_mask & (local >= 2) & ~np.isnan(a1).any(-1) & ~np.isnan(a2).any(-1)
+        departure = np.abs(np.nan_to_num(a - 2 * a1 + a2)) / np.asarray(self.norm.motion_std)
         return np.where(known, departure.max(-1), 0.0)

@@ -26,8 +26,8 @@ validation windows (``model.minus``). It also scores the model blind-folded:
 those of the window half the validation set away, its poses and motions its own, with
 L1(other images) − L1(own) and its interval (``minus_own``). A model that uses what it
 sees gets worse; one that only extrapolates its history does not (issue 19: the
-1,200-step obstacle run's DVGFormer lost 0.1 % — it flew into a block as if it were not
-there).
+1,200-step obstacle run's DVGFormer moved by +0.000013 [−0.000024, +0.000041] on 0.0260,
+and flew into a block as if it were not there).
 ``pipeline train`` writes the report beside ``metrics.csv`` at the end of training
 (``reference_l1.json``); ``pipeline reference-l1 --dataset D`` computes it alone.
 """
