@@ -123,8 +123,34 @@ def add_parsers(sub) -> None:
                    help="RGB renderer: embree (default) or blender (Cycles CPU; needs bpy, see docs/SIMULATOR.md)")
     e.add_argument("--samples", type=int, default=1, help="Cycles samples per pixel with --backend blender (default 1)")
     e.add_argument("--scene-size", type=float, default=None, help="scene side in metres (default 480)")
+    e.add_argument("--scene-offset", type=int, default=0,
+                   help="index of the first evaluation scene (default 0; pipeline select-checkpoint flies from 11)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_evaluate)
+    c = sub.add_parser("select-checkpoint", help="fly a run's kept checkpoints on held-out scenes, both start sets; "
+                                                 "choose the fewest collisions",
+                       description="Closed-loop checkpoint selection (sim/selection.py): every candidate flies the "
+                                   "training and obstacle-ahead start sets on selection scenes (eval scenes from "
+                                   "--scene-offset, after the ones reports fly) and the lowest mean of its two "
+                                   "collision rates is chosen. Writes OUT/training/, OUT/obstacle-ahead/ (the two "
+                                   "evaluations) and OUT/selection.json.")
+    c.add_argument("candidates", nargs="+", metavar="[LABEL=]CKPT",
+                   help="checkpoint folders, or a run folder (or its steps/) whose kept checkpoints "
+                        "(train keep_checkpoints=true) are the candidates, in step order")
+    c.add_argument("--out", required=True, help="selection folder")
+    c.add_argument("--scenes", type=int, default=11, help="selection scenes (default 11: one of each kind)")
+    c.add_argument("--starts", type=int, default=5, help="starts per scene (default 5)")
+    c.add_argument("--scene-offset", type=int, default=None,
+                   help="first selection scene (default 11: after the 11 scenes a default report flies)")
+    c.add_argument("--seconds", type=float, default=10.0, help="episode length (default 10)")
+    c.add_argument("--kinds", help="comma-separated scene kinds (default: all 11)")
+    c.add_argument("--resolution", default="168x294", help="HxW of rendered frames (default 168x294)")
+    c.add_argument("--fpv", action="store_true", help="fly as FPV: 1.0 m per unit, 12-mm lens")
+    c.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    c.add_argument("--batch", type=int, default=1, metavar="N", help="episodes a policy flies at once per worker")
+    c.add_argument("--scene-size", type=float, default=None, help="scene side in metres (default 480)")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_select_checkpoint)
 
 
 @dataclass
@@ -147,6 +173,7 @@ class SynthArgs(SimArgs):
 @dataclass
 class EvaluateArgs(SimArgs):
     scenes: int = bounded(11, ge=1, le=100_000)
+    scene_offset: int = bounded(0, ge=0, le=999_999)
     starts: int = bounded(3, ge=1, le=10_000)
     samples: int = bounded(1, ge=1, le=4096)
     batch: int = bounded(1, ge=1, le=4096)
@@ -183,6 +210,14 @@ def _check_policies(specs: list[str], resolution: tuple[int, int]) -> None:
         if size is not None and tuple(size) != tuple(resolution):
             raise ValueError(f"--policy {spec}: trained on {size[0]}x{size[1]} images; --resolution is "
                              f"{resolution[0]}x{resolution[1]} (render at {size[0]}x{size[1]})")
+
+
+def _check_scene_range(offset: int, scenes: int) -> None:
+    from sim.scenes import SPLIT_SIZE
+
+    if offset + scenes > SPLIT_SIZE:
+        raise ValueError(f"--scene-offset {offset} + --scenes {scenes}: past the evaluation split's "
+                         f"{SPLIT_SIZE:,} scenes")
 
 
 def _scene_config(size):
@@ -274,7 +309,8 @@ def cmd_evaluate(args) -> int:
     specs = [p.strip() for item in args.policy for p in item.split(",") if p.strip()]
     check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
                                    "jobs": args.jobs, "samples": args.samples, "scene_size": args.scene_size,
-                                   "batch": args.batch})
+                                   "batch": args.batch, "scene_offset": args.scene_offset})
+    _check_scene_range(args.scene_offset, args.scenes)
     _check_policies(specs, _check_resolution(args.resolution, "--resolution"))
     kinds = tuple(k.strip() for k in args.kinds.split(",")) if args.kinds else SCENE_TYPES
     unknown = [k for k in kinds if k not in SCENE_TYPES]
@@ -299,7 +335,8 @@ def cmd_evaluate(args) -> int:
                         resolution=args.resolution, jobs=args.jobs, batch=args.batch, plots=not args.no_plots,
                         video=args.video,
                         backend=args.backend, blender_samples=args.samples, scene=_scene_config(args.scene_size),
-                        start_set=args.start_set, constant=not args.no_constant, constant_stats=args.constant_stats)
+                        start_set=args.start_set, constant=not args.no_constant, constant_stats=args.constant_stats,
+                        scene_offset=args.scene_offset)
     command = "pipeline " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["evaluate"] else None
     try:
         report = evaluate_into(Path(args.out), specs, config, progress=not args.no_progress, command=command,
@@ -342,3 +379,77 @@ def evaluate_into(out: Path, specs: list[str], config, **kwargs) -> dict:
             shutil.rmtree(staging, ignore_errors=True)
             raise
     return report
+
+
+def checkpoint_candidates(args: list[str]) -> list[tuple[str, str, str]]:
+    """(label, model kind, folder) of each candidate: ``[LABEL=]CKPT`` is one checkpoint
+    folder; a run folder, or its ``steps/``, stands for its kept checkpoints in step order."""
+    import json
+
+    from train.checkpoint import MARKER
+
+    found = []
+    for arg in args:
+        label, _, path = arg.rpartition("=") if "=" in arg and not Path(arg).exists() else ("", "", arg)
+        p = Path(path)
+        if (p / MARKER).is_file():
+            folders = [(label or (p.parent.name if p.name == "checkpoint" else p.name), p)]
+        else:
+            steps = p / "steps" if (p / "steps").is_dir() else p
+            kept = sorted((f for f in steps.glob("step*") if (f / MARKER).is_file()),
+                          key=lambda f: (len(f.name), f.name)) if steps.is_dir() else []
+            if not kept:
+                raise ValueError(f"{path}: neither a checkpoint folder nor a run with kept checkpoints "
+                                 "(steps/stepNNNNNN/, from `pipeline train --set keep_checkpoints=true`)")
+            folders = [(f"{label}{'-' if label else ''}{f.name}", f) for f in kept]
+        for name, folder in folders:
+            try:
+                meta = json.loads((folder / MARKER).read_text())
+                kind = meta["model_kind"]
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"{folder / MARKER}: not a readable checkpoint ({exc})") from None
+            found.append((name, kind, str(folder)))
+    labels = [name for name, _, _ in found]
+    twice = sorted({n for n in labels if labels.count(n) > 1})
+    if twice:
+        raise ValueError(f"candidates with the same label {twice}: name them LABEL=CKPT")
+    return found
+
+
+def cmd_select_checkpoint(args) -> int:
+    import json
+    import os
+
+    from sim.evaluate import EvalConfig
+    from sim.scenes import SCENE_TYPES
+    from sim.selection import SELECTION_SCENE_OFFSET, selection_lines, selection_report
+
+    offset = SELECTION_SCENE_OFFSET if args.scene_offset is None else args.scene_offset
+    check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
+                                   "jobs": args.jobs, "scene_size": args.scene_size, "batch": args.batch,
+                                   "scene_offset": offset})
+    _check_scene_range(offset, args.scenes)
+    kinds = tuple(k.strip() for k in args.kinds.split(",")) if args.kinds else SCENE_TYPES
+    unknown = [k for k in kinds if k not in SCENE_TYPES]
+    if unknown:
+        raise ValueError(f"--kinds: unknown scene kinds {unknown}")
+    candidates = checkpoint_candidates(args.candidates)
+    specs = [f"{name}={kind}:{folder}" for name, kind, folder in candidates]
+    _check_policies(specs, _check_resolution(args.resolution, "--resolution"))
+    out = Path(args.out)
+    reports = {}
+    for start_set in ("obstacle-ahead", "training"):
+        config = EvalConfig(scenes=args.scenes, starts=args.starts, seconds=args.seconds, kinds=kinds, fpv=args.fpv,
+                            resolution=args.resolution, jobs=args.jobs, batch=args.batch, plots=False,
+                            scene=_scene_config(args.scene_size), start_set=start_set, constant=False,
+                            scene_offset=offset)
+        reports[start_set] = evaluate_into(out / start_set, specs, config, progress=not args.no_progress)
+        print(f"{start_set}: {len(specs)} candidates × {args.scenes * args.starts} starts flown")
+    report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates])
+    report["checkpoints"] = {name: folder for name, _, folder in candidates}
+    tmp = out / ".selection.json.tmp"
+    tmp.write_text(json.dumps(report, indent=1))
+    os.replace(tmp, out / "selection.json")
+    print("\n".join(selection_lines(report)))
+    print(f"chosen: {report['chosen']} ({report['checkpoints'][report['chosen']]}); {out / 'selection.json'}")
+    return 0

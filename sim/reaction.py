@@ -32,15 +32,21 @@ SAME_RUN = ("scenes", "starts", "seconds", "kinds", "scene_offset", "fpv", "reso
 """The config entries both reports must share for their episodes to be twins."""
 
 
-def reaction_report(blocked: dict, clear: dict) -> dict:
-    """The per-policy reaction of two ``pipeline evaluate`` reports (``report.json``):
-    ``blocked`` on ``obstacle-ahead``, ``clear`` on ``training``, same runs otherwise."""
+def check_twins(blocked: dict, clear: dict) -> None:
+    """Refuse two reports whose episodes are not twins (``blocked`` on obstacle-ahead,
+    ``clear`` on training, every other setting the same), naming what differs."""
     sets = (blocked["config"].get("start_set"), clear["config"].get("start_set"))
     if sets != ("obstacle-ahead", "training"):
         raise ValueError(f"expected an obstacle-ahead report and a training report, got start sets {sets}")
     differ = [k for k in SAME_RUN if blocked["config"].get(k) != clear["config"].get(k)]
     if differ:
         raise ValueError(f"the two evaluations differ in {differ}: their starts are not twins")
+
+
+def reaction_report(blocked: dict, clear: dict) -> dict:
+    """The per-policy reaction of two ``pipeline evaluate`` reports (``report.json``):
+    ``blocked`` on ``obstacle-ahead``, ``clear`` on ``training``, same runs otherwise."""
+    check_twins(blocked, clear)
     twins = {(e["policy"], e["scene"], e["start"]): e for e in clear["episodes"]}
     both = {e["policy"] for e in blocked["episodes"]} & {e["policy"] for e in clear["episodes"]}
     if not both:

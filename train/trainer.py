@@ -85,6 +85,10 @@ class TrainConfig:
     """Steps between validation passes (and at the end)."""
     checkpoint_every: int = bounded(500, ge=1)
     """Steps between checkpoints (and at the end)."""
+    keep_checkpoints: bool = False
+    """Also keep each checkpoint's weights as ``OUT/steps/stepNNNNNN/`` (no optimizer
+    state: they fly, evaluate and fine-tune, they do not resume): the candidates of
+    ``pipeline select-checkpoint``, which picks one in closed loop."""
     backbones: str = "pretrained"
     """``pretrained`` (DINOv2-S with registers, Depth-Anything-V2-S from a local folder or the HF cache) or ``tiny`` (random small backbones: tests and CPU demos only)."""
     dino: str = DINO_REPO
@@ -117,7 +121,7 @@ class TrainConfig:
         return asdict(self)
 
 
-RUN_ONLY = {"log_every", "eval_every", "checkpoint_every", "progress", "device", "feature_cache"}
+RUN_ONLY = {"log_every", "eval_every", "checkpoint_every", "keep_checkpoints", "progress", "device", "feature_cache"}
 """Fields a resumed run may change: they do not alter the numbers."""
 
 
@@ -563,6 +567,8 @@ class Trainer:
                     "world_size": self.world, "optimizer": optimizer_meta,
                     "scheduler": self.scheduler.state_dict(), "rng": rng_meta}
             write_checkpoint(self.ckpt_path, meta, self.model.state_dict(), {**optimizer_tensors, **rng_tensors})
+            if self.config.keep_checkpoints:
+                write_checkpoint(self.out / "steps" / f"step{step:06d}", meta, self.model.state_dict())
         self._barrier()
 
     def run(self, stop_after: int | None = None) -> dict:

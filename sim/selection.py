@@ -1,0 +1,62 @@
+"""Which checkpoint flies best? Closed-loop selection on held-out scenes (issue 19).
+
+Validation L1 does not rank checkpoints for flying: in docs/TRAINING-RUN.md two
+checkpoints of one run, 2 % apart in L1, collide on 2.7 % and 58 % of the clear starts,
+and the order flips on ``obstacle-ahead``. So the candidates fly both start sets, clear
+(``training``) and blocked (``obstacle-ahead``), and the one with the lowest mean of the
+two collision rates is chosen (ties: fewer blocked collisions, then the later candidate).
+
+The selection flies *selection scenes*: evaluation-split scenes after the ones the
+reports use (``SELECTION_SCENE_OFFSET``; ``pipeline evaluate`` flies scenes 0–10 by
+default), so the chosen checkpoint's reported numbers are not the numbers it was chosen
+on. This module reads the two ``pipeline evaluate`` reports; ``pipeline
+select-checkpoint`` (app/) flies them.
+"""
+from __future__ import annotations
+
+from sim.evaluate import bootstrap_ci
+from sim.reaction import check_twins
+
+SELECTION_SCENE_OFFSET = 11
+"""First selection scene: the default report flies eval scenes 0–10 (one of each kind)."""
+
+
+def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
+    """Rank ``candidates`` (policy labels of both reports, in step order) by the mean of their
+    collision rates on ``blocked`` (obstacle-ahead) and ``clear`` (training) starts."""
+    check_twins(blocked, clear)
+    rows = []
+    for order, label in enumerate(candidates):
+        rates = {}
+        for name, report in (("obstacle_ahead", blocked), ("training", clear)):
+            hits = [float(e["collided"]) * 100 for e in report["episodes"] if e["policy"] == label]
+            if not hits:
+                raise ValueError(f"candidate {label!r} was not flown in the {name.replace('_', '-')} evaluation")
+            rates[name] = dict(zip(("mean", "low", "high"), bootstrap_ci(hits)), episodes=len(hits))
+        score = (rates["obstacle_ahead"]["mean"] + rates["training"]["mean"]) / 2
+        rows.append({"candidate": label, "collision_obstacle_ahead": rates["obstacle_ahead"],
+                     "collision_training": rates["training"], "score": score, "order": order})
+    ranked = sorted(rows, key=lambda r: (r["score"], r["collision_obstacle_ahead"]["mean"], -r["order"]))
+    for rank, row in enumerate(ranked, 1):
+        row["rank"] = rank
+        del row["order"]
+    config = blocked["config"]
+    return {"chosen": ranked[0]["candidate"], "score": "mean of the two collision rates, %",
+            "scene_offset": config.get("scene_offset", 0), "scenes": config.get("scenes"),
+            "starts": config.get("starts"), "seconds": config.get("seconds"),
+            "candidates": sorted(ranked, key=lambda r: candidates.index(r["candidate"]))}
+
+
+def selection_lines(report: dict) -> list[str]:
+    def cell(c: dict) -> str:
+        return f"{c['mean']:.1f} [{c['low']:.1f}, {c['high']:.1f}]"
+
+    lines = [f"selection scenes {report['scene_offset']}–{report['scene_offset'] + report['scenes'] - 1}, "
+             f"{report['starts']} starts each, {report['seconds']:g} s",
+             "| candidate | collision, training % | collision, obstacle-ahead % | score | rank |",
+             "|---|---|---|---|---|"]
+    for r in report["candidates"]:
+        mark = " ←" if r["candidate"] == report["chosen"] else ""
+        lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
+                     f"{cell(r['collision_obstacle_ahead'])} | {r['score']:.1f} | {r['rank']} |")
+    return lines

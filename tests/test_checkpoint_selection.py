@@ -1,0 +1,111 @@
+"""``pipeline select-checkpoint`` (sim/selection.py): a run's kept checkpoints fly both start
+sets on held-out selection scenes and the fewest collisions is chosen (issue 19)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import train.testing
+from app.cli import main
+from sim.selection import SELECTION_SCENE_OFFSET, selection_report
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    yield from train.testing.one_thread()
+
+
+def fake_report(start_set: str, collided: dict[str, list[bool]]) -> dict:
+    config = {"start_set": start_set, "scenes": 2, "starts": 2, "seconds": 4.0, "scene_offset": 11}
+    episodes = [{"policy": p, "scene": i // 2, "start": i % 2, "collided": c}
+                for p, hits in collided.items() for i, c in enumerate(hits)]
+    return {"config": config, "episodes": episodes}
+
+
+def test_the_lowest_mean_of_both_collision_rates_is_chosen_and_ties_go_to_fewer_blocked_then_later():
+    blocked = fake_report("obstacle-ahead", {"a": [1, 1, 0, 0], "b": [1, 0, 0, 0], "c": [0, 0, 0, 0], "d": [1, 0, 0, 0]})
+    clear = fake_report("training", {"a": [0, 0, 0, 0], "b": [0, 0, 0, 0], "c": [1, 1, 0, 0], "d": [0, 0, 0, 0]})
+    report = selection_report(blocked, clear, ["a", "b", "c", "d"])
+    rows = {r["candidate"]: r for r in report["candidates"]}
+    assert [r["candidate"] for r in report["candidates"]] == ["a", "b", "c", "d"]  # in the given order
+    assert rows["a"]["score"] == pytest.approx(25.0) and rows["b"]["score"] == pytest.approx(12.5)
+    assert rows["c"]["score"] == pytest.approx(25.0)
+    assert rows["c"]["collision_training"]["mean"] == pytest.approx(50.0)
+    assert rows["a"]["collision_obstacle_ahead"]["episodes"] == 4
+    # b and d tie on both rates: the later one wins; c beats a on fewer blocked collisions
+    assert report["chosen"] == "d"
+    assert [rows[k]["rank"] for k in "dbca"] == [1, 2, 3, 4]
+    assert report["scene_offset"] == 11
+
+
+def test_reports_that_are_not_twins_or_lack_a_candidate_are_refused():
+    blocked = fake_report("obstacle-ahead", {"a": [0, 0, 0, 0]})
+    clear = fake_report("training", {"a": [0, 0, 0, 0]})
+    with pytest.raises(ValueError, match="start sets"):
+        selection_report(clear, blocked, ["a"])
+    other = fake_report("training", {"a": [0, 0, 0, 0]})
+    other["config"]["scene_offset"] = 0
+    with pytest.raises(ValueError, match="scene_offset"):
+        selection_report(blocked, other, ["a"])
+    with pytest.raises(ValueError, match="'b' was not flown in the obstacle-ahead"):
+        selection_report(blocked, clear, ["a", "b"])
+
+
+@pytest.fixture(scope="module")
+def kept_run(tmp_path_factory):
+    w = tmp_path_factory.mktemp("select")
+    assert main(["synth", "--flights", "4", "--per-scene", "2", "--seconds", "3", "--scene-size", "240",
+                 "--jobs", "1", "--no-progress", "--workdir", str(w)]) == 0
+    run = w / "run"
+    settings = {"backbones": "tiny", "batch_size": 2, "grad_accum": 1, "max_steps": 2, "checkpoint_every": 1,
+                "keep_checkpoints": "true", "progress": "false", "data.val_fraction": 0.0,
+                "dvgformer.hidden_size": 32, "dvgformer.n_layer": 1, "dvgformer.n_head": 2}
+    args = [a for k, v in settings.items() for a in ("--set", f"{k}={v}")]
+    assert main(["train", "--dataset", str(w / "dataset"), "--out", str(run), *args]) == 0
+    return run
+
+
+def test_kept_checkpoints_hold_each_steps_weights_without_optimizer_state(kept_run):
+    from safetensors.torch import load_file
+
+    kept = sorted(p.name for p in (kept_run / "steps").iterdir())
+    assert kept == ["step000001", "step000002"]
+    for name in kept:
+        assert not (kept_run / "steps" / name / "training.safetensors").exists()
+        assert json.loads((kept_run / "steps" / name / "checkpoint.json").read_text())["step"] == int(name[4:])
+    last = load_file(kept_run / "steps" / "step000002" / "model.safetensors")
+    final = load_file(kept_run / "checkpoint" / "model.safetensors")
+    assert all(np.array_equal(last[k].numpy(), final[k].numpy()) for k in final)
+    first = load_file(kept_run / "steps" / "step000001" / "model.safetensors")
+    assert any(not np.array_equal(first[k].numpy(), final[k].numpy()) for k in final)  # a step later, it moved
+
+
+def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, tmp_path, capsys):
+    out = tmp_path / "selection"
+    assert main(["select-checkpoint", str(kept_run), "--out", str(out), "--scenes", "2", "--starts", "1",
+                 "--seconds", "2", "--kinds", "plain,desert", "--scene-size", "240", "--jobs", "1",
+                 "--no-progress"]) == 0
+    report = json.loads((out / "selection.json").read_text())
+    assert [r["candidate"] for r in report["candidates"]] == ["step000001", "step000002"]
+    assert report["checkpoints"]["step000001"] == str(kept_run / "steps" / "step000001")
+    flown = {s: json.loads((out / s / "report.json").read_text()) for s in ("training", "obstacle-ahead")}
+    for start_set, evaluation in flown.items():
+        assert evaluation["config"]["scene_offset"] == SELECTION_SCENE_OFFSET
+        assert evaluation["config"]["start_set"] == start_set and not evaluation["constant"]
+    for row in report["candidates"]:
+        for start_set, key in (("training", "collision_training"), ("obstacle-ahead", "collision_obstacle_ahead")):
+            hits = [e["collided"] for e in flown[start_set]["episodes"] if e["policy"] == row["candidate"]]
+            assert len(hits) == 2 and row[key]["mean"] == pytest.approx(100 * np.mean(hits))
+    best = min(r["score"] for r in report["candidates"])
+    assert next(r for r in report["candidates"] if r["candidate"] == report["chosen"])["score"] == best
+    assert "chosen: " + report["chosen"] in capsys.readouterr().out
+
+
+def test_a_folder_without_checkpoints_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["select-checkpoint", str(tmp_path / "empty"), "--out", str(tmp_path / "sel")]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "empty") in err and "keep_checkpoints=true" in err
+    assert not (tmp_path / "sel").exists()
