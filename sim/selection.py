@@ -11,10 +11,20 @@ reports use (``SELECTION_SCENE_OFFSET``; ``pipeline evaluate`` flies scenes 0–
 default), so the chosen checkpoint's reported numbers are not the numbers it was chosen
 on. This module reads the two ``pipeline evaluate`` reports; ``pipeline
 select-checkpoint`` (app/) flies them.
+
+Beside the rates, two drifts from the clear starts say why a candidate collides: its mean
+climb (metres, end minus start altitude) and its speed in the last second over its speed
+in the first (training flights hold one speed). A checkpoint that sinks or speeds up
+hits terrain however well it sees.
 """
 from __future__ import annotations
 
+import numpy as np
+
 from sim.evaluate import bootstrap_ci
+
+SECOND = 15
+"""Steps in one second at 15 fps (the drift's speed windows)."""
 from sim.reaction import check_twins
 
 SELECTION_SCENE_OFFSET = 11
@@ -35,7 +45,8 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
             rates[name] = dict(zip(("mean", "low", "high"), bootstrap_ci(hits)), episodes=len(hits))
         score = (rates["obstacle_ahead"]["mean"] + rates["training"]["mean"]) / 2
         rows.append({"candidate": label, "collision_obstacle_ahead": rates["obstacle_ahead"],
-                     "collision_training": rates["training"], "score": score, "order": order})
+                     "collision_training": rates["training"], "score": score, "order": order,
+                     **drift([e for e in clear["episodes"] if e["policy"] == label])})
     ranked = sorted(rows, key=lambda r: (r["score"], r["collision_obstacle_ahead"]["mean"], -r["order"]))
     for rank, row in enumerate(ranked, 1):
         row["rank"] = rank
@@ -47,16 +58,32 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
             "candidates": sorted(ranked, key=lambda r: candidates.index(r["candidate"]))}
 
 
+def drift(episodes: list[dict]) -> dict:
+    """Mean climb (m) and mean last-second / first-second speed of ``episodes``' paths."""
+    climb, ratio = [], []
+    for e in episodes:
+        path = np.asarray(e["path"]["centers"], float)
+        steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        climb.append(path[-1, 2] - path[0, 2])
+        if len(steps) >= 2 * SECOND and steps[:SECOND].mean() > 0:
+            ratio.append(steps[-SECOND:].mean() / steps[:SECOND].mean())
+    return {"clear_climb_m": float(np.mean(climb)),
+            "clear_speed_ratio": float(np.mean(ratio)) if ratio else None}
+
+
 def selection_lines(report: dict) -> list[str]:
     def cell(c: dict) -> str:
         return f"{c['mean']:.1f} [{c['low']:.1f}, {c['high']:.1f}]"
 
     lines = [f"selection scenes {report['scene_offset']}–{report['scene_offset'] + report['scenes'] - 1}, "
              f"{report['starts']} starts each, {report['seconds']:g} s",
-             "| candidate | collision, training % | collision, obstacle-ahead % | score | rank |",
-             "|---|---|---|---|---|"]
+             "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
+             "clear: climb, m | clear: speed last / first s |",
+             "|---|---|---|---|---|---|---|"]
     for r in report["candidates"]:
         mark = " ←" if r["candidate"] == report["chosen"] else ""
         lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
-                     f"{cell(r['collision_obstacle_ahead'])} | {r['score']:.1f} | {r['rank']} |")
+                     f"{cell(r['collision_obstacle_ahead'])} | {r['score']:.1f} | {r['rank']} | "
+                     f"{r['clear_climb_m']:+.1f} | "
+                     + ("–" if r["clear_speed_ratio"] is None else f"{r['clear_speed_ratio']:.2f}") + " |")
     return lines

@@ -19,9 +19,18 @@ def _one_thread():
 
 def fake_report(start_set: str, collided: dict[str, list[bool]]) -> dict:
     config = {"start_set": start_set, "scenes": 2, "starts": 2, "seconds": 4.0, "scene_offset": 11}
-    episodes = [{"policy": p, "scene": i // 2, "start": i % 2, "collided": c}
+    episodes = [{"policy": p, "scene": i // 2, "start": i % 2, "collided": c, "path": {"centers": path(p)}}
                 for p, hits in collided.items() for i, c in enumerate(hits)]
     return {"config": config, "episodes": episodes}
+
+
+def path(policy: str) -> list:
+    """40 steps: 1 m a step along x for the first second, then ``policy``'s letter's rank
+    (a → 1 m, b → 2 m …) a step, climbing 0.5 m a step."""
+    speed = "abcd".index(policy) + 1
+    steps = [(1.0, 0.0)] * 15 + [(float(speed), 0.5)] * 25
+    xs, zs = np.cumsum([0.0] + [s for s, _ in steps]), np.cumsum([0.0] + [z for _, z in steps])
+    return [[x, 0.0, z] for x, z in zip(xs, zs)]
 
 
 def test_the_lowest_mean_of_both_collision_rates_is_chosen_and_ties_go_to_fewer_blocked_then_later():
@@ -38,6 +47,9 @@ def test_the_lowest_mean_of_both_collision_rates_is_chosen_and_ties_go_to_fewer_
     assert report["chosen"] == "d"
     assert [rows[k]["rank"] for k in "dbca"] == [1, 2, 3, 4]
     assert report["scene_offset"] == 11
+    assert rows["a"]["clear_climb_m"] == pytest.approx(12.5)
+    assert rows["a"]["clear_speed_ratio"] == pytest.approx(np.hypot(1, 0.5))  # the last second: 1 m on, 0.5 m up
+    assert rows["c"]["clear_speed_ratio"] == pytest.approx(np.hypot(3, 0.5))
 
 
 def test_reports_that_are_not_twins_or_lack_a_candidate_are_refused():
@@ -98,6 +110,7 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
         for start_set, key in (("training", "collision_training"), ("obstacle-ahead", "collision_obstacle_ahead")):
             hits = [e["collided"] for e in flown[start_set]["episodes"] if e["policy"] == row["candidate"]]
             assert len(hits) == 2 and row[key]["mean"] == pytest.approx(100 * np.mean(hits))
+        assert np.isfinite(row["clear_climb_m"])
     best = min(r["score"] for r in report["candidates"])
     assert next(r for r in report["candidates"] if r["candidate"] == report["chosen"])["score"] == best
     assert "chosen: " + report["chosen"] in capsys.readouterr().out
