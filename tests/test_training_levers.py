@@ -218,3 +218,55 @@ def test_the_blindfolded_score_is_the_model_on_another_windows_images(dataset):
     assert report["other_images"]["minus_own"]["difference"] == pytest.approx(
         float(by_hand["loss"]) - report["l1"], abs=1e-6)
     assert report["other_images"]["l1"] != report["l1"]
+
+
+def noisy_set(dataset, noise: float) -> WindowDataset:
+    manifest = Manifest(dataset)
+    config = DataConfig(val_fraction=0.0, history_noise=noise, frames=6)
+    return WindowDataset(manifest, "train", config, Normalizer.from_stats(manifest.stats, config.position_scale),
+                         noise_dim=48)
+
+
+def test_history_noise_perturbs_what_the_model_reads_never_the_targets(dataset):
+    """``data.history_noise``: a random walk on the read motions, growing along the window
+    to the set std at its end; targets, masks and the other draws are those of a run without it."""
+    noisy, plain = noisy_set(dataset, 0.8), noisy_set(dataset, 0.0)
+    n = 4000  # many draws of one window: the walk's spread at each motion
+    drawn, clean = noisy.draw(np.random.default_rng(3), n), plain.draw(np.random.default_rng(3), n)
+    assert "history_steps" not in clean and "history_steps" not in noisy.draw(np.random.default_rng(3), n, train=False)
+    for key in clean:  # the stream of a run without noise is untouched
+        np.testing.assert_array_equal(drawn[key], clean[key])
+    drawn["start_u"][:] = 0.0
+    drawn["flip"][:] = False
+    batch = noisy.batch(np.zeros(n, np.int64), drawn)
+    same = plain.batch(np.zeros(n, np.int64), {k: v for k, v in drawn.items() if k != "history_steps"})
+    for key in same:
+        torch.testing.assert_close(batch[key], same[key])  # targets and masks as without noise
+    offset = (batch["motion_input"] - batch["motion"]).reshape(n, -1, 6).numpy()
+    real = batch["motion_mask"].reshape(n, -1).numpy()[0]
+    assert real.all()  # this window lies inside its trajectory
+    steps = offset.shape[1]
+    spread = offset.std(0).mean(-1)  # per motion, over the draws
+    assert spread[-1] == pytest.approx(0.8, rel=0.06)
+    assert spread[steps // 4 - 1] == pytest.approx(0.8 * np.sqrt(steps // 4 / steps), rel=0.06)  # a random walk
+    assert not noisy.batch(np.arange(len(noisy))).keys() & {"motion_input"}  # validation: never
+
+
+def test_the_model_reads_motion_input_and_is_scored_on_motion(dataset):
+    from train.features import FeatureExtractor, features_for
+
+    ds = noisy_set(dataset, 0.5)
+    ds.features = features_for(ds.m, FeatureExtractor.tiny(seed=0, hidden=32), dataset.parent / "features",
+                               log=lambda *a: None)
+    torch.manual_seed(0)
+    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, residual_base="linear")).eval()
+    batch = ds.batch(np.arange(len(ds)), ds.draw(np.random.default_rng(0), len(ds)))
+    with torch.no_grad():
+        noisy = model(batch)
+        clean = model({k: v for k, v in batch.items() if k != "motion_input"})
+        read_as_target = model({**batch, "motion": batch["motion_input"]})
+    # reading the noisy history gives the prediction made from it; the target is `motion`
+    torch.testing.assert_close(noisy["pred"], read_as_target["pred"])
+    assert not torch.allclose(noisy["pred"], clean["pred"])
+    expected = masked_l1(noisy["pred"], batch["motion"], batch["loss_mask"])
+    torch.testing.assert_close(noisy["loss"], expected["loss"])

@@ -20,7 +20,9 @@ Loss mask: ``loss_mask`` (B, T, 5, 6) says which motion *components* count in th
 Steps from or to an interpolated frame (a pose SfM did not measure) count nowhere
 (``mask_interpolated_steps``).
 With ``surprise_weight`` > 0, training batches also carry ``loss_weight`` (B, T, 5):
-how many times each motion counts (``DataConfig.surprise_weight``).
+how many times each motion counts (``DataConfig.surprise_weight``). With
+``history_noise`` > 0 they carry ``motion_input`` (B, T, 5, 6): the motions DVGFormer
+reads, perturbed, while ``motion`` stays the target.
 Padding counts nowhere (as ``motion_mask``); on a trajectory whose manifest row says
 ``translation_observable = false`` (a pan or hover kept by ukf-threshold's
 ``unobservable = "mark"``: rotations sound, positions SfM could not know) the translation
@@ -81,6 +83,16 @@ class DataConfig:
     learns to extrapolate and can ignore the few steps where a flight starts to turn or
     climb away from something (issue 19). 0: every motion counts once. Validation and the
     reference predictors never weight."""
+    history_noise: float = bounded(0.0, ge=0)
+    """Training only, DVGFormer: the motions the model *reads* (its motion tokens, the
+    ``<BoA>`` token's previous motion and the residual base) get a Gaussian random walk
+    along the window whose std reaches this (motion-std units) at the window's last motion;
+    the targets stay the flight's. Why: every training flight continues smoothly at one
+    speed, so a model that only ever reads true histories never learns to pull a drifting
+    one back, and in closed loop its own small errors add up (docs/TRAINING-RUN.md: kept
+    checkpoints of one run sink or climb 20 m in 10 s and speed up 2–3×). Noise in the
+    history teaches the correction to undo it (as DART does for the states of behaviour
+    cloning). 0: the model reads the true motions. Validation is never perturbed."""
 
 
 @dataclass
@@ -175,9 +187,13 @@ class WindowDataset:
 
     def draw(self, rng: np.random.Generator, n: int, train: bool = True) -> dict:
         """The random numbers for ``n`` samples (one global batch)."""
-        return {"start_u": rng.random(n), "flip": (rng.random(n) < self.config.flip_prob) & train,
-                "noise": rng.standard_normal((n, self.noise_dim)).astype(np.float32),
-                "target_u": rng.random((n, self.config.targets_per_window))}
+        out = {"start_u": rng.random(n), "flip": (rng.random(n) < self.config.flip_prob) & train,
+               "noise": rng.standard_normal((n, self.noise_dim)).astype(np.float32),
+               "target_u": rng.random((n, self.config.targets_per_window))}
+        if train and self.config.history_noise > 0:  # drawn last: runs without it keep their streams
+            steps = self.config.frames * self.config.motions_per_frame
+            out["history_steps"] = rng.standard_normal((n, steps, 6)).astype(np.float32)
+        return out
 
     def batch(self, indices, random: dict | None = None) -> dict:
         """The tensors of windows ``indices`` (B,) with ``random`` from ``draw``. Without it
@@ -246,6 +262,10 @@ class WindowDataset:
         }
         if weighted:
             out["loss_weight"] = torch.from_numpy(weight.reshape(B, T, K).astype(np.float32))  # (B, T, 5)
+        if random.get("history_steps") is not None and c.history_noise > 0:  # training batches only
+            walk = np.cumsum(random["history_steps"], 1) * (c.history_noise / np.sqrt(T * K))
+            read = np.where(motion_mask[..., None], motion + walk, 0.0)
+            out["motion_input"] = torch.from_numpy(read.reshape(B, T, K, 6).astype(np.float32))  # (B, T, 5, 6)
         if self.features is not None:
             out["dino"], out["depth"] = self.features.gather(out["image_id"], out["flip"])
         return out

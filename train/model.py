@@ -296,13 +296,14 @@ class DVGFormer(nn.Module):
         less the masked translations) and ``loss`` = err_sum / count."""
         c = self.config
         B, T = batch["pose"].shape[:2]
-        frames = self.frame_tokens(batch["pose"], batch["dino"], batch["depth"], batch["motion"])
+        read = batch.get("motion_input", batch["motion"])  # what it reads; `motion` is the target
+        frames = self.frame_tokens(batch["pose"], batch["dino"], batch["depth"], read)
         x = torch.cat([self.prefix_tokens(batch["noise"], batch["fpv"]), frames.flatten(1, 2)], 1)
         hidden, _ = self.run(x)
         hidden = hidden[:, PREFIX:].reshape(B, T, c.tokens_per_frame, -1)
         # <BoA> predicts a^0, a^k predicts a^{k+1}: the 5 outputs before the last token;
         # with residual motions each is the correction to the motion before it
-        previous = motion_base(batch["motion"], c.residual_base) if c.residual_motion else None
+        previous = motion_base(read, c.residual_base) if c.residual_motion else None
         pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame], previous)
         return masked_l1(pred, batch["motion"], loss_mask(batch, c.motion_dim), batch.get("loss_weight"))
 
