@@ -15,7 +15,10 @@ select-checkpoint`` (app/) flies them.
 Beside the rates, two drifts from the clear starts say why a candidate collides: its mean
 climb (metres, end minus start altitude) and its speed in the last second over its speed
 in the first (training flights hold one speed). A checkpoint that sinks or speeds up
-hits terrain however well it sees.
+hits terrain however well it sees. And ``pipeline reaction``'s measures of the same twin
+evaluations (the path gap with and without the block, the share that reacted) say
+whether a low blocked rate comes from seeing the block or from flying over everything: a
+collision rate alone rewards a checkpoint that climbs away blind.
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ from sim.evaluate import bootstrap_ci
 
 SECOND = 15
 """Steps in one second at 15 fps (the drift's speed windows)."""
-from sim.reaction import check_twins
+from sim.reaction import check_twins, reaction_report
 
 SELECTION_SCENE_OFFSET = 11
 """First selection scene: the default report flies eval scenes 0–10 (one of each kind)."""
@@ -47,6 +50,10 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
         rows.append({"candidate": label, "collision_obstacle_ahead": rates["obstacle_ahead"],
                      "collision_training": rates["training"], "score": score, "order": order,
                      **drift([e for e in clear["episodes"] if e["policy"] == label])})
+    reaction = reaction_report(blocked, clear)["policies"]
+    for row in rows:
+        r = reaction[row["candidate"]]
+        row["reaction"] = {"gap_1s_before_end_m": r["gap_1s_before_end_m"]["mean"], "reacted_share": r["reacted_share"]}
     ranked = sorted(rows, key=lambda r: (r["score"], r["collision_obstacle_ahead"]["mean"], -r["order"]))
     for rank, row in enumerate(ranked, 1):
         row["rank"] = rank
@@ -78,12 +85,13 @@ def selection_lines(report: dict) -> list[str]:
     lines = [f"selection scenes {report['scene_offset']}–{report['scene_offset'] + report['scenes'] - 1}, "
              f"{report['starts']} starts each, {report['seconds']:g} s",
              "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
-             "clear: climb, m | clear: speed last / first s |",
-             "|---|---|---|---|---|---|---|"]
+             "clear: climb, m | clear: speed last / first s | reacted to the block |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in report["candidates"]:
         mark = " ←" if r["candidate"] == report["chosen"] else ""
         lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
                      f"{cell(r['collision_obstacle_ahead'])} | {r['score']:.1f} | {r['rank']} | "
                      f"{r['clear_climb_m']:+.1f} | "
-                     + ("–" if r["clear_speed_ratio"] is None else f"{r['clear_speed_ratio']:.2f}") + " |")
+                     + ("–" if r["clear_speed_ratio"] is None else f"{r['clear_speed_ratio']:.2f}")
+                     + f" | {r['reaction']['reacted_share']:.0%} |")
     return lines

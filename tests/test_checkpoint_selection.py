@@ -19,7 +19,8 @@ def _one_thread():
 
 def fake_report(start_set: str, collided: dict[str, list[bool]]) -> dict:
     config = {"start_set": start_set, "scenes": 2, "starts": 2, "seconds": 4.0, "scene_offset": 11}
-    episodes = [{"policy": p, "scene": i // 2, "start": i % 2, "collided": c, "path": {"centers": path(p)}}
+    episodes = [{"policy": p, "scene": i // 2, "start": i % 2, "collided": c, "path": {"centers": path(p)},
+                 "start_center": [0.0, 0.0, 0.0], "start_quat": [1.0, 0.0, 0.0, 0.0]}
                 for p, hits in collided.items() for i, c in enumerate(hits)]
     return {"config": config, "episodes": episodes}
 
@@ -50,6 +51,7 @@ def test_the_lowest_mean_of_both_collision_rates_is_chosen_and_ties_go_to_fewer_
     assert rows["a"]["clear_climb_m"] == pytest.approx(12.5)
     assert rows["a"]["clear_speed_ratio"] == pytest.approx(np.hypot(1, 0.5))  # the last second: 1 m on, 0.5 m up
     assert rows["c"]["clear_speed_ratio"] == pytest.approx(np.hypot(3, 0.5))
+    assert rows["a"]["reaction"]["reacted_share"] == 0.0  # the same path with and without the block
 
 
 def test_reports_that_are_not_twins_or_lack_a_candidate_are_refused():
@@ -110,7 +112,7 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
         for start_set, key in (("training", "collision_training"), ("obstacle-ahead", "collision_obstacle_ahead")):
             hits = [e["collided"] for e in flown[start_set]["episodes"] if e["policy"] == row["candidate"]]
             assert len(hits) == 2 and row[key]["mean"] == pytest.approx(100 * np.mean(hits))
-        assert np.isfinite(row["clear_climb_m"])
+        assert np.isfinite(row["clear_climb_m"]) and 0.0 <= row["reaction"]["reacted_share"] <= 1.0
     best = min(r["score"] for r in report["candidates"])
     assert next(r for r in report["candidates"] if r["candidate"] == report["chosen"])["score"] == best
     assert "chosen: " + report["chosen"] in capsys.readouterr().out
