@@ -14,8 +14,10 @@ select-checkpoint`` (app/) flies them.
 
 Beside the rates, two drifts from the clear starts say why a candidate collides: its mean
 climb (metres, end minus start altitude) and its speed in the last second over its speed
-in the first (training flights hold one speed). A checkpoint that sinks or speeds up
-hits terrain however well it sees. And ``pipeline reaction``'s measures of the same twin
+in the first (training flights hold one speed), and its mean local motion (manifest
+units, camera frame: x right, y down, z forward; the training set's mean is ≈ (0, −0.21,
+0.82, 0, 0, 0)). A checkpoint that sinks or speeds up hits terrain however well it sees;
+one that drifts sideways and up instead of flying where it looks meets little. And ``pipeline reaction``'s measures of the same twin
 evaluations (the path gap with and without the block, the share that reacted) say
 whether a low blocked rate comes from seeing the block or from flying over everything: a
 collision rate alone rewards a checkpoint that climbs away blind.
@@ -24,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from poses.path import motions
+from sim.env import METRES_PER_UNIT
 from sim.evaluate import bootstrap_ci
 
 SECOND = 15
@@ -49,7 +53,8 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
         score = (rates["obstacle_ahead"]["mean"] + rates["training"]["mean"]) / 2
         rows.append({"candidate": label, "collision_obstacle_ahead": rates["obstacle_ahead"],
                      "collision_training": rates["training"], "score": score, "order": order,
-                     **drift([e for e in clear["episodes"] if e["policy"] == label])})
+                     **drift([e for e in clear["episodes"] if e["policy"] == label],
+                             METRES_PER_UNIT[bool(clear["config"].get("fpv"))])})
     reaction = reaction_report(blocked, clear)["policies"]
     for row in rows:
         r = reaction[row["candidate"]]
@@ -65,17 +70,22 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
             "candidates": sorted(ranked, key=lambda r: candidates.index(r["candidate"]))}
 
 
-def drift(episodes: list[dict]) -> dict:
-    """Mean climb (m) and mean last-second / first-second speed of ``episodes``' paths."""
-    climb, ratio = [], []
+def drift(episodes: list[dict], metres_per_unit: float) -> dict:
+    """Mean climb (m), mean last-second / first-second speed and mean local motion (v, ω
+    per step, manifest units) of ``episodes``' paths."""
+    climb, ratio, local = [], [], []
     for e in episodes:
         path = np.asarray(e["path"]["centers"], float)
         steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
         climb.append(path[-1, 2] - path[0, 2])
         if len(steps) >= 2 * SECOND and steps[:SECOND].mean() > 0:
             ratio.append(steps[-SECOND:].mean() / steps[:SECOND].mean())
+        if "quats" in e["path"] and len(path) > 1:
+            v, w = motions(path / metres_per_unit, np.asarray(e["path"]["quats"], float))
+            local.append(np.concatenate([v, w], 1))
     return {"clear_climb_m": float(np.mean(climb)),
-            "clear_speed_ratio": float(np.mean(ratio)) if ratio else None}
+            "clear_speed_ratio": float(np.mean(ratio)) if ratio else None,
+            "clear_mean_motion": np.concatenate(local).mean(0).round(5).tolist() if local else None}
 
 
 def selection_lines(report: dict) -> list[str]:
@@ -85,13 +95,15 @@ def selection_lines(report: dict) -> list[str]:
     lines = [f"selection scenes {report['scene_offset']}–{report['scene_offset'] + report['scenes'] - 1}, "
              f"{report['starts']} starts each, {report['seconds']:g} s",
              "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
-             "clear: climb, m | clear: speed last / first s | reacted to the block |",
-             "|---|---|---|---|---|---|---|---|"]
+             "clear: climb, m | clear: speed last / first s | clear: mean v (x, y, z) | reacted to the block |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in report["candidates"]:
         mark = " ←" if r["candidate"] == report["chosen"] else ""
         lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
                      f"{cell(r['collision_obstacle_ahead'])} | {r['score']:.1f} | {r['rank']} | "
                      f"{r['clear_climb_m']:+.1f} | "
-                     + ("–" if r["clear_speed_ratio"] is None else f"{r['clear_speed_ratio']:.2f}")
+                     + ("–" if r["clear_speed_ratio"] is None else f"{r['clear_speed_ratio']:.2f}") + " | "
+                     + ("–" if r["clear_mean_motion"] is None
+                        else "(" + ", ".join(f"{x:+.2f}" for x in r["clear_mean_motion"][:3]) + ")")
                      + f" | {r['reaction']['reacted_share']:.0%} |")
     return lines

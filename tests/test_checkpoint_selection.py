@@ -52,6 +52,7 @@ def test_the_lowest_mean_of_both_collision_rates_is_chosen_and_ties_go_to_fewer_
     assert rows["a"]["clear_speed_ratio"] == pytest.approx(np.hypot(1, 0.5))  # the last second: 1 m on, 0.5 m up
     assert rows["c"]["clear_speed_ratio"] == pytest.approx(np.hypot(3, 0.5))
     assert rows["a"]["reaction"]["reacted_share"] == 0.0  # the same path with and without the block
+    assert rows["a"]["clear_mean_motion"] is None  # these paths carry no orientations
 
 
 def test_reports_that_are_not_twins_or_lack_a_candidate_are_refused():
@@ -113,6 +114,7 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
             hits = [e["collided"] for e in flown[start_set]["episodes"] if e["policy"] == row["candidate"]]
             assert len(hits) == 2 and row[key]["mean"] == pytest.approx(100 * np.mean(hits))
         assert np.isfinite(row["clear_climb_m"]) and 0.0 <= row["reaction"]["reacted_share"] <= 1.0
+        assert len(row["clear_mean_motion"]) == 6
     best = min(r["score"] for r in report["candidates"])
     assert next(r for r in report["candidates"] if r["candidate"] == report["chosen"])["score"] == best
     assert "chosen: " + report["chosen"] in capsys.readouterr().out
@@ -124,3 +126,19 @@ def test_a_folder_without_checkpoints_is_a_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert str(tmp_path / "empty") in err and "keep_checkpoints=true" in err
     assert not (tmp_path / "sel").exists()
+
+
+def test_the_mean_local_motion_is_in_manifest_units_in_the_camera_frame():
+    from sim.selection import drift
+
+    # a camera looking along world +x (its z), right = world -y, down = world -z, flying
+    # 1 m a step along world +x and rising 0.25 m: non-FPV, 0.5 m per unit
+    R = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # camera → world, columns x, y, z
+    from poses.quaternion import from_matrix
+
+    q = from_matrix(R)
+    centers = [[float(i), 0.0, 0.25 * i] for i in range(40)]
+    episode = {"path": {"centers": centers, "quats": [list(q)] * 40}}
+    out = drift([episode], 0.5)
+    np.testing.assert_allclose(out["clear_mean_motion"], [0.0, -0.5, 2.0, 0.0, 0.0, 0.0], atol=1e-6)
+    assert out["clear_climb_m"] == pytest.approx(9.75) and out["clear_speed_ratio"] == pytest.approx(1.0)
