@@ -302,11 +302,25 @@ def cmd_reaction(args) -> int:
     return 0
 
 
+def split_policies(item: str) -> list[str]:
+    """One ``--policy`` value → its specs: a comma separates policies, except before a
+    number, which continues the spec before it (``constant:0,-0.2,0.8,0,0,0``)."""
+    import re
+
+    specs: list[str] = []
+    for part in (p.strip() for p in item.split(",")):
+        if specs and re.fullmatch(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", part):
+            specs[-1] += "," + part
+        elif part:
+            specs.append(part)
+    return specs
+
+
 def cmd_evaluate(args) -> int:
     from sim.evaluate import EvalConfig
     from sim.scenes import SCENE_TYPES
 
-    specs = [p.strip() for item in args.policy for p in item.split(",") if p.strip()]
+    specs = [p for item in args.policy for p in split_policies(item)]
     check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
                                    "jobs": args.jobs, "samples": args.samples, "scene_size": args.scene_size,
                                    "batch": args.batch, "scene_offset": args.scene_offset})

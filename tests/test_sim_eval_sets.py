@@ -95,6 +95,15 @@ def test_constant_flies_a_stats_json_mean_and_refuses_a_file_without_it(tmp_path
         mean_motion_of(str(tmp_path / "bad.json"))
 
 
+
+def test_a_policy_list_keeps_the_six_numbers_of_a_constant_together():
+    from app.sim_commands import split_policies
+
+    assert split_policies("straight, blind=constant:0.35,-0.63,-1.5e-2,0,.5,+1 ,orbit:40") == [
+        "straight", "blind=constant:0.35,-0.63,-1.5e-2,0,.5,+1", "orbit:40"]
+    assert split_policies("straight,,orbit") == ["straight", "orbit"]
+
+
 class Toy:
     """A 'learned' policy defined outside sim/: its argument is a checkpoint path."""
 
