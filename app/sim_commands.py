@@ -436,7 +436,7 @@ def cmd_select_checkpoint(args) -> int:
 
     from sim.evaluate import EvalConfig
     from sim.scenes import SCENE_TYPES
-    from sim.selection import SELECTION_SCENE_OFFSET, selection_lines, selection_report
+    from sim.selection import FORWARD_SHARE, SELECTION_SCENE_OFFSET, selection_lines, selection_report
 
     offset = SELECTION_SCENE_OFFSET if args.scene_offset is None else args.scene_offset
     check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
@@ -459,11 +459,17 @@ def cmd_select_checkpoint(args) -> int:
                             scene_offset=offset)
         reports[start_set] = evaluate_into(out / start_set, specs, config, progress=not args.no_progress)
         print(f"{start_set}: {len(specs)} candidates × {args.scenes * args.starts} starts flown")
-    report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates])
+    forward = [json.loads((Path(folder) / "checkpoint.json").read_text())["normalizer"]["motion_mean"][2]
+               for _, _, folder in candidates]
+    report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates],
+                              forward_floor=FORWARD_SHARE * min(forward))
     report["checkpoints"] = {name: folder for name, _, folder in candidates}
     tmp = out / ".selection.json.tmp"
     tmp.write_text(json.dumps(report, indent=1))
     os.replace(tmp, out / "selection.json")
     print("\n".join(selection_lines(report)))
+    if report["chosen"] is None:
+        print(f"chosen: none (no candidate flies forward ≥ {report['forward_floor']:.2f}); {out / 'selection.json'}")
+        return 1
     print(f"chosen: {report['chosen']} ({report['checkpoints'][report['chosen']]}); {out / 'selection.json'}")
     return 0

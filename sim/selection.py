@@ -17,7 +17,8 @@ climb (metres, end minus start altitude) and its speed in the last second over i
 in the first (training flights hold one speed), and its mean local motion (manifest
 units, camera frame: x right, y down, z forward; the training set's mean is ≈ (0, −0.21,
 0.82, 0, 0, 0)). A checkpoint that sinks or speeds up hits terrain however well it sees;
-one that drifts sideways and up instead of flying where it looks meets little. And ``pipeline reaction``'s measures of the same twin
+one that drifts sideways and up instead of flying where it looks meets little, so it is
+not eligible (``FORWARD_SHARE`` of the training set's mean forward motion). And ``pipeline reaction``'s measures of the same twin
 evaluations (the path gap with and without the block, the share that reacted) say
 whether a low blocked rate comes from seeing the block or from flying over everything: a
 collision rate alone rewards a checkpoint that climbs away blind.
@@ -30,6 +31,10 @@ from poses.path import motions
 from sim.env import METRES_PER_UNIT
 from sim.evaluate import bootstrap_ci
 
+FORWARD_SHARE = 0.5
+"""A candidate must fly forward (local v_z) at least this share of its training set's mean
+forward motion from the clear starts to be chosen: one that drifts sideways and up meets
+no block ahead, and its own mean motion flown blind does better (docs/TRAINING-RUN.md)."""
 SECOND = 15
 """Steps in one second at 15 fps (the drift's speed windows)."""
 from sim.reaction import check_twins, reaction_report
@@ -38,9 +43,11 @@ SELECTION_SCENE_OFFSET = 11
 """First selection scene: the default report flies eval scenes 0–10 (one of each kind)."""
 
 
-def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
+def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_floor: float | None = None) -> dict:
     """Rank ``candidates`` (policy labels of both reports, in step order) by the mean of their
-    collision rates on ``blocked`` (obstacle-ahead) and ``clear`` (training) starts."""
+    collision rates on ``blocked`` (obstacle-ahead) and ``clear`` (training) starts.
+    ``forward_floor``: a candidate whose mean forward motion from the clear starts (local
+    v_z, manifest units) is below it is not eligible and ranks after every eligible one."""
     check_twins(blocked, clear)
     rows = []
     for order, label in enumerate(candidates):
@@ -59,12 +66,17 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str]) -> dict:
     for row in rows:
         r = reaction[row["candidate"]]
         row["reaction"] = {"gap_1s_before_end_m": r["gap_1s_before_end_m"]["mean"], "reacted_share": r["reacted_share"]}
-    ranked = sorted(rows, key=lambda r: (r["score"], r["collision_obstacle_ahead"]["mean"], -r["order"]))
+    for row in rows:
+        motion = row["clear_mean_motion"]
+        row["eligible"] = forward_floor is None or (motion is not None and motion[2] >= forward_floor)
+    ranked = sorted(rows, key=lambda r: (not r["eligible"], r["score"], r["collision_obstacle_ahead"]["mean"],
+                                         -r["order"]))
     for rank, row in enumerate(ranked, 1):
         row["rank"] = rank
         del row["order"]
     config = blocked["config"]
-    return {"chosen": ranked[0]["candidate"], "score": "mean of the two collision rates, %",
+    return {"chosen": ranked[0]["candidate"] if ranked[0]["eligible"] else None,
+            "score": "mean of the two collision rates, %", "forward_floor": forward_floor,
             "scene_offset": config.get("scene_offset", 0), "scenes": config.get("scenes"),
             "starts": config.get("starts"), "seconds": config.get("seconds"),
             "candidates": sorted(ranked, key=lambda r: candidates.index(r["candidate"]))}
@@ -92,13 +104,15 @@ def selection_lines(report: dict) -> list[str]:
     def cell(c: dict) -> str:
         return f"{c['mean']:.1f} [{c['low']:.1f}, {c['high']:.1f}]"
 
+    floor = report.get("forward_floor")
     lines = [f"selection scenes {report['scene_offset']}–{report['scene_offset'] + report['scenes'] - 1}, "
-             f"{report['starts']} starts each, {report['seconds']:g} s",
+             f"{report['starts']} starts each, {report['seconds']:g} s"
+             + ("" if floor is None else f"; eligible: mean forward motion ≥ {floor:.2f} from the clear starts"),
              "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
              "clear: climb, m | clear: speed last / first s | clear: mean v (x, y, z) | reacted to the block |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in report["candidates"]:
-        mark = " ←" if r["candidate"] == report["chosen"] else ""
+        mark = " ←" if r["candidate"] == report["chosen"] else ("" if r["eligible"] else " (not eligible)")
         lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
                      f"{cell(r['collision_obstacle_ahead'])} | {r['score']:.1f} | {r['rank']} | "
                      f"{r['clear_climb_m']:+.1f} | "

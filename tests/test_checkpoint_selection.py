@@ -99,10 +99,13 @@ def test_kept_checkpoints_hold_each_steps_weights_without_optimizer_state(kept_r
 
 def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, tmp_path, capsys):
     out = tmp_path / "selection"
-    assert main(["select-checkpoint", str(kept_run), "--out", str(out), "--scenes", "2", "--starts", "1",
+    code = main(["select-checkpoint", str(kept_run), "--out", str(out), "--scenes", "2", "--starts", "1",
                  "--seconds", "2", "--kinds", "plain,desert", "--scene-size", "240", "--jobs", "1",
-                 "--no-progress"]) == 0
+                 "--no-progress"])
     report = json.loads((out / "selection.json").read_text())
+    assert code == (0 if report["chosen"] else 1)  # a tiny 2-step model may not fly forward at all
+    stats = json.loads((kept_run / "steps" / "step000001" / "checkpoint.json").read_text())["normalizer"]
+    assert report["forward_floor"] == pytest.approx(0.5 * stats["motion_mean"][2])
     assert [r["candidate"] for r in report["candidates"]] == ["step000001", "step000002"]
     assert report["checkpoints"]["step000001"] == str(kept_run / "steps" / "step000001")
     flown = {s: json.loads((out / s / "report.json").read_text()) for s in ("training", "obstacle-ahead")}
@@ -115,9 +118,13 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
             assert len(hits) == 2 and row[key]["mean"] == pytest.approx(100 * np.mean(hits))
         assert np.isfinite(row["clear_climb_m"]) and 0.0 <= row["reaction"]["reacted_share"] <= 1.0
         assert len(row["clear_mean_motion"]) == 6
-    best = min(r["score"] for r in report["candidates"])
-    assert next(r for r in report["candidates"] if r["candidate"] == report["chosen"])["score"] == best
-    assert "chosen: " + report["chosen"] in capsys.readouterr().out
+        assert row["eligible"] == (row["clear_mean_motion"][2] >= report["forward_floor"])
+    eligible = [r for r in report["candidates"] if r["eligible"]]
+    assert (report["chosen"] is None) == (not eligible)
+    if eligible:
+        chosen = next(r for r in report["candidates"] if r["candidate"] == report["chosen"])
+        assert chosen["score"] == min(r["score"] for r in eligible)
+    assert f"chosen: {report['chosen'] or 'none'}" in capsys.readouterr().out
 
 
 def test_a_folder_without_checkpoints_is_a_clear_error(tmp_path, capsys):
@@ -142,3 +149,34 @@ def test_the_mean_local_motion_is_in_manifest_units_in_the_camera_frame():
     out = drift([episode], 0.5)
     np.testing.assert_allclose(out["clear_mean_motion"], [0.0, -0.5, 2.0, 0.0, 0.0, 0.0], atol=1e-6)
     assert out["clear_climb_m"] == pytest.approx(9.75) and out["clear_speed_ratio"] == pytest.approx(1.0)
+
+
+def test_a_candidate_that_does_not_fly_forward_is_not_eligible():
+    """Drifting sideways and up meets no block ahead: fewer collisions, but not a pilot."""
+    from poses.quaternion import from_matrix
+
+    q = list(from_matrix(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)))  # looking along world +x
+
+    def episodes(start_set):
+        out = []
+        for policy, step, hit in (("ahead", (0.5, 0.0, 0.0), start_set == "obstacle-ahead"),
+                                  ("sideways", (0.0, -0.5, 0.2), False)):
+            centers = [[step[0] * i, step[1] * i, step[2] * i] for i in range(40)]
+            for k in range(2):
+                out.append({"policy": policy, "scene": 0, "start": k, "collided": hit,
+                            "path": {"centers": centers, "quats": [q] * 40},
+                            "start_center": [0.0, 0.0, 0.0], "start_quat": q})
+        return out
+
+    config = {"scenes": 1, "starts": 2, "seconds": 2.6, "scene_offset": 11, "fpv": False}
+    blocked = {"config": {**config, "start_set": "obstacle-ahead"}, "episodes": episodes("obstacle-ahead")}
+    clear = {"config": {**config, "start_set": "training"}, "episodes": episodes("training")}
+    rows = {r["candidate"]: r for r in selection_report(blocked, clear, ["ahead", "sideways"])["candidates"]}
+    assert rows["sideways"]["rank"] == 1  # without the floor, collisions alone choose it
+    report = selection_report(blocked, clear, ["ahead", "sideways"], forward_floor=0.41)
+    rows = {r["candidate"]: r for r in report["candidates"]}
+    assert rows["ahead"]["clear_mean_motion"][2] == pytest.approx(1.0)  # 0.5 m a step, 0.5 m per unit
+    assert rows["sideways"]["clear_mean_motion"][2] == pytest.approx(0.0, abs=1e-9)
+    assert report["chosen"] == "ahead" and not rows["sideways"]["eligible"] and rows["sideways"]["rank"] == 2
+    no_one = selection_report(blocked, clear, ["sideways"], forward_floor=0.41)
+    assert no_one["chosen"] is None
