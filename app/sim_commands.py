@@ -459,17 +459,18 @@ def cmd_select_checkpoint(args) -> int:
                             scene_offset=offset)
         reports[start_set] = evaluate_into(out / start_set, specs, config, progress=not args.no_progress)
         print(f"{start_set}: {len(specs)} candidates × {args.scenes * args.starts} starts flown")
-    forward = [json.loads((Path(folder) / "checkpoint.json").read_text())["normalizer"]["motion_mean"][2]
-               for _, _, folder in candidates]
+    means = [json.loads((Path(folder) / "checkpoint.json").read_text())["normalizer"]["motion_mean"]
+             for _, _, folder in candidates]
     report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates],
-                              forward_floor=FORWARD_SHARE * min(forward))
+                              forward_floor=FORWARD_SHARE * min(m[2] for m in means), reference_motion=means[0])
     report["checkpoints"] = {name: folder for name, _, folder in candidates}
     tmp = out / ".selection.json.tmp"
     tmp.write_text(json.dumps(report, indent=1))
     os.replace(tmp, out / "selection.json")
     print("\n".join(selection_lines(report)))
     if report["chosen"] is None:
-        print(f"chosen: none (no candidate flies forward ≥ {report['forward_floor']:.2f}); {out / 'selection.json'}")
+        print(f"chosen: none (no candidate flies forward ≥ {report['forward_floor']:.2f} within "
+              f"{report['max_angle_deg']:g}° of the training mean motion); {out / 'selection.json'}")
         return 1
     print(f"chosen: {report['chosen']} ({report['checkpoints'][report['chosen']]}); {out / 'selection.json'}")
     return 0

@@ -35,6 +35,10 @@ FORWARD_SHARE = 0.5
 """A candidate must fly forward (local v_z) at least this share of its training set's mean
 forward motion from the clear starts to be chosen: one that drifts sideways and up meets
 no block ahead, and its own mean motion flown blind does better (docs/TRAINING-RUN.md)."""
+MAX_ANGLE_DEG = 30.0
+"""Nor may its mean local velocity point further than this from the training set's mean
+one: a checkpoint drifting 45° sideways passes the block ahead, and so does its mean
+motion flown blind, better (docs/TRAINING-RUN.md)."""
 SECOND = 15
 """Steps in one second at 15 fps (the drift's speed windows)."""
 from sim.reaction import check_twins, reaction_report
@@ -43,11 +47,14 @@ SELECTION_SCENE_OFFSET = 11
 """First selection scene: the default report flies eval scenes 0–10 (one of each kind)."""
 
 
-def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_floor: float | None = None) -> dict:
+def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_floor: float | None = None,
+                     reference_motion=None) -> dict:
     """Rank ``candidates`` (policy labels of both reports, in step order) by the mean of their
     collision rates on ``blocked`` (obstacle-ahead) and ``clear`` (training) starts.
     ``forward_floor``: a candidate whose mean forward motion from the clear starts (local
-    v_z, manifest units) is below it is not eligible and ranks after every eligible one."""
+    v_z, manifest units) is below it is not eligible and ranks after every eligible one;
+    nor is one whose mean local velocity points more than ``MAX_ANGLE_DEG`` away from
+    ``reference_motion``'s (the training set's mean motion)."""
     check_twins(blocked, clear)
     rows = []
     for order, label in enumerate(candidates):
@@ -68,7 +75,10 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
         row["reaction"] = {"gap_1s_before_end_m": r["gap_1s_before_end_m"]["mean"], "reacted_share": r["reacted_share"]}
     for row in rows:
         motion = row["clear_mean_motion"]
-        row["eligible"] = forward_floor is None or (motion is not None and motion[2] >= forward_floor)
+        row["angle_to_training_deg"] = angle_deg(motion, reference_motion)
+        row["eligible"] = ((forward_floor is None or (motion is not None and motion[2] >= forward_floor))
+                           and (reference_motion is None or (row["angle_to_training_deg"] is not None
+                                                             and row["angle_to_training_deg"] <= MAX_ANGLE_DEG)))
     ranked = sorted(rows, key=lambda r: (not r["eligible"], r["score"], r["collision_obstacle_ahead"]["mean"],
                                          -r["order"]))
     for rank, row in enumerate(ranked, 1):
@@ -77,9 +87,19 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
     config = blocked["config"]
     return {"chosen": ranked[0]["candidate"] if ranked[0]["eligible"] else None,
             "score": "mean of the two collision rates, %", "forward_floor": forward_floor,
+            "max_angle_deg": MAX_ANGLE_DEG if reference_motion is not None else None,
             "scene_offset": config.get("scene_offset", 0), "scenes": config.get("scenes"),
             "starts": config.get("starts"), "seconds": config.get("seconds"),
             "candidates": sorted(ranked, key=lambda r: candidates.index(r["candidate"]))}
+
+
+def angle_deg(motion, reference) -> float | None:
+    """Angle (degrees) between two motions' velocities (their first three components)."""
+    if motion is None or reference is None:
+        return None
+    a, b = np.asarray(motion[:3], float), np.asarray(reference[:3], float)
+    norm = np.linalg.norm(a) * np.linalg.norm(b)
+    return float(np.degrees(np.arccos(np.clip(a @ b / norm, -1, 1)))) if norm > 0 else None
 
 
 def drift(episodes: list[dict], metres_per_unit: float) -> dict:
@@ -107,7 +127,9 @@ def selection_lines(report: dict) -> list[str]:
     floor = report.get("forward_floor")
     lines = [f"selection scenes {report['scene_offset']}–{report['scene_offset'] + report['scenes'] - 1}, "
              f"{report['starts']} starts each, {report['seconds']:g} s"
-             + ("" if floor is None else f"; eligible: mean forward motion ≥ {floor:.2f} from the clear starts"),
+             + ("" if floor is None else f"; eligible: mean forward motion ≥ {floor:.2f} from the clear starts")
+             + ("" if report.get("max_angle_deg") is None
+                else f", mean velocity within {report['max_angle_deg']:g}° of the training set's"),
              "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
              "clear: climb, m | clear: speed last / first s | clear: mean v (x, y, z) | reacted to the block |",
              "|---|---|---|---|---|---|---|---|---|"]

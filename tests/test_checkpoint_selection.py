@@ -118,7 +118,8 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
             assert len(hits) == 2 and row[key]["mean"] == pytest.approx(100 * np.mean(hits))
         assert np.isfinite(row["clear_climb_m"]) and 0.0 <= row["reaction"]["reacted_share"] <= 1.0
         assert len(row["clear_mean_motion"]) == 6
-        assert row["eligible"] == (row["clear_mean_motion"][2] >= report["forward_floor"])
+        assert row["eligible"] == (row["clear_mean_motion"][2] >= report["forward_floor"]
+                                   and row["angle_to_training_deg"] <= report["max_angle_deg"])
     eligible = [r for r in report["candidates"] if r["eligible"]]
     assert (report["chosen"] is None) == (not eligible)
     if eligible:
@@ -180,3 +181,11 @@ def test_a_candidate_that_does_not_fly_forward_is_not_eligible():
     assert report["chosen"] == "ahead" and not rows["sideways"]["eligible"] and rows["sideways"]["rank"] == 2
     no_one = selection_report(blocked, clear, ["sideways"], forward_floor=0.41)
     assert no_one["chosen"] is None
+    # a diagonal drifter flies forward enough, but 45° off the training mean's direction
+    report = selection_report(blocked, clear, ["ahead", "sideways"], reference_motion=[0.0, 0.0, 1.0])
+    rows = {r["candidate"]: r for r in report["candidates"]}
+    assert rows["ahead"]["angle_to_training_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert rows["sideways"]["angle_to_training_deg"] == pytest.approx(np.degrees(np.arctan2(np.hypot(1, 0.4), 0)))
+    assert report["chosen"] == "ahead" and report["max_angle_deg"] == 30.0
+    tilted = selection_report(blocked, clear, ["ahead"], reference_motion=[1.0, 0.0, 1.0])  # 45° off
+    assert tilted["chosen"] is None
