@@ -1,0 +1,5 @@
+cd /work/main
+.venv/bin/pipeline train --dataset /work/r8/W/dataset --model dvgformer --preset cpu \
+  --set depth=rendered --set dvgformer.residual_base=linear \
+  --set dvgformer.depth_scale_m=10 --set data.history_noise=1.0 --set max_steps=900 --set eval_every=100 \
+  --set checkpoint_every=100 --set keep_checkpoints=true --set progress=false --out /work/r10/runs/dvgformer-metric-hn
