@@ -432,8 +432,8 @@ def checkpoint_candidates(args: list[str]) -> list[tuple[str, str, str]]:
 
 def cmd_select_checkpoint(args) -> int:
     import json
-    import os
 
+    from manifests.store import atomic_write_bytes
     from sim.evaluate import EvalConfig
     from sim.scenes import SCENE_TYPES
     from sim.selection import FORWARD_SHARE, SELECTION_SCENE_OFFSET, selection_lines, selection_report
@@ -464,9 +464,7 @@ def cmd_select_checkpoint(args) -> int:
     report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates],
                               forward_floor=FORWARD_SHARE * min(m[2] for m in means), reference_motion=means[0])
     report["checkpoints"] = {name: folder for name, _, folder in candidates}
-    tmp = out / ".selection.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1))
-    os.replace(tmp, out / "selection.json")
+    atomic_write_bytes(out / "selection.json", json.dumps(report, indent=1).encode())
     print("\n".join(selection_lines(report)))
     if report["chosen"] is None:
         print(f"chosen: none (no candidate flies forward ≥ {report['forward_floor']:.2f} within "

@@ -18,8 +18,8 @@ in the first (training flights hold one speed), and its mean local motion (manif
 units, camera frame: x right, y down, z forward; the training set's mean is ≈ (0, −0.21,
 0.82, 0, 0, 0)). A checkpoint that sinks or speeds up hits terrain however well it sees;
 one that drifts sideways and up instead of flying where it looks meets little, so it is
-not eligible (``FORWARD_SHARE`` of the training set's mean forward motion). And ``pipeline reaction``'s measures of the same twin
-evaluations (the path gap with and without the block, the share that reacted) say
+not eligible (``FORWARD_SHARE``, ``MAX_ANGLE_DEG``). And ``pipeline reaction``'s
+measures of the same twin evaluations (the path gap with and without the block, the share that reacted) say
 whether a low blocked rate comes from seeing the block or from flying over everything: a
 collision rate alone rewards a checkpoint that climbs away blind.
 """
@@ -30,6 +30,7 @@ import numpy as np
 from poses.path import motions
 from sim.env import METRES_PER_UNIT
 from sim.evaluate import bootstrap_ci
+from sim.reaction import check_twins, reaction_report
 
 FORWARD_SHARE = 0.5
 """A candidate must fly forward (local v_z) at least this share of its training set's mean
@@ -41,7 +42,6 @@ one: a checkpoint drifting 45° sideways passes the block ahead, and so does its
 motion flown blind, better (docs/TRAINING-RUN.md)."""
 SECOND = 15
 """Steps in one second at 15 fps (the drift's speed windows)."""
-from sim.reaction import check_twins, reaction_report
 
 SELECTION_SCENE_OFFSET = 11
 """First selection scene: the default report flies eval scenes 0–10 (one of each kind)."""
@@ -73,7 +73,6 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
     for row in rows:
         r = reaction[row["candidate"]]
         row["reaction"] = {"gap_1s_before_end_m": r["gap_1s_before_end_m"]["mean"], "reacted_share": r["reacted_share"]}
-    for row in rows:
         motion = row["clear_mean_motion"]
         row["angle_to_training_deg"] = angle_deg(motion, reference_motion)
         row["eligible"] = ((forward_floor is None or (motion is not None and motion[2] >= forward_floor))
@@ -90,7 +89,7 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
             "max_angle_deg": MAX_ANGLE_DEG if reference_motion is not None else None,
             "scene_offset": config.get("scene_offset", 0), "scenes": config.get("scenes"),
             "starts": config.get("starts"), "seconds": config.get("seconds"),
-            "candidates": sorted(ranked, key=lambda r: candidates.index(r["candidate"]))}
+            "candidates": rows}  # in the given order, each with its rank
 
 
 def angle_deg(motion, reference) -> float | None:
