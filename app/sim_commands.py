@@ -138,6 +138,9 @@ def add_parsers(sub) -> None:
                    help="checkpoint folders, or a run folder (or its steps/) whose kept checkpoints "
                         "(train keep_checkpoints=true) are the candidates, in step order")
     c.add_argument("--out", required=True, help="selection folder")
+    c.add_argument("--dataset", help="also score each candidate's validation L1 on this final manifest (the one "
+                   "it was trained on) against linear extrapolation's (pipeline reference-l1 --checkpoint, "
+                   "OUT/reference_l1/LABEL.json); only a candidate measurably below linear is then eligible")
     c.add_argument("--scenes", type=int, default=11, help="selection scenes (default 11: one of each kind)")
     c.add_argument("--starts", type=int, default=5, help="starts per scene (default 5)")
     c.add_argument("--scene-offset", type=int, default=None,
@@ -191,24 +194,24 @@ def _check_resolution(text: str, flag: str, minimum: int = 16) -> tuple[int, int
     return height, width
 
 
-def _check_policies(specs: list[str], resolution: tuple[int, int]) -> None:
-    """Every --policy builds (a learned one loads its checkpoint, and must have been trained
-    on images of the render size): a bad argument or file is exit 2 naming it, before any
-    worker starts."""
+def _check_policies(specs: list[str], resolution: tuple[int, int], flag: str = "--policy") -> None:
+    """Every policy builds (a learned one loads its checkpoint, and must have been trained
+    on images of the render size): a bad argument or file is exit 2 naming it (as
+    ``flag``: the argument the user gave it with), before any worker starts."""
     from sim.evaluate import make_policy
 
     if not specs:
-        raise ValueError("--policy: no policy given (an empty list)")
+        raise ValueError(f"{flag}: no policy given (an empty list)")
     for spec in specs:
         try:
             policy = make_policy(spec)
         except KeyError as exc:
-            raise ValueError(f"--policy {spec}: {exc.args[0]}") from None
+            raise ValueError(f"{flag} {spec}: {exc.args[0]}") from None
         except (ValueError, FileNotFoundError) as exc:
-            raise ValueError(f"--policy {spec}: {exc}") from None
+            raise ValueError(f"{flag} {spec}: {exc}") from None
         size = getattr(policy, "image_size", None)
         if size is not None and tuple(size) != tuple(resolution):
-            raise ValueError(f"--policy {spec}: trained on {size[0]}x{size[1]} images; --resolution is "
+            raise ValueError(f"{flag} {spec}: trained on {size[0]}x{size[1]} images; --resolution is "
                              f"{resolution[0]}x{resolution[1]} (render at {size[0]}x{size[1]})")
 
 
@@ -449,8 +452,22 @@ def cmd_select_checkpoint(args) -> int:
         raise ValueError(f"--kinds: unknown scene kinds {unknown}")
     candidates = checkpoint_candidates(args.candidates)
     specs = [f"{name}={kind}:{folder}" for name, kind, folder in candidates]
-    _check_policies(specs, _check_resolution(args.resolution, "--resolution"))
+    _check_policies(specs, _check_resolution(args.resolution, "--resolution"), flag="candidate")
     out = Path(args.out)
+    l1 = None
+    if args.dataset:  # before the flights: a dataset the checkpoints were not trained on fails in seconds
+        from app.reference_commands import checkpoint_report
+
+        l1 = {}
+        for name, _, folder in candidates:
+            try:
+                l1[name] = checkpoint_report(args.dataset, folder)
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"candidate {name} ({folder}): validation L1 on --dataset {args.dataset}: {exc}") from None
+            print(f"{name}: validation L1 {l1[name]['model']['l1']:.5f}, linear {l1[name]['linear']['l1']:.5f}")
+        (out / "reference_l1").mkdir(parents=True, exist_ok=True)
+        for name, report in l1.items():
+            atomic_write_bytes(out / "reference_l1" / f"{name}.json", json.dumps(report, indent=1).encode())
     reports = {}
     for start_set in ("obstacle-ahead", "training"):
         config = EvalConfig(scenes=args.scenes, starts=args.starts, seconds=args.seconds, kinds=kinds, fpv=args.fpv,
@@ -462,13 +479,15 @@ def cmd_select_checkpoint(args) -> int:
     means = [json.loads((Path(folder) / "checkpoint.json").read_text())["normalizer"]["motion_mean"]
              for _, _, folder in candidates]
     report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates],
-                              forward_floor=FORWARD_SHARE * min(m[2] for m in means), reference_motion=means[0])
+                              forward_floor=FORWARD_SHARE * min(m[2] for m in means), reference_motion=means[0],
+                              l1=l1)
     report["checkpoints"] = {name: folder for name, _, folder in candidates}
     atomic_write_bytes(out / "selection.json", json.dumps(report, indent=1).encode())
     print("\n".join(selection_lines(report)))
     if report["chosen"] is None:
         print(f"chosen: none (no candidate flies forward ≥ {report['forward_floor']:.2f} within "
-              f"{report['max_angle_deg']:g}° of the training mean motion); {out / 'selection.json'}")
+              f"{report['max_angle_deg']:g}° of the training mean motion"
+              + (" with its validation L1 below linear's" if l1 is not None else "") + f"); {out / 'selection.json'}")
         return 1
     print(f"chosen: {report['chosen']} ({report['checkpoints'][report['chosen']]}); {out / 'selection.json'}")
     return 0

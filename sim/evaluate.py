@@ -620,7 +620,9 @@ def with_constant(labelled: list[tuple[str, str]], config: EvalConfig) -> tuple[
     ``config.constant``), and what it flies: its mean motion comes from
     ``config.constant_stats``, else the first learned policy whose name has a registered
     ``motion_mean`` reader (its checkpoint's statistics), else ``SYNTH_MEAN_MOTION``. A
-    ``constant:SOURCE`` the user gave is kept as given. Labels must be unique."""
+    ``constant:SOURCE`` the user gave, unlabelled, is that row, kept as given; a labelled
+    one (``blind=constant:…``, a checkpoint's own mean motion flown blind) is another
+    policy beside it. Labels must be unique."""
     seen: dict[str, str] = {}
     for label, spec in labelled:
         if label in seen:
@@ -628,7 +630,8 @@ def with_constant(labelled: list[tuple[str, str]], config: EvalConfig) -> tuple[
                              f"e.g. --policy NAME={spec}")
         seen[label] = spec
     bare = [i for i, (_, spec) in enumerate(labelled) if spec == "constant"]
-    if not bare and (any(spec.startswith("constant:") for _, spec in labelled) or not config.constant):
+    given = seen.get("constant", "").startswith("constant:")
+    if not bare and (given or not config.constant):
         return labelled, None
     if config.constant_stats:
         motion, source = mean_motion_of(config.constant_stats), f"{public_path(config.constant_stats)}"

@@ -48,13 +48,16 @@ SELECTION_SCENE_OFFSET = 11
 
 
 def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_floor: float | None = None,
-                     reference_motion=None) -> dict:
+                     reference_motion=None, l1: dict | None = None) -> dict:
     """Rank ``candidates`` (policy labels of both reports, in step order) by the mean of their
     collision rates on ``blocked`` (obstacle-ahead) and ``clear`` (training) starts.
     ``forward_floor``: a candidate whose mean forward motion from the clear starts (local
     v_z, manifest units) is below it is not eligible and ranks after every eligible one;
     nor is one whose mean local velocity points more than ``MAX_ANGLE_DEG`` away from
-    ``reference_motion``'s (the training set's mean motion)."""
+    ``reference_motion``'s (the training set's mean motion). ``l1``: per candidate, its
+    ``pipeline reference-l1 --checkpoint`` report; then only a candidate whose validation L1
+    is below linear extrapolation's, the paired interval excluding 0, is eligible (the
+    offline target beside the closed-loop ones)."""
     check_twins(blocked, clear)
     rows = []
     for order, label in enumerate(candidates):
@@ -78,6 +81,9 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
         row["eligible"] = ((forward_floor is None or (motion is not None and motion[2] >= forward_floor))
                            and (reference_motion is None or (row["angle_to_training_deg"] is not None
                                                              and row["angle_to_training_deg"] <= MAX_ANGLE_DEG)))
+        if l1 is not None:
+            row["l1"] = l1_against_linear(l1[row["candidate"]])
+            row["eligible"] = row["eligible"] and row["l1"]["below_linear"]
     ranked = sorted(rows, key=lambda r: (not r["eligible"], r["score"], r["collision_obstacle_ahead"]["mean"],
                                          -r["order"]))
     for rank, row in enumerate(ranked, 1):
@@ -87,9 +93,18 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
     return {"chosen": ranked[0]["candidate"] if ranked[0]["eligible"] else None,
             "score": "mean of the two collision rates, %", "forward_floor": forward_floor,
             "max_angle_deg": MAX_ANGLE_DEG if reference_motion is not None else None,
+            "l1_below_linear": l1 is not None,
             "scene_offset": config.get("scene_offset", 0), "scenes": config.get("scenes"),
             "starts": config.get("starts"), "seconds": config.get("seconds"),
             "candidates": rows}  # in the given order, each with its rank
+
+
+def l1_against_linear(report: dict) -> dict:
+    """A candidate's validation L1, linear extrapolation's on the same windows, and their
+    paired difference (model − linear) with its 95 % interval, from its reference-l1 report."""
+    minus = report["model"]["minus"]["linear"]
+    return {"model": report["model"]["l1"], "linear": report["linear"]["l1"], "minus_linear": minus["difference"],
+            "interval95": minus["interval95"], "below_linear": minus["interval95"][1] < 0}
 
 
 def angle_deg(motion, reference) -> float | None:
@@ -128,10 +143,13 @@ def selection_lines(report: dict) -> list[str]:
              f"{report['starts']} starts each, {report['seconds']:g} s"
              + ("" if floor is None else f"; eligible: mean forward motion ≥ {floor:.2f} from the clear starts")
              + ("" if report.get("max_angle_deg") is None
-                else f", mean velocity within {report['max_angle_deg']:g}° of the training set's"),
+                else f", mean velocity within {report['max_angle_deg']:g}° of the training set's")
+             + (", validation L1 below linear extrapolation's (interval excluding 0)"
+                if report.get("l1_below_linear") else ""),
              "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
-             "clear: climb, m | clear: speed last / first s | clear: mean v (x, y, z) | reacted to the block |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "clear: climb, m | clear: speed last / first s | clear: mean v (x, y, z) | reacted to the block | "
+             "val L1 − linear |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["candidates"]:
         mark = " ←" if r["candidate"] == report["chosen"] else ("" if r["eligible"] else " (not eligible)")
         lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
@@ -140,5 +158,7 @@ def selection_lines(report: dict) -> list[str]:
                      + ("–" if r["clear_speed_ratio"] is None else f"{r['clear_speed_ratio']:.2f}") + " | "
                      + ("–" if r["clear_mean_motion"] is None
                         else "(" + ", ".join(f"{x:+.2f}" for x in r["clear_mean_motion"][:3]) + ")")
-                     + f" | {r['reaction']['reacted_share']:.0%} |")
+                     + f" | {r['reaction']['reacted_share']:.0%} | "
+                     + ("–" if "l1" not in r else f"{r['l1']['minus_linear']:+.5f} [{r['l1']['interval95'][0]:+.5f}, "
+                                                 f"{r['l1']['interval95'][1]:+.5f}]") + " |")
     return lines

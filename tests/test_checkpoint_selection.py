@@ -9,7 +9,7 @@ import pytest
 
 import train.testing
 from app.cli import main
-from sim.selection import SELECTION_SCENE_OFFSET, selection_report
+from sim.selection import SELECTION_SCENE_OFFSET, selection_lines, selection_report
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -75,7 +75,7 @@ def kept_run(tmp_path_factory):
                  "--jobs", "1", "--no-progress", "--workdir", str(w)]) == 0
     run = w / "run"
     settings = {"backbones": "tiny", "batch_size": 2, "grad_accum": 1, "max_steps": 2, "checkpoint_every": 1,
-                "keep_checkpoints": "true", "progress": "false", "data.val_fraction": 0.0,
+                "keep_checkpoints": "true", "progress": "false", "data.val_fraction": 0.25,
                 "dvgformer.hidden_size": 32, "dvgformer.n_layer": 1, "dvgformer.n_head": 2}
     args = [a for k, v in settings.items() for a in ("--set", f"{k}={v}")]
     assert main(["train", "--dataset", str(w / "dataset"), "--out", str(run), *args]) == 0
@@ -101,7 +101,7 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
     out = tmp_path / "selection"
     code = main(["select-checkpoint", str(kept_run), "--out", str(out), "--scenes", "2", "--starts", "1",
                  "--seconds", "2", "--kinds", "plain,desert", "--scene-size", "240", "--jobs", "1",
-                 "--no-progress"])
+                 "--no-progress", "--dataset", str(kept_run.parent / "dataset")])
     report = json.loads((out / "selection.json").read_text())
     assert code == (0 if report["chosen"] else 1)  # a tiny 2-step model may not fly forward at all
     stats = json.loads((kept_run / "steps" / "step000001" / "checkpoint.json").read_text())["normalizer"]
@@ -118,8 +118,12 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
             assert len(hits) == 2 and row[key]["mean"] == pytest.approx(100 * np.mean(hits))
         assert np.isfinite(row["clear_climb_m"]) and 0.0 <= row["reaction"]["reacted_share"] <= 1.0
         assert len(row["clear_mean_motion"]) == 6
+        saved = json.loads((out / "reference_l1" / f"{row['candidate']}.json").read_text())
+        assert row["l1"]["model"] == saved["model"]["l1"] and row["l1"]["linear"] == saved["linear"]["l1"] > 0
+        assert row["l1"]["below_linear"] == (saved["model"]["minus"]["linear"]["interval95"][1] < 0)
         assert row["eligible"] == (row["clear_mean_motion"][2] >= report["forward_floor"]
-                                   and row["angle_to_training_deg"] <= report["max_angle_deg"])
+                                   and row["angle_to_training_deg"] <= report["max_angle_deg"]
+                                   and row["l1"]["below_linear"])
     eligible = [r for r in report["candidates"] if r["eligible"]]
     assert (report["chosen"] is None) == (not eligible)
     if eligible:
@@ -189,3 +193,25 @@ def test_a_candidate_that_does_not_fly_forward_is_not_eligible():
     assert report["chosen"] == "ahead" and report["max_angle_deg"] == 30.0
     tilted = selection_report(blocked, clear, ["ahead"], reference_motion=[1.0, 0.0, 1.0])  # 45° off
     assert tilted["chosen"] is None
+
+
+def test_with_validation_l1_a_candidate_must_also_beat_linear_extrapolation():
+    """The fewest collisions do not choose a checkpoint whose L1 is no better than linear's."""
+    blocked = fake_report("obstacle-ahead", {"a": [True, True, False, False], "b": [True, False, False, False]})
+    clear = fake_report("training", {"a": [False] * 4, "b": [False] * 4})
+
+    def l1(model, interval):
+        return {"model": {"l1": model, "minus": {"linear": {"difference": model - 0.027, "interval95": interval}}},
+                "linear": {"l1": 0.027}}
+
+    scores = {"a": l1(0.026, [-0.0011, -0.0007]), "b": l1(0.028, [0.0005, 0.0015])}
+    report = selection_report(blocked, clear, ["a", "b"], l1=scores)
+    rows = {r["candidate"]: r for r in report["candidates"]}
+    assert report["chosen"] == "a" and report["l1_below_linear"]
+    assert rows["b"]["l1"] == {"model": 0.028, "linear": 0.027, "minus_linear": pytest.approx(0.001),
+                               "interval95": [0.0005, 0.0015], "below_linear": False}
+    assert not rows["b"]["eligible"] and rows["b"]["rank"] == 2 and rows["a"]["l1"]["below_linear"]
+    # an interval that touches 0 is not below
+    scores["a"] = l1(0.0269, [-0.0003, 0.0001])
+    assert selection_report(blocked, clear, ["a", "b"], l1=scores)["chosen"] is None
+    assert "val L1 − linear" in "\n".join(selection_lines(report))

@@ -13,7 +13,7 @@ from sim.env import StartConfig, load_world
 from sim.evaluate import (
     MOTION_MEANS, POLICIES, EvalConfig, evaluate, paired_differences, parse_policy, public_text, register_policy,
 )
-from sim.heuristics import ConstantPolicy, mean_motion_of
+from sim.heuristics import SYNTH_MEAN_MOTION, ConstantPolicy, mean_motion_of
 from sim.scenes import SceneConfig, SceneId
 from sim.starts import episode_start
 
@@ -175,3 +175,17 @@ def test_training_starts_look_down_like_the_training_flights():
     lo, hi = StartConfig().pitch_deg
     assert (lo, hi) == (-40.0, -10.0)
     assert all(lo <= p <= hi for p in pitches) and -35 < np.mean(pitches) < -15
+
+
+def test_a_labelled_constant_twin_keeps_the_automatic_constant_row():
+    from sim.evaluate import with_constant
+
+    blind = "constant:0.35,-0.63,-0.015,0,0.5,1"
+    labelled, constant = with_constant([parse_policy("straight"), parse_policy("blind=" + blind)], EvalConfig())
+    assert [label for label, _ in labelled] == ["straight", "blind", "constant"]
+    assert dict(labelled)["blind"] == blind and constant["motion"] == pytest.approx(SYNTH_MEAN_MOTION)
+    # an unlabelled constant:SOURCE *is* the constant row, flown as given
+    labelled, constant = with_constant([parse_policy("straight"), parse_policy(blind)], EvalConfig())
+    assert labelled == [("straight", "straight"), ("constant", blind)] and constant is None
+    with pytest.raises(ValueError, match="other than constant is labelled 'constant'"):
+        with_constant([parse_policy("constant=straight")], EvalConfig())
