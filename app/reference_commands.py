@@ -54,18 +54,34 @@ def cmd_reference_l1(args) -> int:
 def checkpoint_report(dataset: str, checkpoint: str, log=lambda *a: None) -> dict:
     """``reference_l1`` with the checkpoint's model, set up as its training run was (its
     config, features and split; the dataset's normalisation must be the checkpoint's)."""
+    return checkpoint_reports(dataset, [checkpoint], log)[0]
+
+
+def checkpoint_reports(dataset: str, checkpoints: list[str], log=lambda *a: None) -> list[dict]:
+    """``checkpoint_report`` for each of ``checkpoints``, in order. Consecutive checkpoints
+    of one training config (a run's kept steps) share one set-up of its windows and
+    features, the slow part; each one's weights are loaded into it in turn."""
     from train.checkpoint import read_checkpoint
     from train.reference import reference_l1
     from train.registry import model_entry
     from train.trainer import Trainer, config_from_dict
 
-    ckpt = read_checkpoint(checkpoint)
-    saved = dict(ckpt.meta.get("train_config") or {"model": ckpt.kind})
-    # the architecture as the checkpoint stores it (fields added since take the value it was trained with)
-    saved[ckpt.kind] = dataclasses.asdict(model_entry(ckpt.kind).config_class.from_dict(ckpt.meta["model_config"]))
-    config = config_from_dict({**saved, "init_from": str(ckpt.path), "progress": False, "device": "cpu"},
-                              str(ckpt.path))
+    reports, trainer, set_up_for = [], None, None
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(dataset, Path(tmp) / "run", config, log=log)
-        trainer.setup()
-        return reference_l1(trainer.train_set, trainer.val_set, trainer.model, trainer.device)
+        for checkpoint in checkpoints:
+            ckpt = read_checkpoint(checkpoint)
+            saved = dict(ckpt.meta.get("train_config") or {"model": ckpt.kind})
+            # the architecture as the checkpoint stores it (fields added since take the value it was trained with)
+            saved[ckpt.kind] = dataclasses.asdict(
+                model_entry(ckpt.kind).config_class.from_dict(ckpt.meta["model_config"]))
+            config = config_from_dict({**saved, "init_from": str(ckpt.path), "progress": False, "device": "cpu"},
+                                      str(ckpt.path))
+            key = json.dumps({**config.to_dict(), "init_from": ""}, sort_keys=True, default=str)
+            if key == set_up_for:
+                trainer.load_weights_from(trainer.model, str(ckpt.path))
+            else:
+                trainer = Trainer(dataset, Path(tmp) / f"run{len(reports)}", config, log=log)
+                trainer.setup()  # loads init_from's weights
+                set_up_for = key
+            reports.append(reference_l1(trainer.train_set, trainer.val_set, trainer.model, trainer.device))
+    return reports

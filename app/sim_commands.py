@@ -456,15 +456,15 @@ def cmd_select_checkpoint(args) -> int:
     out = Path(args.out)
     l1 = None
     if args.dataset:  # before the flights: a dataset the checkpoints were not trained on fails in seconds
-        from app.reference_commands import checkpoint_report
+        from app.reference_commands import checkpoint_reports
 
-        l1 = {}
-        for name, _, folder in candidates:
-            try:
-                l1[name] = checkpoint_report(args.dataset, folder)
-            except (OSError, ValueError) as exc:
-                raise ValueError(f"candidate {name} ({folder}): validation L1 on --dataset {args.dataset}: {exc}") from None
-            print(f"{name}: validation L1 {l1[name]['model']['l1']:.5f}, linear {l1[name]['linear']['l1']:.5f}")
+        try:
+            l1 = dict(zip([name for name, _, _ in candidates],
+                          checkpoint_reports(args.dataset, [folder for _, _, folder in candidates])))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"validation L1 of the candidates on --dataset {args.dataset}: {exc}") from None
+        for name, report in l1.items():
+            print(f"{name}: validation L1 {report['model']['l1']:.5f}, linear {report['linear']['l1']:.5f}")
         (out / "reference_l1").mkdir(parents=True, exist_ok=True)
         for name, report in l1.items():
             atomic_write_bytes(out / "reference_l1" / f"{name}.json", json.dumps(report, indent=1).encode())

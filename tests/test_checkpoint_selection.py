@@ -215,3 +215,14 @@ def test_with_validation_l1_a_candidate_must_also_beat_linear_extrapolation():
     scores["a"] = l1(0.0269, [-0.0003, 0.0001])
     assert selection_report(blocked, clear, ["a", "b"], l1=scores)["chosen"] is None
     assert "val L1 − linear" in "\n".join(selection_lines(report))
+
+
+def test_kept_steps_scored_on_one_set_up_equal_each_scored_alone(kept_run):
+    from app.reference_commands import checkpoint_report, checkpoint_reports
+
+    steps = [str(kept_run / "steps" / s) for s in ("step000001", "step000002")]
+    shared = checkpoint_reports(str(kept_run.parent / "dataset"), steps)
+    alone = [checkpoint_report(str(kept_run.parent / "dataset"), s) for s in steps]
+    assert [r["model"]["l1"] for r in shared] == pytest.approx([r["model"]["l1"] for r in alone], abs=1e-9)
+    assert shared[0]["model"]["l1"] != shared[1]["model"]["l1"]  # each its own weights
+    assert shared[0]["linear"] == alone[0]["linear"]

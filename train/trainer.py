@@ -368,7 +368,7 @@ class Trainer:
         if not len(self.train_set):
             raise ValueError(f"{self.dataset}: no training windows")
         if cfg.init_from and saved is None:  # a resume restores its own weights below
-            self._init_from(model, cfg.init_from)
+            self.load_weights_from(model, cfg.init_from)
         model.fpv_seen.copy_(torch.tensor(self.train_set.fpv_counts()))
         self.model = model.to(self.device)
         torch.manual_seed(cfg.seed + 1 + self.rank)  # dropout differs across processes
@@ -409,7 +409,7 @@ class Trainer:
                          f"{self.train_set.unobservable_trajectories} training trajectories with "
                          "translation_observable = false is trained as if SfM had measured it")
 
-    def _init_from(self, model, path: str) -> None:
+    def load_weights_from(self, model, path: str) -> None:
         """Load ``init_from``'s weights into ``model`` (the same kind, architecture and
         normalisation, each a clear error naming the checkpoint otherwise)."""
         ckpt = read_checkpoint(path)
