@@ -138,6 +138,10 @@ def add_parsers(sub) -> None:
                    help="checkpoint folders, or a run folder (or its steps/) whose kept checkpoints "
                         "(train keep_checkpoints=true) are the candidates, in step order")
     c.add_argument("--out", required=True, help="selection folder")
+    c.add_argument("--blind-twins", action="store_true",
+                   help="also fly each candidate's own mean motion from the clear starts blind (constant:, "
+                        "OUT/blind/), on the same starts; only a candidate whose score is below its twin's is "
+                        "then eligible (a checkpoint its own mean motion beats shows no use of its eyes)")
     c.add_argument("--dataset", help="also score each candidate's validation L1 on this final manifest (the one "
                    "it was trained on) against linear extrapolation's (pipeline reference-l1 --checkpoint, "
                    "OUT/reference_l1/LABEL.json); only a candidate measurably below linear is then eligible")
@@ -439,7 +443,10 @@ def cmd_select_checkpoint(args) -> int:
     from manifests.store import atomic_write_bytes
     from sim.evaluate import EvalConfig
     from sim.scenes import SCENE_TYPES
-    from sim.selection import FORWARD_SHARE, SELECTION_SCENE_OFFSET, selection_lines, selection_report
+    from sim.env import METRES_PER_UNIT
+    from sim.selection import (
+        FORWARD_SHARE, SELECTION_SCENE_OFFSET, blind_twin, drift, selection_lines, selection_report,
+    )
 
     offset = SELECTION_SCENE_OFFSET if args.scene_offset is None else args.scene_offset
     check_arguments(EvaluateArgs, {"scenes": args.scenes, "starts": args.starts, "seconds": args.seconds,
@@ -468,26 +475,39 @@ def cmd_select_checkpoint(args) -> int:
         (out / "reference_l1").mkdir(parents=True, exist_ok=True)
         for name, report in l1.items():
             atomic_write_bytes(out / "reference_l1" / f"{name}.json", json.dumps(report, indent=1).encode())
-    reports = {}
-    for start_set in ("obstacle-ahead", "training"):
-        config = EvalConfig(scenes=args.scenes, starts=args.starts, seconds=args.seconds, kinds=kinds, fpv=args.fpv,
-                            resolution=args.resolution, jobs=args.jobs, batch=args.batch, plots=False,
-                            scene=_scene_config(args.scene_size), start_set=start_set, constant=False,
-                            scene_offset=offset)
-        reports[start_set] = evaluate_into(out / start_set, specs, config, progress=not args.no_progress)
-        print(f"{start_set}: {len(specs)} candidates × {args.scenes * args.starts} starts flown")
+    def fly(folder: Path, policies: list[str], what: str) -> dict:
+        flown = {}
+        for start_set in ("obstacle-ahead", "training"):
+            config = EvalConfig(scenes=args.scenes, starts=args.starts, seconds=args.seconds, kinds=kinds,
+                                fpv=args.fpv, resolution=args.resolution, jobs=args.jobs, batch=args.batch,
+                                plots=False, scene=_scene_config(args.scene_size), start_set=start_set,
+                                constant=False, scene_offset=offset)
+            flown[start_set] = evaluate_into(folder / start_set, policies, config, progress=not args.no_progress)
+            print(f"{start_set}: {len(policies)} {what} × {args.scenes * args.starts} starts flown")
+        return flown
+
+    reports = fly(out, specs, "candidates")
+    blind = None
+    if args.blind_twins:
+        motions = {name: drift([e for e in reports["training"]["episodes"] if e["policy"] == name],
+                               METRES_PER_UNIT[bool(args.fpv)])["clear_mean_motion"] for name, _, _ in candidates}
+        twins = [f"{blind_twin(name)}=constant:" + ",".join(f"{x:.5f}" for x in motion)
+                 for name, motion in motions.items() if motion is not None]
+        flown = fly(out / "blind", twins, "blind twins") if twins else None
+        blind = (flown["obstacle-ahead"], flown["training"]) if flown else None
     means = [json.loads((Path(folder) / "checkpoint.json").read_text())["normalizer"]["motion_mean"]
              for _, _, folder in candidates]
     report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates],
                               forward_floor=FORWARD_SHARE * min(m[2] for m in means), reference_motion=means[0],
-                              l1=l1)
+                              l1=l1, blind=blind)
     report["checkpoints"] = {name: folder for name, _, folder in candidates}
     atomic_write_bytes(out / "selection.json", json.dumps(report, indent=1).encode())
     print("\n".join(selection_lines(report)))
     if report["chosen"] is None:
         print(f"chosen: none (no candidate flies forward ≥ {report['forward_floor']:.2f} within "
               f"{report['max_angle_deg']:g}° of the training mean motion"
-              + (" with its validation L1 below linear's" if l1 is not None else "") + f"); {out / 'selection.json'}")
+              + (" with its validation L1 below linear's" if l1 is not None else "")
+              + (", beating its blind twin" if args.blind_twins else "") + f"); {out / 'selection.json'}")
         return 1
     print(f"chosen: {report['chosen']} ({report['checkpoints'][report['chosen']]}); {out / 'selection.json'}")
     return 0

@@ -30,7 +30,7 @@ import numpy as np
 from poses.path import motions
 from sim.env import METRES_PER_UNIT
 from sim.evaluate import bootstrap_ci
-from sim.reaction import check_twins, reaction_report
+from sim.reaction import SAME_RUN, check_twins, reaction_report
 
 FORWARD_SHARE = 0.5
 """A candidate must fly forward (local v_z) at least this share of its training set's mean
@@ -47,8 +47,13 @@ SELECTION_SCENE_OFFSET = 11
 """First selection scene: the default report flies eval scenes 0–10 (one of each kind)."""
 
 
+def blind_twin(label: str) -> str:
+    """The label of ``label``'s own clear-start mean motion, flown blind (``constant:``)."""
+    return f"{label}-blind"
+
+
 def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_floor: float | None = None,
-                     reference_motion=None, l1: dict | None = None) -> dict:
+                     reference_motion=None, l1: dict | None = None, blind: tuple[dict, dict] | None = None) -> dict:
     """Rank ``candidates`` (policy labels of both reports, in step order) by the mean of their
     collision rates on ``blocked`` (obstacle-ahead) and ``clear`` (training) starts.
     ``forward_floor``: a candidate whose mean forward motion from the clear starts (local
@@ -57,17 +62,21 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
     ``reference_motion``'s (the training set's mean motion). ``l1``: per candidate, its
     ``pipeline reference-l1 --checkpoint`` report; then only a candidate whose validation L1
     is below linear extrapolation's, the paired interval excluding 0, is eligible (the
-    offline target beside the closed-loop ones)."""
+    offline target beside the closed-loop ones). ``blind``: the (obstacle-ahead, training)
+    reports of each candidate's blind twin (``blind_twin``: its mean motion from the clear
+    starts, flown as ``constant:``, on the same starts); then a candidate is eligible only
+    if its score is below its twin's: what the checkpoint does, flying blind, must not do
+    better than the checkpoint."""
     check_twins(blocked, clear)
+    if blind is not None:
+        for ours, theirs in zip((blocked, clear), blind):
+            differ = [k for k in (*SAME_RUN, "start_set") if ours["config"].get(k) != theirs["config"].get(k)]
+            if differ:
+                raise ValueError(f"the blind twins' {ours['config'].get('start_set')} evaluation differs from the "
+                                 f"candidates' in {differ}: not the same starts")
     rows = []
     for order, label in enumerate(candidates):
-        rates = {}
-        for name, report in (("obstacle_ahead", blocked), ("training", clear)):
-            hits = [float(e["collided"]) * 100 for e in report["episodes"] if e["policy"] == label]
-            if not hits:
-                raise ValueError(f"candidate {label!r} was not flown in the {name.replace('_', '-')} evaluation")
-            rates[name] = dict(zip(("mean", "low", "high"), bootstrap_ci(hits)), episodes=len(hits))
-        score = (rates["obstacle_ahead"]["mean"] + rates["training"]["mean"]) / 2
+        rates, score = collision_rates(blocked, clear, label)
         rows.append({"candidate": label, "collision_obstacle_ahead": rates["obstacle_ahead"],
                      "collision_training": rates["training"], "score": score, "order": order,
                      **drift([e for e in clear["episodes"] if e["policy"] == label],
@@ -84,6 +93,15 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
         if l1 is not None:
             row["l1"] = l1_against_linear(l1[row["candidate"]])
             row["eligible"] = row["eligible"] and row["l1"]["below_linear"]
+        if blind is not None:
+            twin = blind_twin(row["candidate"])
+            if any(e["policy"] == twin for e in blind[0]["episodes"]):
+                rates, score = collision_rates(*blind, twin)
+                row["blind_twin"] = {"label": twin, "collision_obstacle_ahead": rates["obstacle_ahead"],
+                                     "collision_training": rates["training"], "score": score}
+            else:  # a candidate without a mean motion (no orientations in its paths) has no twin
+                row["blind_twin"] = None
+            row["eligible"] = row["eligible"] and row["blind_twin"] is not None and row["score"] < row["blind_twin"]["score"]
     ranked = sorted(rows, key=lambda r: (not r["eligible"], r["score"], r["collision_obstacle_ahead"]["mean"],
                                          -r["order"]))
     for rank, row in enumerate(ranked, 1):
@@ -93,10 +111,22 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
     return {"chosen": ranked[0]["candidate"] if ranked[0]["eligible"] else None,
             "score": "mean of the two collision rates, %", "forward_floor": forward_floor,
             "max_angle_deg": MAX_ANGLE_DEG if reference_motion is not None else None,
-            "l1_below_linear": l1 is not None,
+            "l1_below_linear": l1 is not None, "beats_blind_twin": blind is not None,
             "scene_offset": config.get("scene_offset", 0), "scenes": config.get("scenes"),
             "starts": config.get("starts"), "seconds": config.get("seconds"),
             "candidates": rows}  # in the given order, each with its rank
+
+
+def collision_rates(blocked: dict, clear: dict, label: str) -> tuple[dict, float]:
+    """``label``'s collision rate on each start set (%, with its bootstrap interval) and the
+    score, their mean."""
+    rates = {}
+    for name, report in (("obstacle_ahead", blocked), ("training", clear)):
+        hits = [float(e["collided"]) * 100 for e in report["episodes"] if e["policy"] == label]
+        if not hits:
+            raise ValueError(f"candidate {label!r} was not flown in the {name.replace('_', '-')} evaluation")
+        rates[name] = dict(zip(("mean", "low", "high"), bootstrap_ci(hits)), episodes=len(hits))
+    return rates, (rates["obstacle_ahead"]["mean"] + rates["training"]["mean"]) / 2
 
 
 def l1_against_linear(report: dict) -> dict:
@@ -145,11 +175,13 @@ def selection_lines(report: dict) -> list[str]:
              + ("" if report.get("max_angle_deg") is None
                 else f", mean velocity within {report['max_angle_deg']:g}° of the training set's")
              + (", validation L1 below linear extrapolation's (interval excluding 0)"
-                if report.get("l1_below_linear") else ""),
+                if report.get("l1_below_linear") else "")
+             + (", a score below its blind twin's (its own mean motion, flown blind)"
+                if report.get("beats_blind_twin") else ""),
              "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
              "clear: climb, m | clear: speed last / first s | clear: mean v (x, y, z) | reacted to the block | "
-             "val L1 − linear |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "val L1 − linear | blind twin: training %, obstacle-ahead %, score |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["candidates"]:
         mark = " ←" if r["candidate"] == report["chosen"] else ("" if r["eligible"] else " (not eligible)")
         lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
@@ -160,5 +192,9 @@ def selection_lines(report: dict) -> list[str]:
                         else "(" + ", ".join(f"{x:+.2f}" for x in r["clear_mean_motion"][:3]) + ")")
                      + f" | {r['reaction']['reacted_share']:.0%} | "
                      + ("–" if "l1" not in r else f"{r['l1']['minus_linear']:+.5f} [{r['l1']['interval95'][0]:+.5f}, "
-                                                 f"{r['l1']['interval95'][1]:+.5f}]") + " |")
+                                                 f"{r['l1']['interval95'][1]:+.5f}]") + " | "
+                     + ("–" if not r.get("blind_twin") else
+                        f"{r['blind_twin']['collision_training']['mean']:.1f}, "
+                        f"{r['blind_twin']['collision_obstacle_ahead']['mean']:.1f}, {r['blind_twin']['score']:.1f}")
+                     + " |")
     return lines

@@ -101,7 +101,7 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
     out = tmp_path / "selection"
     code = main(["select-checkpoint", str(kept_run), "--out", str(out), "--scenes", "2", "--starts", "1",
                  "--seconds", "2", "--kinds", "plain,desert", "--scene-size", "240", "--jobs", "1",
-                 "--no-progress", "--dataset", str(kept_run.parent / "dataset")])
+                 "--no-progress", "--dataset", str(kept_run.parent / "dataset"), "--blind-twins"])
     report = json.loads((out / "selection.json").read_text())
     assert code == (0 if report["chosen"] else 1)  # a tiny 2-step model may not fly forward at all
     stats = json.loads((kept_run / "steps" / "step000001" / "checkpoint.json").read_text())["normalizer"]
@@ -109,6 +109,8 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
     assert [r["candidate"] for r in report["candidates"]] == ["step000001", "step000002"]
     assert report["checkpoints"]["step000001"] == str(kept_run / "steps" / "step000001")
     flown = {s: json.loads((out / s / "report.json").read_text()) for s in ("training", "obstacle-ahead")}
+    blind = {s: json.loads((out / "blind" / s / "report.json").read_text()) for s in ("training", "obstacle-ahead")}
+    assert blind["training"]["config"]["scene_offset"] == SELECTION_SCENE_OFFSET and report["beats_blind_twin"]
     for start_set, evaluation in flown.items():
         assert evaluation["config"]["scene_offset"] == SELECTION_SCENE_OFFSET
         assert evaluation["config"]["start_set"] == start_set and not evaluation["constant"]
@@ -121,9 +123,16 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
         saved = json.loads((out / "reference_l1" / f"{row['candidate']}.json").read_text())
         assert row["l1"]["model"] == saved["model"]["l1"] and row["l1"]["linear"] == saved["linear"]["l1"] > 0
         assert row["l1"]["below_linear"] == (saved["model"]["minus"]["linear"]["interval95"][1] < 0)
+        twin = row["blind_twin"]
+        assert twin["label"] == row["candidate"] + "-blind"
+        for start_set, key in (("training", "collision_training"), ("obstacle-ahead", "collision_obstacle_ahead")):
+            hits = [e["collided"] for e in blind[start_set]["episodes"] if e["policy"] == twin["label"]]
+            assert len(hits) == 2 and twin[key]["mean"] == pytest.approx(100 * np.mean(hits))
+        assert blind["training"]["policy_specs"][twin["label"]] == (
+            "constant:" + ",".join(f"{x:.5f}" for x in row["clear_mean_motion"]))
         assert row["eligible"] == (row["clear_mean_motion"][2] >= report["forward_floor"]
                                    and row["angle_to_training_deg"] <= report["max_angle_deg"]
-                                   and row["l1"]["below_linear"])
+                                   and row["l1"]["below_linear"] and row["score"] < twin["score"])
     eligible = [r for r in report["candidates"] if r["eligible"]]
     assert (report["chosen"] is None) == (not eligible)
     if eligible:
@@ -226,3 +235,21 @@ def test_kept_steps_scored_on_one_set_up_equal_each_scored_alone(kept_run):
     assert [r["model"]["l1"] for r in shared] == pytest.approx([r["model"]["l1"] for r in alone], abs=1e-9)
     assert shared[0]["model"]["l1"] != shared[1]["model"]["l1"]  # each its own weights
     assert shared[0]["linear"] == alone[0]["linear"]
+
+
+def test_with_blind_twins_a_candidate_its_own_mean_motion_beats_is_not_eligible():
+    blocked = fake_report("obstacle-ahead", {"a": [True, True, False, False], "b": [True, True, True, False]})
+    clear = fake_report("training", {"a": [False] * 4, "b": [False] * 4})
+    twins = (fake_report("obstacle-ahead", {"a": [True] * 4, "b": [False] * 4}),
+             fake_report("training", {"a": [False] * 4, "b": [False] * 4}))
+    for report in twins:  # the twins fly as a-blind, b-blind
+        for e in report["episodes"]:
+            e["policy"] += "-blind"
+    report = selection_report(blocked, clear, ["a", "b"], blind=twins)
+    rows = {r["candidate"]: r for r in report["candidates"]}
+    assert rows["a"]["blind_twin"]["score"] == pytest.approx(50.0) and rows["a"]["score"] == pytest.approx(25.0)
+    assert rows["b"]["blind_twin"]["collision_obstacle_ahead"]["mean"] == 0.0
+    assert report["chosen"] == "a" and not rows["b"]["eligible"] and report["beats_blind_twin"]
+    twins[0]["config"] = {**twins[0]["config"], "starts": 3}
+    with pytest.raises(ValueError, match=r"blind twins' obstacle-ahead evaluation differs .*\['starts'\]"):
+        selection_report(blocked, clear, ["a", "b"], blind=twins)
