@@ -1,0 +1,7 @@
+# fine-tune from $INIT (env) with one lever; usage: INIT=CKPT train_ft_from.sh NAME STEPS --set ...
+NAME=$1; STEPS=$2; shift 2
+cd /work/main
+OMP_NUM_THREADS=1 .venv/bin/pipeline train --dataset /work/r8/W/dataset --model dvgformer --preset cpu \
+  --set depth=rendered --set dvgformer.residual_base=linear --set dvgformer.depth_scale_m=10 \
+  --set init_from=$INIT "$@" --set max_steps=$STEPS --set eval_every=100 \
+  --set checkpoint_every=100 --set keep_checkpoints=true --set progress=false --out /work/r11/runs/$NAME
