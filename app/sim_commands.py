@@ -441,9 +441,9 @@ def cmd_select_checkpoint(args) -> int:
     import json
 
     from manifests.store import atomic_write_bytes
+    from sim.env import METRES_PER_UNIT
     from sim.evaluate import EvalConfig
     from sim.scenes import SCENE_TYPES
-    from sim.env import METRES_PER_UNIT
     from sim.selection import (
         FORWARD_SHARE, SELECTION_SCENE_OFFSET, blind_twin, drift, selection_lines, selection_report,
     )
@@ -475,6 +475,7 @@ def cmd_select_checkpoint(args) -> int:
         (out / "reference_l1").mkdir(parents=True, exist_ok=True)
         for name, report in l1.items():
             atomic_write_bytes(out / "reference_l1" / f"{name}.json", json.dumps(report, indent=1).encode())
+
     def fly(folder: Path, policies: list[str], what: str) -> dict:
         flown = {}
         for start_set in ("obstacle-ahead", "training"):
