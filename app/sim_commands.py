@@ -68,6 +68,10 @@ def add_parsers(sub) -> None:
     s.add_argument("--obstacle-share", type=float, default=0.0, metavar="P",
                    help="share of flights with a block placed 10-40 m ahead of their start (the obstacle-ahead "
                         "evaluation's block, in training scenes) that they must fly past (default 0)")
+    s.add_argument("--wall-share", type=float, default=0.0, metavar="Q",
+                   help="of those blocked flights, the share whose block is the wall-ahead evaluation's wall (too "
+                        "tall to climb, open at one end, left or right), so which way to turn is in the training "
+                        "data (default 0)")
     s.add_argument("--scene-size", type=float, default=None, help="scene side in metres (default 480)")
     s.add_argument("--types", help="comma-separated flight types (default: all of "
                                    "flyover,orbit,reveal,pan,follow_terrain,fpv_dive)")
@@ -91,9 +95,10 @@ def add_parsers(sub) -> None:
                    help="a registered policy (repeatable; comma-separated lists too): straight[:SPEED], orbit[:RADIUS], "
                         "constant[:STATS.json], dvgformer:CKPT; LABEL= names its row (default: the checkpoint's run "
                         "folder)")
-    e.add_argument("--start-set", choices=["training", "obstacle-ahead"], default="training",
+    e.add_argument("--start-set", choices=["training", "obstacle-ahead", "wall-ahead"], default="training",
                    help="training: the training flights' start distribution (default); obstacle-ahead: the same "
-                        "starts with a block 10-40 m ahead")
+                        "starts with a block 10-40 m ahead; wall-ahead: the same starts with a wall too tall to "
+                        "climb, open at one end (left or right at random): which way to turn must be seen")
     e.add_argument("--constant-stats", metavar="STATS", default=None,
                    help="a dataset's stats.json (or its folder) for the constant row's mean motion (default: the "
                         "first learned policy's checkpoint statistics)")
@@ -175,6 +180,7 @@ class SynthArgs(SimArgs):
     per_scene: int = bounded(10, ge=1, le=100_000)
     video_fps: int = bounded(30, ge=1, le=240)
     obstacle_share: float = bounded(0.0, ge=0, le=1)
+    wall_share: float = bounded(0.0, ge=0, le=1)
 
 
 @dataclass
@@ -239,7 +245,7 @@ def cmd_synth(args) -> int:
 
     check_arguments(SynthArgs, {"flights": args.flights, "seconds": args.seconds, "per_scene": args.per_scene,
                                 "jobs": args.jobs, "scene_size": args.scene_size, "video_fps": args.video_fps,
-                                "obstacle_share": args.obstacle_share})
+                                "obstacle_share": args.obstacle_share, "wall_share": args.wall_share})
     types = tuple(t.strip() for t in args.types.split(",") if t.strip()) if args.types else FLIGHT_TYPES
     unknown = [t for t in types if t not in FLIGHT_TYPES]
     if unknown or not types:
@@ -259,7 +265,11 @@ def cmd_synth(args) -> int:
     config = SynthConfig(flights=args.flights, seconds=args.seconds, seed=args.seed, flights_per_scene=args.per_scene,
                          jobs=args.jobs, types=types, scene=_scene_config(args.scene_size),
                          video_resolution=f"{height}x{width}", video_fps=args.video_fps,
-                         obstacle_share=args.obstacle_share)
+                         obstacle_share=args.obstacle_share, wall_share=args.wall_share)
+    if args.wall_share and not args.obstacle_share:
+        print("pipeline synth: --wall-share needs --obstacle-share (it is a share of the blocked flights)",
+              file=sys.stderr)
+        return 2
     if not args.via_pipeline:
         from dataset.export import check_export_target
         from pipeline.lock import RunLock

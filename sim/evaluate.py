@@ -16,7 +16,11 @@ Metrics per episode (docs/SIMULATOR.md states them with the paper's Table 2):
 - ``flight_time_s``: seconds flown before the first contact (the episode length if none);
 - ``distance_m``: length of the flown path;
 - ``dv`` and ``dw``: the maximum relative change of velocity and angular velocity between
-  consecutive 15-fps steps (``smoothness``).
+  consecutive 15-fps steps (``smoothness``);
+- ``passed`` (start sets with a block only): no contact and the last position beyond the
+  block's far face (``sim.starts.passed_block``): circling in the open is not passing;
+- ``open_side_turn`` (``wall-ahead`` only): it ended ≥ 1 m to the side where the wall is
+  open (``sim.starts.turned_to_open_side``): ≈ 50 % for anything blind.
 
 Policies come from a registry of factories, ``name[:arg]`` → Policy: ``straight``,
 ``straight:1.5``, ``orbit``, ``orbit:25``, ``constant[:stats.json]``; learned policies
@@ -30,8 +34,8 @@ Every report has a ``constant`` row (``EvalConfig.constant``): the training set'
 motion, flown blind — from the first learned policy's checkpoint statistics, or from
 ``EvalConfig.constant_stats`` (a dataset's ``stats.json``), else
 ``sim.heuristics.SYNTH_MEAN_MOTION``. Start sets (``sim.starts``): ``training`` (the
-training flights' start distribution) and ``obstacle-ahead`` (the same starts with a block
-10–40 m ahead). Every pair of policies gets paired differences (same starts) with
+training flights' start distribution), ``obstacle-ahead`` (the same starts with a block
+10–40 m ahead) and ``wall-ahead`` (a tall wall with one open end, left or right). Every pair of policies gets paired differences (same starts) with
 bootstrap intervals.
 """
 from __future__ import annotations
@@ -56,7 +60,7 @@ from sim.heuristics import SYNTH_MEAN_MOTION, ConstantPolicy, OrbitPolicy, Strai
 from sim.policy import Policy
 from sim.render import ShadingConfig
 from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
-from sim.starts import START_SETS, episode_start
+from sim.starts import START_SETS, episode_start, passed_block, turned_to_open_side
 
 # ---------------------------------------------------------------- policy registry
 
@@ -243,7 +247,8 @@ class EvalConfig:
     blender_samples: int = 1
     start_set: str = "training"
     """Named start set (``sim.starts.START_SETS``): ``training`` (the training flights'
-    start distribution) or ``obstacle-ahead`` (the same starts with a block 10–40 m ahead)."""
+    start distribution), ``obstacle-ahead`` (the same starts with a block 10–40 m ahead) or
+    ``wall-ahead`` (a wall too tall to climb, open at one end: which way to turn must be seen)."""
     constant: bool = True
     """Add the ``constant`` row (the training set's mean motion, flown blind) when the
     policies do not name it."""
@@ -359,6 +364,8 @@ def finish_record(record: dict, label: str, env: DroneEnv, scene, start: int, co
     record["start_set"] = config.start_set
     if placed:
         record.update(placed)
+        record["passed"] = passed_block(record["path"]["centers"], record["collided"], placed["obstacle"])
+        record["open_side_turn"] = turned_to_open_side(record["path"]["centers"], placed["obstacle"])
     if out_dir and config.video:
         path = Path(out_dir) / "episodes" / str(scene) / f"start{start}-{_safe(label)}.mp4"
         write_video(env, record["path"], path)
@@ -453,6 +460,10 @@ METRICS = (("collided", "collision", 100.0, "%"), ("dv", "Δv", 100.0, "%"), ("d
            ("episode_s", "episode wall", 1.0, "s"))
 """(record field, column, factor, unit) of the report table."""
 
+OBSTACLE_METRICS = (("passed", "passed the block", 100.0, "%"), ("open_side_turn", "to the open side", 100.0, "%"))
+"""Metrics only start sets with a block have (a record without them leaves them out)."""
+OBSTACLE_KEYS = {key for key, *_ in OBSTACLE_METRICS}
+
 PAPER_TABLE_2 = {"RT-1 inspired (paper)": {"preference": 29.5, "collision": 33.7, "dv": 1.2, "dw": 18.4},
                  "DVGFormer (paper)": {"preference": 70.5, "collision": 15.2, "dv": 0.7, "dw": 16.8}}
 """The paper's Table 2 (%, Blender over 38 InfiniGen scenes and 7 city scans, 184 videos)."""
@@ -466,9 +477,11 @@ def summarize(records: list[dict], samples: int = 2000, seed: int = 0) -> dict:
     for p in policies:
         rs = [r for r in records if r["policy"] == p]
         out["policies"][p] = {"episodes": len(rs)}
-        for key, _, factor, _ in METRICS:
-            m, lo, hi = bootstrap_ci([float(r[key]) * factor for r in rs], samples, seed)
-            out["policies"][p][key] = {"mean": m, "low": lo, "high": hi}
+        for key, _, factor, _ in METRICS + OBSTACLE_METRICS:
+            values = [float(r[key]) * factor for r in rs if r.get(key) is not None]
+            if values or key not in OBSTACLE_KEYS:
+                m, lo, hi = bootstrap_ci(values, samples, seed)
+                out["policies"][p][key] = {"mean": m, "low": lo, "high": hi}
         kinds = list(dict.fromkeys(r["kind"] for r in rs))
         out["by_kind"][p] = {k: 100.0 * float(np.mean([r["collided"] for r in rs if r["kind"] == k])) for k in kinds}
     base = policies[0] if policies else None
@@ -483,8 +496,10 @@ def summarize(records: list[dict], samples: int = 2000, seed: int = 0) -> dict:
     return out
 
 
-PAIRED_METRICS = (("collided", 100.0), ("dv", 100.0), ("dw", 100.0), ("flight_time_s", 1.0))
-"""(record field, factor) of the paired differences: collision, Δv, Δω in percentage points, seconds."""
+PAIRED_METRICS = (("collided", 100.0), ("dv", 100.0), ("dw", 100.0), ("flight_time_s", 1.0), ("passed", 100.0),
+                  ("open_side_turn", 100.0))
+"""(record field, factor) of the paired differences: collision, Δv, Δω, passed in percentage
+points, seconds (``passed`` only where the start set has a block)."""
 
 
 def paired_differences(records: list[dict], policies: list[str], samples: int = 2000, seed: int = 0) -> list[dict]:
@@ -501,8 +516,10 @@ def paired_differences(records: list[dict], policies: list[str], samples: int = 
             row = {"a": a, "b": b, "starts": len(both)}
             for key, factor in PAIRED_METRICS:
                 diff = [factor * (float(ra[key]) - float(rb[key])) for ra, rb in both
-                        if ra[key] is not None and rb[key] is not None
+                        if ra.get(key) is not None and rb.get(key) is not None
                         and np.isfinite(float(ra[key])) and np.isfinite(float(rb[key]))]
+                if not diff and key in OBSTACLE_KEYS:
+                    continue
                 m, lo, hi = bootstrap_ci(diff, samples, seed)
                 row[key] = {"mean": m, "low": lo, "high": hi, "n": len(diff)}
             out.append(row)
@@ -536,17 +553,23 @@ def markdown_report(summary: dict, config: EvalConfig, command: str | None, timi
     if constant:
         lines += [f"`constant` flies the mean motion {constant['motion_text']} every step, blind "
                   f"(from {constant['source']}).", ""]
-    header = "| policy | episodes | " + " | ".join(f"{name} ({unit})" for _, name, _, unit in METRICS) + " |"
-    lines += [header, "|" + "---|" * (2 + len(METRICS))]
+    shown = METRICS + tuple(m for m in OBSTACLE_METRICS if any(m[0] in st for st in summary["policies"].values()))
+    header = "| policy | episodes | " + " | ".join(f"{name} ({unit})" for _, name, _, unit in shown) + " |"
+    lines += [header, "|" + "---|" * (2 + len(shown))]
     for p, stats in summary["policies"].items():
-        cells = [_cell(stats[key], 2 if key in ("dv", "dw", "episode_s") else 1) for key, *_ in METRICS]
+        cells = [_cell(stats[key], 2 if key in ("dv", "dw", "episode_s") else 1) if key in stats else "–"
+                 for key, *_ in shown]
         lines.append(f"| {p} | {stats['episodes']} | " + " | ".join(cells) + " |")
     for name, row in PAPER_TABLE_2.items():
-        lines.append(f"| {name} | 184 | {row['collision']} | {row['dv']} | {row['dw']} | – | – | – |")
+        lines.append(f"| {name} | 184 | {row['collision']} | {row['dv']} | {row['dw']} | "
+                     + " | ".join("–" for _ in shown[3:]) + " |")
     if summary.get("pairs"):
-        lines += ["", "Paired differences a − b over the same starts (collision, Δv, Δω in percentage points, "
+        extra = [(key, name) for key, name, *_ in OBSTACLE_METRICS if any(key in d for d in summary["pairs"])]
+        lines += ["", "Paired differences a − b over the same starts (collision, Δv, Δω"
+                  + "".join(f", {name}" for _, name in extra) + " in percentage points, "
                   "flight time in s), mean [95 % paired bootstrap interval]; ✱ where the interval excludes 0:", "",
-                  "| a − b | starts | collision | Δv | Δω | flight time |", "|---|---|---|---|---|---|"]
+                  "| a − b | starts | collision | Δv | Δω | flight time |" + "".join(f" {name} |" for _, name in extra),
+                  "|---|---|---|---|---|---|" + "---|" * len(extra)]
 
         def marked(stat, digits):
             sig = np.isfinite(stat["low"]) and (stat["low"] > 1e-9 or stat["high"] < -1e-9)  # not float dust
@@ -554,7 +577,8 @@ def markdown_report(summary: dict, config: EvalConfig, command: str | None, timi
 
         for d in summary["pairs"]:
             lines.append(f"| {d['a']} − {d['b']} | {d['starts']} | {marked(d['collided'], 1)} | "
-                         f"{marked(d['dv'], 2)} | {marked(d['dw'], 2)} | {marked(d['flight_time_s'], 2)} |")
+                         f"{marked(d['dv'], 2)} | {marked(d['dw'], 2)} | {marked(d['flight_time_s'], 2)} |"
+                         + "".join(f" {marked(d[key], 1)} |" if key in d else " – |" for key, _ in extra))
     kinds = list(dict.fromkeys(k for per in summary["by_kind"].values() for k in per))
     if kinds:
         lines += ["", "Collision rate (%) by scene type:", "",
@@ -565,7 +589,8 @@ def markdown_report(summary: dict, config: EvalConfig, command: str | None, timi
               "touches the scene; Δv = max_t ‖v_{t+1} − v_t‖ / mean_t ‖v_t‖ and Δω = max_t ‖ω_{t+1} − ω_t‖ / "
               "max(mean_t ‖ω_t‖, 1°/s) over the local 15-fps motions of the flown path (the paper's Table 2 "
               "reports the maximum relative change without a formula); flight time = seconds before the first "
-              "contact.", "",
+              "contact; passed (start sets with a block) = no contact and the last position beyond the block's "
+              "far face, along the start's heading.", "",
               f"Wall time {timing['wall_s']:.1f} s for {timing['episodes']} episodes on "
               + (f"{timing['executor']['workers']} Dask worker(s) ({timing['executor']['scheduler']}), "
                  if "executor" in timing else f"{config.jobs} worker(s), ") +

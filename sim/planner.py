@@ -11,8 +11,8 @@ never show a drone reacting to a tree or a building, so no model can learn to. H
    ``look_ahead_s`` seconds of travel (``SweptSphereCollider.segment_hits``, the same exact
    test that decides a collision in the environment);
 3. when that capsule is blocked, picks the cheapest free manoeuvre — a turn left or
-   right, a climb, or both, else slowing down (a shorter look-ahead) — and holds it while
-   the way stays blocked;
+   right, a climb, or both, else slowing down (a shorter look-ahead), preferring one that
+   is also free ``look_far_s`` ahead — and holds it while the way stays blocked;
 4. once the intended direction is free again, lets the manoeuvre decay (time constant
    ``resume_s``): the flight resumes its intention;
 5. moves the drone with bounded turn, climb and speed rates (no jumps: the pipeline's
@@ -38,6 +38,10 @@ class PlannerConfig:
     look_ahead_s: float = 2.0
     """Seconds of travel the look-ahead capsule covers (at 8 m/s: 16 m)."""
     look_ahead_min_m: float = 10.0
+    look_far_s: float = 5.0
+    """When the way is blocked, a manoeuvre whose capsule is also free this many seconds
+    ahead is preferred: the end a wall is open at, not the first gap a short look finds
+    (which can lead along the wall to its far end)."""
     clearance_m: float = 2.0
     """Radius of the look-ahead capsule: the clearance the planner keeps (the flight's own
     validity check sweeps a 1-m sphere, ``SynthConfig.clearance_m``)."""
@@ -115,9 +119,10 @@ class ReactivePlanner:
         # cheapest first: a climb costs a little more than a turn of the same angle
         self._options = sorted(options, key=lambda o: abs(o[0]) + 1.3 * o[1])
 
-    def _free(self, p: np.ndarray, heading: float, climb: float, speed: float, radius: float) -> bool:
+    def _free(self, p: np.ndarray, heading: float, climb: float, speed: float, radius: float,
+              seconds: float | None = None) -> bool:
         c = self.config
-        length = max(c.look_ahead_min_m, c.look_ahead_s * speed)
+        length = max(c.look_ahead_min_m, (c.look_ahead_s if seconds is None else seconds) * speed)
         return not self.collider.segment_hits(p, p + length * direction(heading, climb), radius)
 
     def fly(self, start: np.ndarray, heading: float, speed: float, intent_fn, steps: int) -> Plan:
@@ -140,9 +145,9 @@ class ReactivePlanner:
             if self.collider.sphere_hits(p, radius):  # already closer than the clearance: keep what is left
                 radius = max(0.2, 0.8 * self.collider.distance(p))
 
-            def free(o):
+            def free(o, seconds=None):
                 return self._free(p, want.heading + o[0], float(np.clip(want.climb + o[1], -max_climb, max_climb)),
-                                  want.speed * o[2], radius)
+                                  want.speed * o[2], radius, seconds)
 
             relaxed = (offset[0] * decay, offset[1] * decay, 1.0 - (1.0 - offset[2]) * decay)
             if abs(relaxed[0]) < 0.01 and abs(relaxed[1]) < 0.01 and relaxed[2] > 0.99:
@@ -158,9 +163,12 @@ class ReactivePlanner:
                 ordered = sorted(self._options, key=lambda o: abs(o[0]) + 1.3 * o[1]
                                  + (0.5 if side and o[0] * side < 0 else 0.0))
                 for k in (1.0, c.slow_factor):
-                    for dh, dc in ordered:
-                        if free((dh, dc, k)):
-                            new = (dh, dc, k)
+                    for far in (True, False):
+                        for dh, dc in ordered:
+                            if free((dh, dc, k)) and (not far or free((dh, dc, k), c.look_far_s)):
+                                new = (dh, dc, k)
+                                break
+                        if new is not None:
                             break
                     if new is not None:
                         break

@@ -9,6 +9,18 @@
   line of flight, from below the ground up to where the training set's mean motion
   (which climbs ≈ 25° above a camera pitched 25° down) would pass it. A policy that flies
   blind (``straight``, ``constant``) hits it; one that looks can turn or climb away.
+- ``wall-ahead``: the same starts with a wall instead: 50–70 m across, too tall to climb
+  over (60° above the start's level), ending 2–8 m past the line of flight on one side,
+  left or right at random (``WALL_AHEAD``). The way past is around that end, so which way
+  to turn must be seen: a steady blind turn or climb (``constant``'s mean yaw, ``orbit``,
+  the blind twin of a learned policy's mean motion) gets past on at most the half of the
+  starts whose open end lies on its side, and only where it turns enough there.
+
+For both obstacle sets an episode also says whether it ``passed`` the block: no contact,
+and the last position beyond the block's far face (along the start's heading). Circling
+in the open never collides, but it never passes either. On ``wall-ahead`` it also says
+whether it ended up on the wall's open side (``turned_to_open_side``): a blind policy
+is right on about half the starts, whatever it flies.
 
 The obstacle is real geometry for that episode only: the renderer and the collider get
 it as extra triangles beside the scene's own (``CombinedRenderer``, ``CombinedCollider``),
@@ -25,7 +37,7 @@ from sim.env import StartConfig, World, sample_start, start_rng
 from sim.render import CombinedRenderer
 from sim.scenes import BOX, BUILDING, ROCK, SCENE_TYPE_IDS, STYLES, Scene, SceneId, _instances, _yaw_scale
 
-START_SETS = ("training", "obstacle-ahead")
+START_SETS = ("training", "obstacle-ahead", "wall-ahead")
 
 
 @dataclass(frozen=True)
@@ -44,6 +56,14 @@ class ObstacleConfig:
     below_m: float = 6.0
     """How far the block reaches below the ground under the start's line (it stands on the
     terrain, never floats)."""
+    near_edge_m: tuple | None = None
+    """None: the block straddles the line of flight (centred on it). Else the block ends
+    this far past the line on one side, drawn at random (``open_side`` in its
+    description), and reaches the rest of ``width_m`` across the other."""
+
+
+WALL_AHEAD = ObstacleConfig(width_m=(50.0, 70.0), climb_deg=60.0, top_margin_m=6.0, near_edge_m=(2.0, 8.0))
+"""``wall-ahead``'s block: a wall that a steady blind turn or climb cannot count on passing."""
 
 
 def obstacle_rng(scene_id: SceneId, start: int, fpv: bool) -> np.random.Generator:
@@ -65,7 +85,13 @@ def obstacle_triangles(center: np.ndarray, forward: np.ndarray, ground, rng: np.
     heading = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     base = np.asarray(center, float) + heading * (d + thick / 2)
     top = float(center[2]) + np.tan(np.radians(config.climb_deg)) * (d + thick) + config.top_margin_m
-    side = np.array([-heading[1], heading[0], 0.0])
+    side = np.array([-heading[1], heading[0], 0.0])  # to the left of the line of flight
+    extra = {}
+    if config.near_edge_m is not None:  # drawn after the centred block's draws: those stay as they were
+        sign = 1.0 if rng.uniform() < 0.5 else -1.0
+        near = float(rng.uniform(*config.near_edge_m))
+        base = base + side * sign * (near - width / 2)
+        extra = {"open_side": "left" if sign > 0 else "right", "near_edge_m": near}
     corners = np.array([base + a * heading * thick / 2 + b * side * width / 2 for a in (-1, 1) for b in (-1, 0, 1)])
     below = ground(corners[:, :2])
     below = below[np.isfinite(below)]
@@ -74,7 +100,30 @@ def obstacle_triangles(center: np.ndarray, forward: np.ndarray, ground, rng: np.
     A = _yaw_scale(np.array([yaw]), np.array([[thick, width, top - bottom]]))
     tris = _instances(BOX, A, np.array([[base[0], base[1], bottom]]))
     return tris, {"distance_m": d, "width_m": width, "thickness_m": thick, "top_m": top, "bottom_m": bottom,
-                  "center": [float(base[0]), float(base[1])], "yaw_rad": yaw}
+                  "center": [float(base[0]), float(base[1])], "yaw_rad": yaw,
+                  "start_xy": [float(center[0]), float(center[1])], **extra}
+
+
+def passed_block(centers: np.ndarray, collided: bool, block: dict) -> bool:
+    """Did an episode get past the block: no contact, and its last position beyond the
+    block's far face, measured along the start's heading from the start."""
+    if collided:
+        return False
+    heading = np.array([np.cos(block["yaw_rad"]), np.sin(block["yaw_rad"])])
+    along = float((np.asarray(centers, float)[-1, :2] - np.asarray(block["start_xy"])) @ heading)
+    return along > block["distance_m"] + block["thickness_m"]
+
+
+def turned_to_open_side(centers: np.ndarray, block: dict, least_m: float = 1.0) -> bool | None:
+    """For a block with one open end (``wall-ahead``): is the last position (the contact
+    point's step, if it hit) at least ``least_m`` to the open side of the start's line of
+    flight? A blind policy that always turns one way is right on about half the starts;
+    one that sees the wall's end, on all. None for a block without an open end."""
+    if "open_side" not in block:
+        return None
+    left = np.array([-np.sin(block["yaw_rad"]), np.cos(block["yaw_rad"])])
+    lateral = float((np.asarray(centers, float)[-1, :2] - np.asarray(block["start_xy"])) @ left)
+    return lateral >= least_m if block["open_side"] == "left" else lateral <= -least_m
 
 
 def with_obstacle(world: World, tris: np.ndarray, color) -> World:
@@ -125,5 +174,6 @@ def episode_start(world: World, scene_id: SceneId, start: int, fpv: bool, start_
     center, quat, _ = sample_start(world, start_rng(scene_id, start, fpv), start_config)
     if start_set == "training":
         return world, (center, quat), {}
-    placed, info = place_obstacle(world, center, quat, obstacle_rng(scene_id, start, fpv), obstacle)
+    block = WALL_AHEAD if start_set == "wall-ahead" else obstacle
+    placed, info = place_obstacle(world, center, quat, obstacle_rng(scene_id, start, fpv), block)
     return placed, (center, quat), {"obstacle": info}

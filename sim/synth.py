@@ -60,7 +60,7 @@ from sim.paths import look_rotation
 from sim.planner import Intent, PlannerConfig, ReactivePlanner
 from sim.render import RENDER_VERSION, ShadingConfig, make_camera, parse_resolution
 from sim.scenes import SCENE_TYPES, SceneConfig, SceneId, scene_ids
-from sim.starts import ObstacleConfig, place_obstacle
+from sim.starts import WALL_AHEAD, ObstacleConfig, place_obstacle, turned_to_open_side
 
 FLIGHT_TYPES = ("flyover", "orbit", "reveal", "pan", "follow_terrain", "street", "fpv_dive")
 SYNTH_VERSION = "2"
@@ -104,6 +104,13 @@ class SynthConfig:
     ahead is in the training data and not left to chance. A flight drawn without one is
     the same flight (same folder) as at a share of 0."""
     obstacle: ObstacleConfig = field(default_factory=ObstacleConfig)
+    wall_share: float = 0.0
+    """Of the flights with something ahead, the share whose block is ``wall``, drawn from
+    the flight's own seed: a wall open at one end only, so which way to turn is in the
+    training data (the planner sees the open end; a centred block can be passed either way).
+    At 0 every blocked flight is the same flight as before this option existed."""
+    wall: ObstacleConfig = field(default_factory=lambda: WALL_AHEAD)
+    """The wall: ``wall-ahead``'s (``sim.starts.WALL_AHEAD``), placed in training scenes."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     shading: ShadingConfig = field(default_factory=ShadingConfig)
@@ -371,17 +378,19 @@ def flight_is_valid(world: World, flight: Flight, config: SynthConfig) -> str | 
 
 
 def draw_flight(world: World, rng: np.random.Generator, config: SynthConfig, preferred: str,
-                obstacle_rng: np.random.Generator | None = None) -> Flight:
+                obstacle_rng: np.random.Generator | None = None, obstacle: ObstacleConfig | None = None) -> Flight:
     """A valid flight, preferably of type ``preferred`` (others when it cannot fit here);
-    with ``obstacle_rng``, each try places a new block ahead of its start
-    (``sim.starts.place_obstacle``) and the flight must get past it."""
+    with ``obstacle_rng``, each try places a new block (``obstacle``, default
+    ``config.obstacle``) ahead of its start (``sim.starts.place_obstacle``) and the flight
+    must get past it."""
+    obstacle = obstacle or config.obstacle
     order = [preferred] + [k for k in config.types if k != preferred]
     for kind in order:
         for _ in range(config.tries):
             flown, placed, pose = world, None, None
             if obstacle_rng is not None:
                 center, quat, _ = sample_start(world, rng, config.start)
-                flown, placed = place_obstacle(world, center, quat, obstacle_rng, config.obstacle)
+                flown, placed = place_obstacle(world, center, quat, obstacle_rng, obstacle)
                 pose = (center, quat)
             flight = plan_flight(kind, flown, rng, config.seconds, config.start, config.planner, start_pose=pose)
             if flight_is_valid(flown, flight, config) is None:
@@ -471,14 +480,17 @@ def scene_flights(world: World, scene: SceneId, indices: list[int], config: Synt
         preferred = config.types[int(rng.choice(len(config.types), p=weights / weights.sum()))]
         blocked = np.random.default_rng([config.seed, scene.seed, index, 0x0B57AC1E])
         ahead = config.obstacle_share > 0 and float(blocked.uniform()) < config.obstacle_share
-        flight = draw_flight(world, rng, config, preferred, blocked if ahead else None)
+        walled = ahead and config.wall_share > 0 and (
+            float(np.random.default_rng([config.seed, scene.seed, index, 0x3A11]).uniform()) < config.wall_share)
+        obstacle = config.wall if walled else config.obstacle
+        flight = draw_flight(world, rng, config, preferred, blocked if ahead else None, obstacle)
         spec = {"synth": SYNTH_VERSION, "render": RENDER_VERSION, "scene": str(scene), "index": index,
                 "seed": config.seed, "seconds": config.seconds, "resolution": config.resolution,
                 "jpeg_quality": config.jpeg_quality, "clearance_m": config.clearance_m, "type": flight.kind,
                 **({"depth": DEPTH_SIZE} if config.depth else {}),
                 "scene_config": asdict(config.scene), "shading": asdict(config.shading),
                 "start": asdict(config.start), "planner": asdict(config.planner),
-                **({"obstacle": asdict(config.obstacle)} if ahead else {})}
+                **({"obstacle": asdict(obstacle)} if ahead else {})}
         yield index, flight, json_safe(spec)
 
 
@@ -496,7 +508,8 @@ def flight_summary(world: World, flight: Flight, row: dict) -> dict:
             "metres_per_unit": float(steps.mean()), "metres_per_unit_target": target,
             "unit_ratio": float(steps.mean() / target), "mean_speed_mps": float(steps.mean() * FPS),
             "start_height_m": flight.params.get("start_height"), "start_pitch_deg": flight.params.get("start_pitch_deg"),
-            "obstacle_ahead": flight.obstacle}
+            "obstacle_ahead": flight.obstacle,
+            "open_side_turn": turned_to_open_side(flight.centers, flight.obstacle) if flight.obstacle else None}
 
 
 def synth_scene(scene: SceneId, indices: list[int], config: SynthConfig, workdir: str) -> list[tuple[dict, dict]]:
@@ -523,8 +536,12 @@ def synth_report(flights: list[dict]) -> dict:
             return {}
         ratio = np.array([f["unit_ratio"] for f in fs])
         blocked = [f for f in fs if f.get("obstacle_ahead")]
+        walls = [f for f in blocked if "open_side" in f["obstacle_ahead"]]
         return {"flights": len(fs), "avoidance_share": float(np.mean([f["avoided"] for f in fs])),
                 "obstacle_ahead_share": len(blocked) / len(fs),
+                "wall_ahead_share": len(walls) / len(fs),
+                "open_side_turn_share_of_walls": (float(np.mean([bool(f["open_side_turn"]) for f in walls]))
+                                                  if walls else None),
                 "avoidance_share_with_obstacle_ahead": (float(np.mean([f["avoided"] for f in blocked]))
                                                        if blocked else None),
                 "min_clearance_m": float(min(f["min_clearance_m"] for f in fs)),

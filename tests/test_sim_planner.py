@@ -149,3 +149,32 @@ def test_flights_with_a_block_ahead_see_it_fly_past_it_and_the_others_stay_the_s
     assert 2 <= blocked <= 6
     # every flight that got as far as the block made a manoeuvre for it (turned, climbed or slowed)
     assert sum(reached) >= 2 and all(a for a, r in zip(avoided, reached) if r), (avoided, reached)
+
+
+def test_a_training_flight_with_a_wall_ahead_turns_to_its_open_end():
+    """``SynthConfig.wall_share``: some blocked flights get ``wall-ahead``'s wall, open at one
+    end only, so the data shows which way to turn; the other blocked flights keep their
+    centred block and the flights without a block are the same flights as at share 0."""
+    from sim.synth import scene_flights
+
+    scene = SceneId("plain", 4)
+    world = load_world(scene, SMALL)
+    blocked = SynthConfig(seconds=7.0, scene=SMALL, tries=60, types=("flyover", "street"), obstacle_share=0.7)
+    walled = SynthConfig(**{**blocked.__dict__, "wall_share": 0.6})
+    before = {i: spec for i, _, spec in scene_flights(world, scene, list(range(8)), blocked)}
+    walls, around = 0, []
+    for i, flight, spec in scene_flights(world, scene, list(range(8)), walled):
+        if flight.obstacle is None or "open_side" not in flight.obstacle:
+            assert spec == before[i]  # no block, or the centred one: the same flight
+            continue
+        walls += 1
+        assert spec["obstacle"]["near_edge_m"] == [2.0, 8.0] and spec != before[i]
+        s = flight_summary(flight.world, flight, {"clip_id": f"{scene}/{i}", "trajectory_id": "x"})
+        assert s["min_clearance_m"] >= walled.clearance_m - 1e-3
+        travelled = float(np.linalg.norm(np.diff(flight.centers, axis=0), axis=1).sum())
+        if travelled > flight.obstacle["distance_m"] + 10.0:  # got as far as the wall
+            assert s["avoided"], (i, flight.obstacle)
+            around.append(s["open_side_turn"])
+    # most went round the open end; a low street flight that meets the wall close can pick the
+    # long way (the planner's 5-s look is shorter than the wall: docs/SIMULATOR.md)
+    assert walls >= 2 and len(around) >= 2 and sum(around) >= 2 / 3 * len(around), around

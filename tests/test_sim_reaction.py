@@ -89,7 +89,7 @@ def test_the_gap_is_read_one_second_before_the_blocked_episode_ends():
 
 def test_reports_that_are_not_twins_are_refused_with_the_reason():
     blocked, clear = fake("obstacle-ahead"), fake("training")
-    with pytest.raises(ValueError, match="expected an obstacle-ahead report and a training report"):
+    with pytest.raises(ValueError, match="expected an obstacle-ahead or wall-ahead report and a training report"):
         reaction_report(clear, blocked)
     other = copy.deepcopy(clear)
     other["config"]["seconds"] = 5.0

@@ -163,6 +163,25 @@ def test_init_from_another_architecture_or_kind_names_the_checkpoint(dataset, tm
         Trainer(dataset, tmp_path / "rt1", rt1, log=lambda *a: None).run()
 
 
+def test_init_normalizer_fine_tunes_on_another_dataset_in_the_checkpoints_units(dataset, tmp_path):
+    first = tmp_path / "first"
+    Trainer(dataset, first, load_config(None, settings(max_steps=1)), log=lambda *a: None).run()
+    other = make_tiny_manifest(tmp_path / "other", videos=2, per_video=2, frames=(70, 52, 44, 48))
+    assert Manifest(other).stats["motion_mean"] != Manifest(dataset).stats["motion_mean"]
+    plain = load_config(None, settings(max_steps=1, init_from=str(first)))
+    with pytest.raises(ValueError, match=r"init_from: .* was trained with normalisation .*init_normalizer = true"):
+        Trainer(other, tmp_path / "plain", plain, log=lambda *a: None).run()
+    kept = load_config(None, settings(max_steps=1, init_from=str(first), init_normalizer="true"))
+    logs = []
+    Trainer(other, tmp_path / "kept", kept, log=logs.append).run()
+    assert read_checkpoint(tmp_path / "kept" / "checkpoint").meta["normalizer"] == \
+        read_checkpoint(first / "checkpoint").meta["normalizer"]
+    assert any("init_normalizer" in line for line in logs)
+    alone = load_config(None, settings(max_steps=1, init_normalizer="true"))
+    with pytest.raises(ValueError, match="init_normalizer = true needs init_from"):
+        Trainer(other, tmp_path / "alone", alone, log=lambda *a: None).run()
+
+
 def test_metric_depth_says_how_near_and_the_default_only_the_shape():
     torch.manual_seed(0)
     depth = torch.rand(2, 5, 9) * 0.1 + 0.02  # inverse depth, 1/m: things 8-50 m away

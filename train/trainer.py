@@ -105,7 +105,11 @@ class TrainConfig:
     """Start from this checkpoint's weights (a run's ``checkpoint`` folder, or the run
     folder) with a fresh optimizer and schedule: fine-tuning, e.g. with another
     ``data.surprise_weight``. Its model kind and architecture must be this run's and its
-    normalisation this dataset's. Empty: a fresh initialisation."""
+    normalisation this dataset's (or see ``init_normalizer``). Empty: a fresh initialisation."""
+    init_normalizer: bool = False
+    """With ``init_from``: train in that checkpoint's normalisation instead of this
+    dataset's ``stats.json`` (fine-tuning on another dataset: its weights were learned in
+    those units). False: the two must be equal."""
     device: str = "auto"
     """``auto`` (CUDA when there is one), ``cpu`` or ``cuda``."""
     progress: bool = True
@@ -352,6 +356,11 @@ class Trainer:
                              "release manifest: fetch the videos with `pipeline run --source "
                              "W/release-sources.txt` through normalize first, docs/TRAINING.md)")
         self.normalizer = Normalizer.from_stats(manifest.stats, cfg.data.position_scale)
+        if cfg.init_normalizer:
+            if not cfg.init_from:
+                raise ValueError("init_normalizer = true needs init_from (the checkpoint whose normalisation to keep)")
+            self.normalizer = Normalizer(**read_checkpoint(cfg.init_from).meta["normalizer"])
+            self.log(f"init_normalizer: the normalisation of {cfg.init_from}, not {self.dataset}/stats.json's")
         self.dataset_version = manifest.version
         self.images = {"motions_per_image": manifest.motions_per_image, "image_size": list(manifest.image_size),
                        "jpeg_quality": manifest.jpeg_quality}
@@ -424,7 +433,8 @@ class Trainer:
             raise ValueError(f"init_from: {where} has another architecture ({'; '.join(diff)})")
         if ckpt.meta.get("normalizer") != self.normalizer.to_dict():
             raise ValueError(f"init_from: {where} was trained with normalisation {ckpt.meta.get('normalizer')}, "
-                             f"{self.dataset}/stats.json gives {self.normalizer.to_dict()}")
+                             f"{self.dataset}/stats.json gives {self.normalizer.to_dict()} (init_normalizer = true "
+                             "keeps the checkpoint's)")
         load_weights(model, ckpt.weights, ckpt.path / WEIGHTS)
         self.log(f"init_from: weights of {ckpt.path} (step {ckpt.meta.get('step')}); fresh optimizer and schedule")
 
