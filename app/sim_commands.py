@@ -147,6 +147,9 @@ def add_parsers(sub) -> None:
                    help="also fly each candidate's own mean motion from the clear starts blind (constant:, "
                         "OUT/blind/), on the same starts; only a candidate whose score is below its twin's is "
                         "then eligible (a checkpoint its own mean motion beats shows no use of its eyes)")
+    c.add_argument("--walls", action="store_true",
+                   help="also fly the wall-ahead start set (OUT/wall-ahead/, with orbit; with --blind-twins the twins "
+                        "too): only a candidate that passes more walls than each of those blind rows is then eligible")
     c.add_argument("--dataset", help="also score each candidate's validation L1 on this final manifest (the one "
                    "it was trained on) against linear extrapolation's (pipeline reference-l1 --checkpoint, "
                    "OUT/reference_l1/LABEL.json); only a candidate measurably below linear is then eligible")
@@ -455,7 +458,7 @@ def cmd_select_checkpoint(args) -> int:
     from sim.evaluate import EvalConfig
     from sim.scenes import SCENE_TYPES
     from sim.selection import (
-        FORWARD_SHARE, SELECTION_SCENE_OFFSET, blind_twin, drift, selection_lines, selection_report,
+        FORWARD_SHARE, SELECTION_SCENE_OFFSET, WALL_BLIND, blind_twin, drift, selection_lines, selection_report,
     )
 
     offset = SELECTION_SCENE_OFFSET if args.scene_offset is None else args.scene_offset
@@ -487,19 +490,22 @@ def cmd_select_checkpoint(args) -> int:
         for name, report in l1.items():
             atomic_write_bytes(out / "reference_l1" / f"{name}.json", json.dumps(report, indent=1).encode())
 
+    start_sets = ("obstacle-ahead", "training") + (("wall-ahead",) if args.walls else ())
+
     def fly(folder: Path, policies: list[str], what: str) -> dict:
         flown = {}
-        for start_set in ("obstacle-ahead", "training"):
+        for start_set in start_sets:
+            flying = policies + (list(WALL_BLIND) if start_set == "wall-ahead" and what == "candidates" else [])
             config = EvalConfig(scenes=args.scenes, starts=args.starts, seconds=args.seconds, kinds=kinds,
                                 fpv=args.fpv, resolution=args.resolution, jobs=args.jobs, batch=args.batch,
                                 plots=False, scene=_scene_config(args.scene_size), start_set=start_set,
                                 constant=False, scene_offset=offset)
-            flown[start_set] = evaluate_into(folder / start_set, policies, config, progress=not args.no_progress)
+            flown[start_set] = evaluate_into(folder / start_set, flying, config, progress=not args.no_progress)
             print(f"{start_set}: {len(policies)} {what} × {args.scenes * args.starts} starts flown")
         return flown
 
     reports = fly(out, specs, "candidates")
-    blind = None
+    blind = blind_walls = None
     if args.blind_twins:
         motions = {name: drift([e for e in reports["training"]["episodes"] if e["policy"] == name],
                                METRES_PER_UNIT[bool(args.fpv)])["clear_mean_motion"] for name, _, _ in candidates}
@@ -507,11 +513,12 @@ def cmd_select_checkpoint(args) -> int:
                  for name, motion in motions.items() if motion is not None]
         flown = fly(out / "blind", twins, "blind twins") if twins else None
         blind = (flown["obstacle-ahead"], flown["training"]) if flown else None
+        blind_walls = flown.get("wall-ahead") if flown else None
     means = [json.loads((Path(folder) / "checkpoint.json").read_text())["normalizer"]["motion_mean"]
              for _, _, folder in candidates]
     report = selection_report(reports["obstacle-ahead"], reports["training"], [name for name, _, _ in candidates],
                               forward_floor=FORWARD_SHARE * min(m[2] for m in means), reference_motion=means[0],
-                              l1=l1, blind=blind)
+                              l1=l1, blind=blind, walls=reports.get("wall-ahead"), blind_walls=blind_walls)
     report["checkpoints"] = {name: folder for name, _, folder in candidates}
     atomic_write_bytes(out / "selection.json", json.dumps(report, indent=1).encode())
     print("\n".join(selection_lines(report)))
@@ -519,7 +526,8 @@ def cmd_select_checkpoint(args) -> int:
         print(f"chosen: none (no candidate flies forward ≥ {report['forward_floor']:.2f} within "
               f"{report['max_angle_deg']:g}° of the training mean motion"
               + (" with its validation L1 below linear's" if l1 is not None else "")
-              + (", beating its blind twin" if args.blind_twins else "") + f"); {out / 'selection.json'}")
+              + (", beating its blind twin" if args.blind_twins else "")
+              + (", passing more walls than the blind rows" if args.walls else "") + f"); {out / 'selection.json'}")
         return 1
     print(f"chosen: {report['chosen']} ({report['checkpoints'][report['chosen']]}); {out / 'selection.json'}")
     return 0

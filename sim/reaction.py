@@ -37,7 +37,7 @@ def check_twins(blocked: dict, clear: dict) -> None:
     ``clear`` on training, every other setting the same), naming what differs."""
     sets = (blocked["config"].get("start_set"), clear["config"].get("start_set"))
     if sets[0] not in ("obstacle-ahead", "wall-ahead") or sets[1] != "training":
-        raise ValueError(f"expected an obstacle-ahead or wall-ahead report and a training report, got {sets}")
+        raise ValueError(f"expected an obstacle-ahead or wall-ahead report and a training report, got start sets {sets}")
     differ = [k for k in SAME_RUN if blocked["config"].get(k) != clear["config"].get(k)]
     if differ:
         raise ValueError(f"the two evaluations differ in {differ}: their starts are not twins")

@@ -22,6 +22,12 @@ not eligible (``FORWARD_SHARE``, ``MAX_ANGLE_DEG``). And ``pipeline reaction``'s
 measures of the same twin evaluations (the path gap with and without the block, the share that reacted) say
 whether a low blocked rate comes from seeing the block or from flying over everything: a
 collision rate alone rewards a checkpoint that climbs away blind.
+
+With ``walls`` the candidates also fly ``wall-ahead`` (a wall too tall to climb, open at
+one end, left or right at random) beside ``WALL_BLIND``, and, with blind twins, their
+twins too: a candidate is then eligible only if it passes more walls than each of them.
+On ``obstacle-ahead`` a steady blind turn passes half the blocks; past a wall no blind
+policy gets on more than about a third of the starts (docs/SIMULATOR.md).
 """
 from __future__ import annotations
 
@@ -40,6 +46,9 @@ MAX_ANGLE_DEG = 30.0
 """Nor may its mean local velocity point further than this from the training set's mean
 one: a checkpoint drifting 45° sideways passes the block ahead, and so does its mean
 motion flown blind, better (docs/TRAINING-RUN.md)."""
+WALL_BLIND = ("orbit",)
+"""Blind policies a wall-ahead selection flies beside the candidates (the best blind
+passer of docs/SIMULATOR.md's sweep after the twins' own yaw)."""
 SECOND = 15
 """Steps in one second at 15 fps (the drift's speed windows)."""
 
@@ -53,7 +62,8 @@ def blind_twin(label: str) -> str:
 
 
 def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_floor: float | None = None,
-                     reference_motion=None, l1: dict | None = None, blind: tuple[dict, dict] | None = None) -> dict:
+                     reference_motion=None, l1: dict | None = None, blind: tuple[dict, dict] | None = None,
+                     walls: dict | None = None, blind_walls: dict | None = None) -> dict:
     """Rank ``candidates`` (policy labels of both reports, in step order) by the mean of their
     collision rates on ``blocked`` (obstacle-ahead) and ``clear`` (training) starts.
     ``forward_floor``: a candidate whose mean forward motion from the clear starts (local
@@ -66,8 +76,18 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
     reports of each candidate's blind twin (``blind_twin``: its mean motion from the clear
     starts, flown as ``constant:``, on the same starts); then a candidate is eligible only
     if its score is below its twin's: what the checkpoint does, flying blind, must not do
-    better than the checkpoint."""
+    better than the checkpoint. ``walls``: the candidates' ``wall-ahead`` report, with the
+    ``WALL_BLIND`` rows (and ``blind_walls``, their twins' on the same starts); then a
+    candidate is eligible only if it passes more walls than every one of those."""
     check_twins(blocked, clear)
+    for report in (walls, blind_walls):
+        if report is None:
+            continue
+        if report["config"].get("start_set") != "wall-ahead":
+            raise ValueError(f"expected a wall-ahead report, got start set {report['config'].get('start_set')!r}")
+        differ = [k for k in SAME_RUN if report["config"].get(k) != blocked["config"].get(k)]
+        if differ:
+            raise ValueError(f"the wall-ahead evaluation differs from the candidates' in {differ}: not the same starts")
     if blind is not None:
         for ours, theirs in zip((blocked, clear), blind):
             differ = [k for k in (*SAME_RUN, "start_set") if ours["config"].get(k) != theirs["config"].get(k)]
@@ -102,6 +122,16 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
             else:  # a candidate without a mean motion (no orientations in its paths) has no twin
                 row["blind_twin"] = None
             row["eligible"] = row["eligible"] and row["blind_twin"] is not None and row["score"] < row["blind_twin"]["score"]
+        if walls is not None:
+            ours = wall_rates(walls, row["candidate"])
+            if ours is None:
+                raise ValueError(f"candidate {row['candidate']!r} was not flown in the wall-ahead evaluation")
+            bars = {name: wall_rates(walls, name) for name in WALL_BLIND}
+            if blind_walls is not None and row.get("blind_twin"):
+                bars[row["blind_twin"]["label"]] = wall_rates(blind_walls, row["blind_twin"]["label"])
+            bars = {name: rates["passed"]["mean"] for name, rates in bars.items() if rates is not None}
+            row["walls"] = {**ours, "blind_passed": bars}
+            row["eligible"] = row["eligible"] and bool(bars) and ours["passed"]["mean"] > max(bars.values())
     ranked = sorted(rows, key=lambda r: (not r["eligible"], r["score"], r["collision_obstacle_ahead"]["mean"],
                                          -r["order"]))
     for rank, row in enumerate(ranked, 1):
@@ -112,6 +142,7 @@ def selection_report(blocked: dict, clear: dict, candidates: list[str], forward_
             "score": "mean of the two collision rates, %", "forward_floor": forward_floor,
             "max_angle_deg": MAX_ANGLE_DEG if reference_motion is not None else None,
             "l1_below_linear": l1 is not None, "beats_blind_twin": blind is not None,
+            "passes_more_walls_than_blind": walls is not None,
             "scene_offset": config.get("scene_offset", 0), "scenes": config.get("scenes"),
             "starts": config.get("starts"), "seconds": config.get("seconds"),
             "candidates": rows}  # in the given order, each with its rank
@@ -127,6 +158,18 @@ def collision_rates(blocked: dict, clear: dict, label: str) -> tuple[dict, float
             raise ValueError(f"candidate {label!r} was not flown in the {name.replace('_', '-')} evaluation")
         rates[name] = dict(zip(("mean", "low", "high"), bootstrap_ci(hits)), episodes=len(hits))
     return rates, (rates["obstacle_ahead"]["mean"] + rates["training"]["mean"]) / 2
+
+
+def wall_rates(walls: dict, label: str) -> dict | None:
+    """``label``'s share of ``wall-ahead`` starts past the wall and of those it ended on the
+    wall's open side (%, with bootstrap intervals); None if it was not flown there."""
+    episodes = [e for e in walls["episodes"] if e["policy"] == label]
+    if not episodes:
+        return None
+    passed = [100.0 * bool(e["passed"]) for e in episodes]
+    side = [100.0 * bool(e.get("open_side_turn")) for e in episodes]
+    return {"passed": dict(zip(("mean", "low", "high"), bootstrap_ci(passed)), episodes=len(episodes)),
+            "open_side": dict(zip(("mean", "low", "high"), bootstrap_ci(side)))}
 
 
 def l1_against_linear(report: dict) -> dict:
@@ -177,11 +220,13 @@ def selection_lines(report: dict) -> list[str]:
              + (", validation L1 below linear extrapolation's (interval excluding 0)"
                 if report.get("l1_below_linear") else "")
              + (", a score below its blind twin's (its own mean motion, flown blind)"
-                if report.get("beats_blind_twin") else ""),
+                if report.get("beats_blind_twin") else "")
+             + (", more walls passed than every blind row" if report.get("passes_more_walls_than_blind") else ""),
              "| candidate | collision, training % | collision, obstacle-ahead % | score | rank | "
              "clear: climb, m | clear: speed last / first s | clear: mean v (x, y, z) | reacted to the block | "
-             "val L1 − linear | blind twin: training %, obstacle-ahead %, score |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "val L1 − linear | blind twin: training %, obstacle-ahead %, score | "
+             "walls: passed %, open side %; blind rows passed % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["candidates"]:
         mark = " ←" if r["candidate"] == report["chosen"] else ("" if r["eligible"] else " (not eligible)")
         lines.append(f"| {r['candidate']}{mark} | {cell(r['collision_training'])} | "
@@ -196,5 +241,8 @@ def selection_lines(report: dict) -> list[str]:
                      + ("–" if not r.get("blind_twin") else
                         f"{r['blind_twin']['collision_training']['mean']:.1f}, "
                         f"{r['blind_twin']['collision_obstacle_ahead']['mean']:.1f}, {r['blind_twin']['score']:.1f}")
+                     + " | " + ("–" if not r.get("walls") else
+                                f"{cell(r['walls']['passed'])}, {r['walls']['open_side']['mean']:.1f}; "
+                                + ", ".join(f"{k} {v:.1f}" for k, v in r["walls"]["blind_passed"].items()))
                      + " |")
     return lines

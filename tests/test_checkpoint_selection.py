@@ -101,7 +101,7 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
     out = tmp_path / "selection"
     code = main(["select-checkpoint", str(kept_run), "--out", str(out), "--scenes", "2", "--starts", "1",
                  "--seconds", "2", "--kinds", "plain,desert", "--scene-size", "240", "--jobs", "1",
-                 "--no-progress", "--dataset", str(kept_run.parent / "dataset"), "--blind-twins"])
+                 "--no-progress", "--dataset", str(kept_run.parent / "dataset"), "--blind-twins", "--walls"])
     report = json.loads((out / "selection.json").read_text())
     assert code == (0 if report["chosen"] else 1)  # a tiny 2-step model may not fly forward at all
     stats = json.loads((kept_run / "steps" / "step000001" / "checkpoint.json").read_text())["normalizer"]
@@ -130,9 +130,15 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
             assert len(hits) == 2 and twin[key]["mean"] == pytest.approx(100 * np.mean(hits))
         assert blind["training"]["policy_specs"][twin["label"]] == (
             "constant:" + ",".join(f"{x:.5f}" for x in row["clear_mean_motion"]))
+        walls = {w: json.loads((out / w / "wall-ahead" / "report.json").read_text()) for w in (".", "blind")}
+        assert {e["policy"] for e in walls["."]["episodes"]} == {"step000001", "step000002", "orbit"}
+        ours = [e["passed"] for e in walls["."]["episodes"] if e["policy"] == row["candidate"]]
+        assert row["walls"]["passed"]["mean"] == pytest.approx(100 * np.mean(ours))
+        assert set(row["walls"]["blind_passed"]) == {"orbit", twin["label"]}
         assert row["eligible"] == (row["clear_mean_motion"][2] >= report["forward_floor"]
                                    and row["angle_to_training_deg"] <= report["max_angle_deg"]
-                                   and row["l1"]["below_linear"] and row["score"] < twin["score"])
+                                   and row["l1"]["below_linear"] and row["score"] < twin["score"]
+                                   and row["walls"]["passed"]["mean"] > max(row["walls"]["blind_passed"].values()))
     eligible = [r for r in report["candidates"] if r["eligible"]]
     assert (report["chosen"] is None) == (not eligible)
     if eligible:
@@ -253,3 +259,37 @@ def test_with_blind_twins_a_candidate_its_own_mean_motion_beats_is_not_eligible(
     twins[0]["config"] = {**twins[0]["config"], "starts": 3}
     with pytest.raises(ValueError, match=r"blind twins' obstacle-ahead evaluation differs .*\['starts'\]"):
         selection_report(blocked, clear, ["a", "b"], blind=twins)
+
+
+def renamed(report: dict, **names) -> dict:
+    for e in report["episodes"]:
+        e["policy"] = names.get(e["policy"], e["policy"])
+    return report
+
+
+def test_with_walls_a_candidate_must_pass_more_walls_than_every_blind_row():
+    blocked = fake_report("obstacle-ahead", {"a": [False] * 4, "b": [False] * 4})
+    clear = fake_report("training", {"a": [False] * 4, "b": [False] * 4})
+    walls = renamed(fake_report("wall-ahead", {"a": [False] * 4, "b": [False] * 4, "c": [False] * 4}), c="orbit")
+    passed = {"a": [True, True, True, False], "b": [True, False, False, False], "orbit": [True, True, False, False]}
+    for e in walls["episodes"]:
+        e["passed"] = passed[e["policy"]][2 * e["scene"] + e["start"]]
+        e["open_side_turn"] = e["passed"]
+    report = selection_report(blocked, clear, ["a", "b"], walls=walls)
+    rows = {r["candidate"]: r for r in report["candidates"]}
+    assert rows["a"]["walls"]["passed"]["mean"] == pytest.approx(75.0) and rows["a"]["walls"]["passed"]["episodes"] == 4
+    assert rows["a"]["walls"]["blind_passed"] == {"orbit": pytest.approx(50.0)}
+    assert rows["a"]["eligible"] and not rows["b"]["eligible"] and report["chosen"] == "a"
+    assert report["passes_more_walls_than_blind"]
+    assert any("walls: passed" in line for line in selection_lines(report))
+    # a twin that passes as many walls as the candidate takes its eligibility away
+    twins = tuple(renamed(fake_report(s, {"a": [False] * 4, "b": [False] * 4}), a="a-blind", b="b-blind")
+                  for s in ("obstacle-ahead", "training", "wall-ahead"))
+    for e in twins[2]["episodes"]:
+        e["passed"] = e["policy"] == "a-blind" and e["scene"] == 0 or e["start"] == 0
+    report = selection_report(blocked, clear, ["a", "b"], blind=twins[:2], walls=walls, blind_walls=twins[2])
+    rows = {r["candidate"]: r for r in report["candidates"]}
+    assert rows["a"]["walls"]["blind_passed"]["a-blind"] == pytest.approx(75.0)
+    assert not rows["a"]["eligible"] and report["chosen"] is None
+    with pytest.raises(ValueError, match="expected a wall-ahead report"):
+        selection_report(blocked, clear, ["a"], walls=clear)
