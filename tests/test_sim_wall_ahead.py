@@ -126,3 +126,11 @@ def test_a_report_without_a_block_has_no_passed_column():
     summary = summarize(blocked, 100)
     assert summary["policies"]["a"]["passed"]["mean"] == 100.0 and summary["pairs"][0]["passed"]["mean"] == 100.0
     assert "open_side_turn" not in summary["policies"]["a"]  # None on every episode: obstacle-ahead's blocks
+
+
+def test_synth_refuses_a_wall_share_without_blocked_flights(tmp_path, capsys):
+    from app.cli import main
+
+    assert main(["synth", "--flights", "2", "--wall-share", "0.5", "--workdir", str(tmp_path / "w")]) == 2
+    assert "--wall-share needs --obstacle-share" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()

@@ -1,0 +1,9 @@
+# fine-tune a committed checkpoint on the wall set, in its normalisation: train_ft.sh NAME INIT STEPS --set ...
+NAME=$1; INIT=$2; STEPS=$3; shift 3
+cd /work/main
+OMP_NUM_THREADS=${THREADS:-1} .venv/bin/pipeline train --dataset /work/r12/W/dataset --model dvgformer --preset cpu \
+  --set depth=rendered --set dvgformer.residual_base=linear --set dvgformer.depth_scale_m=10 \
+  --set init_from=$INIT --set init_normalizer=true --set lr=1e-4 \
+  --set max_steps=$STEPS --set eval_every=100 --set checkpoint_every=100 --set keep_checkpoints=true --set progress=false \
+  "$@" --out /work/r12/runs/$NAME > /work/r12/train-$NAME.log 2>&1
+echo "rc=$?" >> /work/r12/train-$NAME.log
