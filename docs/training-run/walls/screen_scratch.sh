@@ -1,0 +1,7 @@
+# the from-scratch wall run's kept steps on wall-ahead selection scenes (11-21, 5 starts), beside orbit and the blind turn
+cd /work/main
+P=""
+for S in ${STEPS:-300 400 500 600 700 800}; do P="$P --policy wS-sw10-$S=dvgformer:/work/r12/runs/wS-sw10/steps/step$(printf %06d $S)"; done
+OMP_NUM_THREADS=1 .venv/bin/pipeline evaluate $P --policy orbit --policy yaw-0.0105=constant:-0.0363,-0.2096,0.7912,0,-0.0105,0 \
+  --start-set wall-ahead --scenes 11 --starts 5 --scene-offset 11 --seconds 10 --resolution 168x294 \
+  --jobs 2 --batch 5 --no-progress --no-plots --no-constant --out /work/r12/screen-scratch${TAG} > /work/r12/screen-scratch${TAG}.log 2>&1
