@@ -57,6 +57,25 @@ def checkpoint_report(dataset: str, checkpoint: str, log=lambda *a: None) -> dic
     return checkpoint_reports(dataset, [checkpoint], log)[0]
 
 
+def check_normalisation(dataset: str, ckpt, config) -> None:
+    """Refuse a dataset whose ``stats.json`` gives another normalisation than the checkpoint
+    was trained with, before any set-up: the set-up builds the dataset's feature cache
+    (minutes) and would only then find it. A checkpoint trained with ``init_normalizer``
+    keeps its own, whatever the dataset."""
+    from train.data import Normalizer
+
+    stats_path = Path(dataset) / "stats.json"
+    if config.init_normalizer or not stats_path.is_file():
+        return  # the trainer's own checks speak for a dataset without stats.json
+    try:
+        theirs = Normalizer.from_stats(json.loads(stats_path.read_text()), config.data.position_scale).to_dict()
+    except (OSError, KeyError, TypeError, ValueError):
+        return  # unreadable: the trainer's reader names the field
+    if ckpt.meta.get("normalizer") != theirs:
+        raise ValueError(f"{ckpt.path}: trained with normalisation {ckpt.meta.get('normalizer')}, but {stats_path} "
+                         f"gives {theirs}: not the dataset it was trained on")
+
+
 def checkpoint_reports(dataset: str, checkpoints: list[str], log=lambda *a: None) -> list[dict]:
     """``checkpoint_report`` for each of ``checkpoints``, in order. Consecutive checkpoints
     of one training config (a run's kept steps) share one set-up of its windows and
@@ -76,6 +95,7 @@ def checkpoint_reports(dataset: str, checkpoints: list[str], log=lambda *a: None
                 model_entry(ckpt.kind).config_class.from_dict(ckpt.meta["model_config"]))
             config = config_from_dict({**saved, "init_from": str(ckpt.path), "progress": False, "device": "cpu"},
                                       str(ckpt.path))
+            check_normalisation(dataset, ckpt, config)
             key = json.dumps({**config.to_dict(), "init_from": ""}, sort_keys=True, default=str)
             if key == set_up_for:
                 trainer.load_weights_from(trainer.model, str(ckpt.path))

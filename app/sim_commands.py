@@ -475,8 +475,8 @@ def cmd_select_checkpoint(args) -> int:
     _check_policies(specs, _check_resolution(args.resolution, "--resolution"), flag="candidate")
     out = Path(args.out)
     l1 = None
-    if args.dataset:  # before the flights: a dataset the checkpoints were not trained on fails here (after
-        # its set-up, which builds that dataset's feature cache when it has none: minutes)
+    if args.dataset:  # before the flights: a dataset the checkpoints were not trained on fails here,
+        # before its set-up (reference_commands.check_normalisation)
         from app.reference_commands import checkpoint_reports
 
         try:

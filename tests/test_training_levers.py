@@ -177,6 +177,14 @@ def test_init_normalizer_fine_tunes_on_another_dataset_in_the_checkpoints_units(
     assert read_checkpoint(tmp_path / "kept" / "checkpoint").meta["normalizer"] == \
         read_checkpoint(first / "checkpoint").meta["normalizer"]
     assert any("init_normalizer" in line for line in logs)
+    # scored on another dataset (reference-l1 --checkpoint, select-checkpoint --dataset): the plain
+    # checkpoint is refused before any set-up, so no feature cache is built for that set
+    from app.reference_commands import checkpoint_reports
+
+    before = sorted(p.name for p in other.parent.iterdir())
+    with pytest.raises(ValueError, match=r"first.*checkpoint.*not the dataset it was trained on"):
+        checkpoint_reports(str(other), [str(first / "checkpoint")])
+    assert sorted(p.name for p in other.parent.iterdir()) == before
     alone = load_config(None, settings(max_steps=1, init_normalizer="true"))
     with pytest.raises(ValueError, match="init_normalizer = true needs init_from"):
         Trainer(other, tmp_path / "alone", alone, log=lambda *a: None).run()
