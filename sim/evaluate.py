@@ -35,7 +35,8 @@ motion, flown blind — from the first learned policy's checkpoint statistics, o
 ``EvalConfig.constant_stats`` (a dataset's ``stats.json``), else
 ``sim.heuristics.SYNTH_MEAN_MOTION``. Start sets (``sim.starts``): ``training`` (the
 training flights' start distribution), ``obstacle-ahead`` (the same starts with a block
-10–40 m ahead) and ``wall-ahead`` (a tall wall with one open end, left or right). Every pair of policies gets paired differences (same starts) with
+10–40 m ahead) and ``wall-ahead`` (a tall wall with one open end, left or right). Every
+pair of policies gets paired differences (same starts) with
 bootstrap intervals.
 """
 from __future__ import annotations
@@ -498,8 +499,8 @@ def summarize(records: list[dict], samples: int = 2000, seed: int = 0) -> dict:
 
 PAIRED_METRICS = (("collided", 100.0), ("dv", 100.0), ("dw", 100.0), ("flight_time_s", 1.0), ("passed", 100.0),
                   ("open_side_turn", 100.0))
-"""(record field, factor) of the paired differences: collision, Δv, Δω, passed in percentage
-points, seconds (``passed`` only where the start set has a block)."""
+"""(record field, factor) of the paired differences: collision, Δv, Δω, passed, open side in
+percentage points, flight time in seconds (the last two only where the start set has them)."""
 
 
 def paired_differences(records: list[dict], policies: list[str], samples: int = 2000, seed: int = 0) -> list[dict]:
@@ -590,7 +591,8 @@ def markdown_report(summary: dict, config: EvalConfig, command: str | None, timi
               "max(mean_t ‖ω_t‖, 1°/s) over the local 15-fps motions of the flown path (the paper's Table 2 "
               "reports the maximum relative change without a formula); flight time = seconds before the first "
               "contact; passed (start sets with a block) = no contact and the last position beyond the block's "
-              "far face, along the start's heading.", "",
+              "far face, along the start's heading; to the open side (wall-ahead) = it ended ≥ 1 m to the side "
+              "where the wall is open.", "",
               f"Wall time {timing['wall_s']:.1f} s for {timing['episodes']} episodes on "
               + (f"{timing['executor']['workers']} Dask worker(s) ({timing['executor']['scheduler']}), "
                  if "executor" in timing else f"{config.jobs} worker(s), ") +

@@ -161,8 +161,9 @@ def collision_rates(blocked: dict, clear: dict, label: str) -> tuple[dict, float
 
 
 def wall_rates(walls: dict, label: str) -> dict | None:
-    """``label``'s share of ``wall-ahead`` starts past the wall and of those it ended on the
-    wall's open side (%, with bootstrap intervals); None if it was not flown there."""
+    """``label``'s share of ``wall-ahead`` starts on which it passed the wall, and the share
+    on which it ended on the wall's open side (%, with bootstrap intervals); None if it was
+    not flown there."""
     episodes = [e for e in walls["episodes"] if e["policy"] == label]
     if not episodes:
         return None

@@ -108,7 +108,7 @@ class SynthConfig:
     """Of the flights with something ahead, the share whose block is ``wall``, drawn from
     the flight's own seed: a wall open at one end only, so which way to turn is in the
     training data (the planner sees the open end; a centred block can be passed either way).
-    At 0 every blocked flight is the same flight as before this option existed."""
+    At 0 every blocked flight keeps the centred block (``obstacle``)."""
     wall: ObstacleConfig = field(default_factory=lambda: WALL_AHEAD)
     """The wall: ``wall-ahead``'s (``sim.starts.WALL_AHEAD``), placed in training scenes."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
