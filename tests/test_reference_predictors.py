@@ -146,6 +146,8 @@ def test_pipeline_train_writes_the_report_and_the_command_gives_the_same(dataset
     again = json.loads(capsys.readouterr().out)
     assert again["model"]["l1"] == pytest.approx(report["model"]["l1"], rel=1e-5)
     assert again["model"]["other_images"]["l1"] == pytest.approx(report["model"]["other_images"]["l1"], rel=1e-5)
+    assert again["model"]["departures"]["steps"] == report["model"]["departures"]["steps"]
+    assert again["model"]["departures"]["agree"] == pytest.approx(report["model"]["departures"]["agree"], abs=1e-9)
     assert main(["reference-l1", "--dataset", str(dataset), "--checkpoint", str(out / "checkpoint"), *args]) == 2
     assert "leave out --config and --set" in capsys.readouterr().err
 
@@ -163,3 +165,45 @@ def test_the_paired_interval_resamples_windows_and_cancels_their_difficulty():
     assert same["difference"] == 0 and same["interval95"] == [0.0, 0.0]
     noise = paired_l1_difference(hard + rng.normal(0, 1, 40) * count, hard, count)
     assert noise["interval95"][0] < 0 < noise["interval95"][1]  # zero-mean noise: the interval straddles 0
+
+
+def test_departure_steps_and_their_sign_agreement_by_hand():
+    """``model.departures``: a step of 3 std on vz from motion 8 of a 10-motion window on
+    departs from linear extrapolation at 8 (+3) and 9 (−3, predictable once 8 is seen):
+    the onset is 8. Two spikes (ωx, −2 at motion 3 and +1.5 at motion 4, with their tails
+    to 6) add an onset at 3, not 4 (it follows a departure). A model that departs + at 8
+    and + at 3 agrees once in two; one that never departs (the linear base itself) agrees
+    nowhere. A second window, the vz step with its translation out of the loss and a
+    yaw-rate hold of 2 std that stops at motion 5 (departing −2 against its own sign), has
+    none: a stop is not a start."""
+    from train.model import motion_base
+    from train.reference import _Departures
+
+    motion = torch.zeros(2, 2, 5, 6)
+    motion.view(2, 10, 6)[:, 8:, 2] = 3.0  # motion 8 = frame 1, k 3, on
+    motion.view(2, 10, 6)[0, 3, 3] = -2.0  # linear base at 4: −4, at 5: 2·1.5 + 2 = 5
+    motion.view(2, 10, 6)[0, 4, 3] = 1.5
+    mask = torch.ones(2, 2, 5, 6, dtype=torch.bool)
+    mask[1, :, :, :3] = False
+    motion.view(2, 10, 6)[1, :5, 4] = 2.0
+    base = motion_base(motion, "linear")
+    flat = (motion - base).view(2, 10, 6)
+    assert flat[0, :, 2].tolist() == [0, 0, 0, 0, 0, 0, 0, 0, 3, -3]
+    assert flat[0, :, 3].tolist() == [0, 0, 0, -2, 5.5, -5, 1.5, 0, 0, 0]
+    steps, component = _Departures.steps_of(motion, mask, base)
+    assert steps[0].flatten().nonzero().flatten().tolist() == [3, 8]
+    assert component[0].flatten()[[3, 8]].tolist() == [3, 2]
+    assert (motion - base).view(2, 10, 6)[1, 5, 4] == -2.0 and not steps[1].any()
+    pred = base.clone()
+    pred.view(2, 10, 6)[0, 8, 2] += 1.0  # the flight's way (+)
+    pred.view(2, 10, 6)[0, 3, 3] += 0.5  # the wrong way (the flight goes −)
+    d = _Departures()
+    d.add(motion, mask, base, pred, base)
+    score = d.score()
+    assert (score["steps"], score["windows"]) == (2, 1)
+    assert score["agree"] == pytest.approx(1 / 2)
+    assert score["other_images_agree"] == 0.0
+    # Σ|error| over the 6 counted components at 3 and 8: linear 2 + 3, the model 2.5 + 2
+    assert score["linear_l1"] == pytest.approx(5 / 12)
+    assert score["l1"] == pytest.approx(4.5 / 12)
+    assert score["minus_linear"]["difference"] == pytest.approx(-0.5 / 12)

@@ -28,6 +28,20 @@ L1(other images) − L1(own) and its interval (``minus_own``). A model that uses
 sees gets worse; one that only extrapolates its history does not (issue 19: the
 1,200-step obstacle run's DVGFormer moved by +0.000013 [−0.000024, +0.000041] on 0.0260,
 and flew into a block as if it were not there).
+The L1 is nearly all smooth flight, which extrapolation already gets right. So
+``model.departures`` scores the steps where a flight *starts to depart* from linear
+extrapolation: some component of a − (2 a₋₁ − a₋₂) is at least ``DEPARTURE_STD`` motion
+stds, the step before did not depart, and that component of the motion before was near
+the mean (``START_STD``): a manoeuvre's onset, a change of intention, a gust, not the end
+of a turn (whose sign history gives).
+History alone cannot tell which way such a step goes; the images can, when the cause is
+in view (a wall ahead, open at one end). On those steps it gives
+``agree``: the share where the model's own departure from linear (prediction − base) has
+the sign of the flight's on the flight's largest departing component, with a 95 %
+bootstrap interval over windows (0.5 is a coin; linear itself departs nowhere and
+scores 0); the same with another window's images (``other_images_agree``); and the L1
+on those steps, model minus linear, with its paired interval. A model that sees turns
+the way the flight turns, and loses that share when blindfolded.
 ``pipeline train`` writes the report beside ``metrics.csv`` at the end of training
 (``reference_l1.json``); ``pipeline reference-l1 --dataset D`` computes it alone.
 """
@@ -43,6 +57,12 @@ from train.data import TRANSLATION_COMPONENTS, WindowDataset
 from train.model import motion_base
 
 PREDICTORS = ("constant", "copy_previous", "linear")
+DEPARTURE_STD = 1.0
+"""A step departs from linear extrapolation when some component of a − (2 a₋₁ − a₋₂) is at
+least this many motion stds (normalised units)."""
+START_STD = 0.5
+"""A departure *starts* when that component of the motion before it is within this many
+stds of the mean motion."""
 
 
 def training_median(train_set: WindowDataset) -> np.ndarray:
@@ -93,6 +113,73 @@ class _L1:
                 "l1_by_k": [float(e / max(c, 1)) for e, c in zip(self.err, self.count)]}
 
 
+class _Departures:
+    """The departure steps of a model's validation windows (``DEPARTURE_STD``): per window,
+    how many, how many the model's departure agrees with in sign, and the L1 of the model
+    and of linear on them (``score``)."""
+
+    def __init__(self):
+        self.steps: list[np.ndarray] = []
+        self.agree: dict[str, list[np.ndarray]] = {"model": [], "other_images": []}
+        self.err: dict[str, list[np.ndarray]] = {"model": [], "linear": []}
+        self.count: list[np.ndarray] = []
+
+    @staticmethod
+    def steps_of(motion: torch.Tensor, mask: torch.Tensor, base: torch.Tensor):
+        """(B, T, K) departure steps and (B, T, K) their largest departing component: a
+        counted component with |a − base| ≥ ``DEPARTURE_STD``, the two motions before it in
+        the window real (a window's first two motions have no linear base), the step
+        before it known and not departing (an onset), and that component of the motion
+        before within ``START_STD`` of the mean (a start, not a stop)."""
+        B, T, K, D = motion.shape
+        real = mask.any(-1).reshape(B, T * K)
+        known = real.clone()
+        known[:, :2] = False
+        known[:, 2:] &= real[:, 1:-1] & real[:, :-2]
+        departure = torch.where(mask, (motion - base).abs(), 0.0).reshape(B, T * K, D)
+        size, component = departure.max(-1)
+        departs = known & (size >= DEPARTURE_STD)
+        # the first of a run only: after a departure the next step's base is off by it, and
+        # what the flight does then (it stops accelerating) history already tells
+        onset = departs.clone()
+        onset[:, 0] = False
+        onset[:, 1:] &= known[:, :-1] & ~departs[:, :-1]
+        # from near the mean motion only: a turn or climb that stops departs against its own
+        # sign, which history gives; one that starts could go either way
+        before = torch.cat([motion.new_zeros(B, 1, D), motion.reshape(B, T * K, D)[:, :-1]], 1)
+        start = before.gather(-1, component.unsqueeze(-1)).squeeze(-1).abs() < START_STD
+        return (onset & start).reshape(B, T, K), component.reshape(B, T, K)
+
+    def add(self, motion, mask, base, pred, pred_other) -> None:
+        steps, component = self.steps_of(motion, mask, base)
+        pick = component.unsqueeze(-1)
+        truth = (motion - base).gather(-1, pick).squeeze(-1).sign()
+        for name, p in (("model", pred), ("other_images", pred_other)):
+            own = (p.float() - base).gather(-1, pick).squeeze(-1).sign()
+            self.agree[name].append(((own == truth) & steps).sum((1, 2)).double().numpy())
+        for name, p in (("model", pred), ("linear", base)):
+            err = torch.where(mask & steps.unsqueeze(-1), (p.float() - motion).abs(), 0.0)
+            self.err[name].append(err.sum((1, 2, 3)).double().numpy())
+        self.count.append((mask & steps.unsqueeze(-1)).sum((1, 2, 3)).double().numpy())
+        self.steps.append(steps.sum((1, 2)).double().numpy())
+
+    def score(self, samples: int = 2000, seed: int = 0) -> dict:
+        steps = np.concatenate(self.steps)
+        out = {"threshold_std": DEPARTURE_STD, "steps": int(steps.sum()), "windows": int((steps > 0).sum())}
+        idx = np.random.default_rng(seed).integers(0, len(steps), (samples, len(steps)))
+        for name, agree in self.agree.items():
+            agree = np.concatenate(agree)
+            key = "agree" if name == "model" else "other_images_agree"
+            boot = agree[idx].sum(1) / np.maximum(steps[idx].sum(1), 1)
+            out[key] = float(agree.sum() / max(steps.sum(), 1))
+            out[key + "_interval95"] = [float(q) for q in np.quantile(boot, [0.025, 0.975])]
+        err, count = {k: np.concatenate(v) for k, v in self.err.items()}, np.concatenate(self.count)
+        out["l1"] = float(err["model"].sum() / max(count.sum(), 1))
+        out["linear_l1"] = float(err["linear"].sum() / max(count.sum(), 1))
+        out["minus_linear"] = paired_l1_difference(err["model"], err["linear"], count)
+        return out
+
+
 def paired_l1_difference(err_a: np.ndarray, err_b: np.ndarray, count: np.ndarray, samples: int = 2000,
                          seed: int = 0) -> dict:
     """L1(a) − L1(b) over windows that count the same components (per window: Σ |error|
@@ -114,6 +201,7 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
     median = training_median(train_set)
     K = val_set.config.motions_per_frame
     scores = {name: _L1(K) for name in PREDICTORS + (("model", "other_images") if model is not None else ())}
+    departures = _Departures()
     counted = 0
     was_training = model.training if model is not None else False
     if model is not None:
@@ -129,8 +217,9 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
                 out = model({k: v.to(device) for k, v in batch.items()})
                 scores["model"].add(out["pred"].cpu(), motion, mask)
                 blind = {**batch, **other_images(val_set, start, len(motion))}
-                scores["other_images"].add(model({k: v.to(device) for k, v in blind.items()})["pred"].cpu(),
-                                           motion, mask)
+                pred_other = model({k: v.to(device) for k, v in blind.items()})["pred"].cpu()
+                scores["other_images"].add(pred_other, motion, mask)
+                departures.add(motion, mask, motion_base(motion, "linear"), out["pred"].cpu(), pred_other)
     if model is not None and was_training:
         model.train()
     report = {"val_windows": len(val_set), "counted_components": counted,
@@ -146,6 +235,7 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
         report["model"]["other_images"] = {
             **report.pop("other_images"),
             "minus_own": paired_l1_difference(np.concatenate(scores["other_images"].window_err), model_err, count)}
+        report["model"]["departures"] = departures.score()
     return report
 
 
@@ -176,6 +266,12 @@ def write_reference_l1(path: str | Path, train_set: WindowDataset, val_set: Wind
         log(f"model with another window's images: L1 {blind['l1']:.4f}, minus its own "
             f"{blind['minus_own']['difference']:+.5f} [{blind['minus_own']['interval95'][0]:+.5f}, "
             f"{blind['minus_own']['interval95'][1]:+.5f}] (above 0: it uses what it sees)")
+        d = report["model"]["departures"]
+        log(f"departure steps ({d['steps']}, ≥ {d['threshold_std']:g} std off linear): the model departs the "
+            f"flight's way on {100 * d['agree']:.1f} % [{100 * d['agree_interval95'][0]:.1f}, "
+            f"{100 * d['agree_interval95'][1]:.1f}] (with another window's images {100 * d['other_images_agree']:.1f} %); "
+            f"L1 there {d['l1']:.3f}, minus linear's {d['minus_linear']['difference']:+.3f} "
+            f"[{d['minus_linear']['interval95'][0]:+.3f}, {d['minus_linear']['interval95'][1]:+.3f}]")
     return report
 
 
