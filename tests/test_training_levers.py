@@ -297,3 +297,74 @@ def test_the_model_reads_motion_input_and_is_scored_on_motion(dataset):
     assert not torch.allclose(noisy["pred"], clean["pred"])
     expected = masked_l1(noisy["pred"], batch["motion"], batch["loss_mask"])
     torch.testing.assert_close(noisy["loss"], expected["loss"])
+
+
+def test_future_mean_by_hand():
+    """``future_mean``: the mean of the H·K motions from each frame's first; it counts only
+    where all of them are in the window and counted in that component."""
+    from train.model import future_mean
+
+    motion = torch.arange(12.0).reshape(1, 4, 3, 1).expand(1, 4, 3, 2).clone()  # a_i = i, T 4, K 3
+    mask = torch.ones(1, 4, 3, 2, dtype=torch.bool)
+    mask[0, 3, 1, 1] = False  # motion 10's second component does not count
+    mean, counts = future_mean(motion, mask, 2)
+    # frame 0: motions 0…5 → 2.5; frame 1: 3…8 → 5.5; frame 2: 6…11 → 8.5; frame 3 runs past the window
+    assert mean[0, :3, 0].tolist() == [2.5, 5.5, 8.5]
+    assert counts[0, :, 0].tolist() == [True, True, True, False]
+    assert counts[0, :, 1].tolist() == [True, True, False, False]
+
+
+def test_anticipation_is_a_training_loss_only(dataset):
+    """``dvgformer.anticipation_frames``: in training the loss adds the head's L1 against
+    the mean of the next H frames' motions (weighted, in the motion L1's units); the
+    predicted motions, the count and the validation loss are those of the same model
+    without it. The head starts at zero: it first guesses the motion before the frame."""
+    from train.features import FeatureExtractor, features_for
+    from train.model import future_mean, previous_motions
+
+    ds = window_set(dataset, weight=0.0)
+    ds.features = features_for(ds.m, FeatureExtractor.tiny(seed=0, hidden=32), dataset.parent / "features",
+                               log=lambda *a: None)
+    batch = training_batch(ds, start_u=0.5)
+    torch.manual_seed(0)
+    plain = DVGFormer(DVGFormerConfig(**TINY, max_frames=6))
+    torch.manual_seed(0)
+    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2, anticipation_weight=0.5))
+    model.load_state_dict(plain.state_dict(), strict=False)  # the same weights, plus the zero head
+    assert set(model.state_dict()) - set(plain.state_dict()) == {"anticipation_head.weight",
+                                                                 "anticipation_head.bias"}
+    with torch.no_grad():
+        for m in (plain, model):
+            m.eval()
+        evaluated = model(batch)
+        torch.testing.assert_close(evaluated["loss"], plain(batch)["loss"])
+        assert "anticipation_l1" not in evaluated
+    for m in (plain, model):
+        m.train()
+    mine, theirs = model(batch), plain(batch)
+    torch.testing.assert_close(mine["pred"].detach(), theirs["pred"].detach())
+    assert float(mine["count"]) == float(theirs["count"])
+    target, counts = future_mean(batch["motion"], batch["loss_mask"], 2)
+    guess = previous_motions(batch["motion"])[:, :, 0]  # the zero head
+    by_hand = torch.where(counts, (guess - target).abs(), 0.0).sum()
+    assert float(mine["anticipation_l1"]) == pytest.approx(float(by_hand / counts.sum()), rel=1e-5)
+    assert float(mine["err_sum"]) == pytest.approx(float(theirs["err_sum"]) + 0.5 * 5 * float(by_hand), rel=1e-5)
+    # and it trains the model: the head gets a gradient, and through it the backbone
+    mine["loss"].backward()
+    assert model.anticipation_head.weight.grad.abs().sum() > 0
+
+
+def test_a_run_with_anticipation_saves_a_checkpoint_inference_loads(dataset, tmp_path):
+    from train.checkpoint import load_model
+
+    run = tmp_path / "anticipating"
+    Trainer(dataset, run, load_config(None, settings(max_steps=2, **{"dvgformer.anticipation_frames": 3})),
+            log=lambda *a: None).run()
+    saved = read_checkpoint(run / "checkpoint")
+    assert saved.meta["model_config"]["anticipation_frames"] == 3
+    assert "anticipation_head.weight" in saved.weights
+    model = load_model(run / "checkpoint")[0]
+    assert model.config.anticipation_frames == 3
+    # a checkpoint from before the field: no head
+    assert DVGFormerConfig.from_dict({k: v for k, v in saved.meta["model_config"].items()
+                                      if not k.startswith("anticipation")}).anticipation_frames == 0

@@ -35,6 +35,8 @@ The sequence the GPT-2 backbone reads, for T ≤ 30 frames at 3 fps::
 - Loss: L1 on the normalised motions, averaged over the motion components that count
   (``batch["loss_mask"]``): real motions only (the release averaged over padding too), and
   no translation on trajectories whose translation SfM could not observe (``train.data``).
+  With ``anticipation_frames``, training adds an auxiliary L1: the ``<BoA>`` output also
+  predicts the mean motion of the next few frames (not part of the paper).
 
 The frozen backbones are not part of this module: their pooled outputs come cached
 (``train.features``). Everything here is trained.
@@ -113,6 +115,20 @@ class DVGFormerConfig(ModelConfig):
     2 a₋₁ − a₋₂ of the two before (the previous one for a window's second motion, zero for
     its first: ``motion_base``), so that an untrained model predicts what the ``linear``
     reference predictor does. ``<BoA>``'s input is the previous motion either way."""
+    anticipation_frames: int = bounded(0, ge=0)
+    """Training only: an auxiliary head on each frame's ``<BoA>`` output predicts the mean of
+    the motions of this many frames ahead (a_t^0 … a_{t+H−1}^4: with 6, the next 2 s), as a
+    correction to the motion before the frame (zero-initialised). Its L1 joins the training
+    loss (``anticipation_weight``); validation, inference and the saved function's motions
+    never use it. Why (issue 19): a flight turns away from a wall at one step only, and
+    after it history says the rest, so the motion L1 rewards sight on ≈ 0.1 % of its
+    steps (``train.reference``'s departure steps: the trained models agree with a turn's
+    onset as often with another window's images as with their own). The mean of the next
+    2 s differs from what the history says on every frame before a turn, and only the
+    images can tell it. 0: no such head (checkpoints from before it)."""
+    anticipation_weight: float = bounded(1.0, ge=0)
+    """Weight of the mean anticipation L1 against the mean motion L1 (a frame whose H
+    frames ahead are not all in the window, or not all counted, adds nothing)."""
     release_layout: bool = False
     """The release's prefix order ``[drone type, noise]``, both LayerNorm'd, and raw pooled
     depth (no division by its mean): set by ``--init-from-release`` (with residual_motion
@@ -212,6 +228,10 @@ class DVGFormer(nn.Module):
         if c.residual_motion:  # the correction starts at zero: an untrained model copies the previous motion
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
+        if c.anticipation_frames:
+            self.anticipation_head = nn.Linear(d, c.motion_dim)
+            nn.init.zeros_(self.anticipation_head.weight)
+            nn.init.zeros_(self.anticipation_head.bias)
         # training windows per drone-type code: an embedding never trained is not used at
         # inference (``train.infer`` falls back to "unknown")
         self.register_buffer("fpv_seen", torch.zeros(3, dtype=torch.long))
@@ -305,7 +325,27 @@ class DVGFormer(nn.Module):
         # with residual motions each is the correction to the motion before it
         previous = motion_base(read, c.residual_base) if c.residual_motion else None
         pred = self.predict(hidden[:, :, c.boa_index:c.boa_index + c.motions_per_frame], previous)
-        return masked_l1(pred, batch["motion"], loss_mask(batch, c.motion_dim), batch.get("loss_weight"))
+        mask = loss_mask(batch, c.motion_dim)
+        out = masked_l1(pred, batch["motion"], mask, batch.get("loss_weight"))
+        if c.anticipation_frames and self.training:
+            out["anticipation_l1"], anticipation_sum = self.anticipation_l1(hidden[:, :, c.boa_index], read,
+                                                                             batch["motion"], mask)
+            # each frame's target stands for its K motions: with weight 1 the mean anticipation
+            # L1 counts as much as the mean motion L1
+            out["err_sum"] = out["err_sum"] + c.anticipation_weight * c.motions_per_frame * anticipation_sum
+            out["loss"] = out["err_sum"] / out["count"].clamp_min(1)
+        return out
+
+    def anticipation_l1(self, boa_hidden: torch.Tensor, read: torch.Tensor, motion: torch.Tensor,
+                        mask: torch.Tensor):
+        """(mean L1, Σ |error|) of the anticipation head at ``<BoA>`` (B, T, d) against
+        ``future_mean`` of the target motions (``anticipation_frames``), over the counted
+        components."""
+        target, counts = future_mean(motion, mask, self.config.anticipation_frames)
+        base = previous_motions(read)[:, :, 0] if self.config.residual_motion else 0.0
+        guess = self.anticipation_head(boa_hidden).float() + base
+        total = torch.where(counts, (guess - target).abs(), 0.0).sum()
+        return total / counts.sum().clamp_min(1), total
 
     def count_targets(self, batch: dict) -> torch.Tensor:
         """What ``forward``'s ``count`` will be, without running it (loss normalisation
@@ -345,6 +385,24 @@ def next_base(context: list[torch.Tensor], kind: str = "previous") -> torch.Tens
     if kind == "previous" or len(context) == 1:
         return context[-1]
     return 2 * context[-1] - context[-2]
+
+
+def future_mean(motion: torch.Tensor, mask: torch.Tensor, frames: int):
+    """(B, T, K, 6) target motions and their loss mask → (B, T, 6) the mean of the H·K
+    motions from each frame's first (a_t^0 … a_{t+H−1}^{K−1}, H = ``frames``) and (B, T, 6)
+    where it counts: every one of them counted in that component, all within the window."""
+    B, T, K, D = motion.shape
+    flat = torch.where(mask, motion.float(), 0.0).reshape(B, T * K, D)
+    zero = flat.new_zeros(B, 1, D)
+    total = torch.cat([zero, flat.cumsum(1)], 1)
+    counted = torch.cat([zero, mask.reshape(B, T * K, D).float().cumsum(1)], 1)
+    start = torch.arange(T, device=motion.device) * K
+    end = start + frames * K
+    inside = end <= T * K
+    end = end.clamp(max=T * K)
+    n = frames * K
+    full = (counted[:, end] - counted[:, start] == n) & inside[None, :, None]
+    return (total[:, end] - total[:, start]) / n, full
 
 
 def loss_mask(batch: dict, motion_dim: int) -> torch.Tensor:
