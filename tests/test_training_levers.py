@@ -368,3 +368,36 @@ def test_a_run_with_anticipation_saves_a_checkpoint_inference_loads(dataset, tmp
     # a checkpoint from before the field: no head
     assert DVGFormerConfig.from_dict({k: v for k, v in saved.meta["model_config"].items()
                                       if not k.startswith("anticipation")}).anticipation_frames == 0
+
+
+def test_reference_l1_scores_the_anticipation_head_beside_copying_and_blindfolded(dataset):
+    """``model.anticipation``: a zero head guesses the motion before the frame, so it scores
+    what copying scores and loses nothing blind-folded; a head that reads its input scores
+    exactly what its guesses give by hand."""
+    from train.features import FeatureExtractor, features_for
+    from train.model import future_mean
+    from train.reference import reference_l1
+
+    manifest = Manifest(dataset)
+    config, norm = DataConfig(val_fraction=0.5, frames=6), Normalizer.from_stats(manifest.stats, 0.02)
+    train_set = WindowDataset(manifest, "train", config, norm, noise_dim=48)
+    val_set = WindowDataset(manifest, "val", config, norm, noise_dim=48)
+    val_set.features = features_for(val_set.m, FeatureExtractor.tiny(seed=0, hidden=32), dataset.parent / "features",
+                                    log=lambda *a: None)
+    torch.manual_seed(0)
+    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2)).eval()
+    zero = reference_l1(train_set, val_set, model)["model"]["anticipation"]
+    assert zero["frames"] == 2 and zero["model_l1"] == zero["copy_l1"] > 0
+    assert zero["other_minus_own"]["difference"] == 0.0 and zero["minus_copy"]["difference"] == 0.0
+    with torch.no_grad():
+        model.anticipation_head.weight.normal_(0, 0.1)
+    report = reference_l1(train_set, val_set, model, batch_size=3)["model"]["anticipation"]
+    batch = val_set.batch(np.arange(len(val_set)))
+    with torch.no_grad():
+        hidden, read = model.frame_hidden(batch)
+        guess = model.anticipation(hidden[:, :, model.config.boa_index], read)
+    target, counts = future_mean(batch["motion"], batch["loss_mask"], 2)
+    by_hand = torch.where(counts, (guess - target).abs(), 0.0).sum() / counts.sum()
+    assert report["model_l1"] == pytest.approx(float(by_hand), rel=1e-5)
+    assert report["copy_l1"] == pytest.approx(zero["copy_l1"], rel=1e-6)  # other batches: float32 sums
+    assert report["other_images_l1"] != report["model_l1"]

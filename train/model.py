@@ -315,12 +315,7 @@ class DVGFormer(nn.Module):
         that count: ``loss_mask``), ``count`` (how many components count: real motions × 6
         less the masked translations) and ``loss`` = err_sum / count."""
         c = self.config
-        B, T = batch["pose"].shape[:2]
-        read = batch.get("motion_input", batch["motion"])  # what it reads; `motion` is the target
-        frames = self.frame_tokens(batch["pose"], batch["dino"], batch["depth"], read)
-        x = torch.cat([self.prefix_tokens(batch["noise"], batch["fpv"]), frames.flatten(1, 2)], 1)
-        hidden, _ = self.run(x)
-        hidden = hidden[:, PREFIX:].reshape(B, T, c.tokens_per_frame, -1)
+        hidden, read = self.frame_hidden(batch)
         # <BoA> predicts a^0, a^k predicts a^{k+1}: the 5 outputs before the last token;
         # with residual motions each is the correction to the motion before it
         previous = motion_base(read, c.residual_base) if c.residual_motion else None
@@ -336,14 +331,28 @@ class DVGFormer(nn.Module):
             out["loss"] = out["err_sum"] / out["count"].clamp_min(1)
         return out
 
+    def frame_hidden(self, batch: dict):
+        """(B, T, 52, d) the backbone's outputs at every frame token, teacher-forced, and the
+        motions it read."""
+        B, T = batch["pose"].shape[:2]
+        read = batch.get("motion_input", batch["motion"])  # what it reads; `motion` is the target
+        frames = self.frame_tokens(batch["pose"], batch["dino"], batch["depth"], read)
+        x = torch.cat([self.prefix_tokens(batch["noise"], batch["fpv"]), frames.flatten(1, 2)], 1)
+        hidden, _ = self.run(x)
+        return hidden[:, PREFIX:].reshape(B, T, self.config.tokens_per_frame, -1), read
+
+    def anticipation(self, boa_hidden: torch.Tensor, read: torch.Tensor) -> torch.Tensor:
+        """(B, T, 6) the anticipation head's guess of each frame's ``future_mean``."""
+        base = previous_motions(read)[:, :, 0] if self.config.residual_motion else 0.0
+        return self.anticipation_head(boa_hidden).float() + base
+
     def anticipation_l1(self, boa_hidden: torch.Tensor, read: torch.Tensor, motion: torch.Tensor,
                         mask: torch.Tensor):
         """(mean L1, Σ |error|) of the anticipation head at ``<BoA>`` (B, T, d) against
         ``future_mean`` of the target motions (``anticipation_frames``), over the counted
         components."""
         target, counts = future_mean(motion, mask, self.config.anticipation_frames)
-        base = previous_motions(read)[:, :, 0] if self.config.residual_motion else 0.0
-        guess = self.anticipation_head(boa_hidden).float() + base
+        guess = self.anticipation(boa_hidden, read)
         total = torch.where(counts, (guess - target).abs(), 0.0).sum()
         return total / counts.sum().clamp_min(1), total
 

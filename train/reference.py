@@ -41,7 +41,10 @@ the sign of the flight's on the flight's largest departing component, with a 95 
 bootstrap interval over windows (0.5 is a coin; linear itself departs nowhere and
 scores 0); the same with another window's images (``other_images_agree``); and the L1
 on those steps, model minus linear, with its paired interval. A model that sees turns
-the way the flight turns, and loses that share when blindfolded.
+the way the flight turns, and loses that share when blindfolded. For a DVGFormer with
+an anticipation head (``dvgformer.anticipation_frames``), ``model.anticipation`` scores
+the head the same way: its L1 against the mean motion of the next H frames, beside
+copying the motion before the frame and beside itself with another window's images.
 ``pipeline train`` writes the report beside ``metrics.csv`` at the end of training
 (``reference_l1.json``); ``pipeline reference-l1 --dataset D`` computes it alone.
 """
@@ -202,6 +205,8 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
     K = val_set.config.motions_per_frame
     scores = {name: _L1(K) for name in PREDICTORS + (("model", "other_images") if model is not None else ())}
     departures = _Departures()
+    anticipates = model is not None and getattr(model.config, "anticipation_frames", 0) > 0
+    anticipation = {name: _L1(1) for name in ("model", "other_images", "copy")} if anticipates else {}
     counted = 0
     was_training = model.training if model is not None else False
     if model is not None:
@@ -220,6 +225,8 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
                 pred_other = model({k: v.to(device) for k, v in blind.items()})["pred"].cpu()
                 scores["other_images"].add(pred_other, motion, mask)
                 departures.add(motion, mask, motion_base(motion, "linear"), out["pred"].cpu(), pred_other)
+                if anticipates:
+                    score_anticipation(model, batch, blind, anticipation, device)
     if model is not None and was_training:
         model.train()
     report = {"val_windows": len(val_set), "counted_components": counted,
@@ -236,7 +243,37 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
             **report.pop("other_images"),
             "minus_own": paired_l1_difference(np.concatenate(scores["other_images"].window_err), model_err, count)}
         report["model"]["departures"] = departures.score()
+        if anticipates:
+            report["model"]["anticipation"] = anticipation_report(anticipation, model.config.anticipation_frames)
     return report
+
+
+def score_anticipation(model, batch: dict, blind: dict, scores: dict, device) -> None:
+    """Add a batch to the anticipation scores: the head's guess of each frame's mean motion
+    over the next H frames (``train.model.future_mean``) with its own images and another
+    window's, and the motion before the frame (what the zero-initialised head guesses)."""
+    from train.model import future_mean, previous_motions
+
+    motion, mask = batch["motion"], batch["loss_mask"]
+    target, counts = future_mean(motion, mask, model.config.anticipation_frames)
+    boa = model.config.boa_index
+    for name, b in (("model", batch), ("other_images", blind)):
+        hidden, read = model.frame_hidden({k: v.to(device) for k, v in b.items()})
+        guess = model.anticipation(hidden[:, :, boa], read).cpu()
+        scores[name].add(guess[:, :, None], target[:, :, None], counts[:, :, None])
+    scores["copy"].add(previous_motions(motion)[:, :, 0, None], target[:, :, None], counts[:, :, None])
+
+
+def anticipation_report(scores: dict, frames: int) -> dict:
+    """The anticipation head's validation L1 beside copying the motion before the frame and
+    beside itself blind-folded, with paired intervals: ``minus_copy`` below 0 is a head that
+    knows more of the next H frames than the history's last motion; ``other_minus_own``
+    above 0, one that reads it from the images."""
+    err = {k: np.concatenate(s.window_err) for k, s in scores.items()}
+    count = np.concatenate(scores["model"].window_count)
+    return {"frames": frames, **{f"{k}_l1": s.result()["l1"] for k, s in scores.items()},
+            "minus_copy": paired_l1_difference(err["model"], err["copy"], count),
+            "other_minus_own": paired_l1_difference(err["other_images"], err["model"], count)}
 
 
 def other_images(val_set: WindowDataset, start: int, n: int) -> dict:
@@ -272,6 +309,13 @@ def write_reference_l1(path: str | Path, train_set: WindowDataset, val_set: Wind
             f"{100 * d['agree_interval95'][1]:.1f}] (with another window's images {100 * d['other_images_agree']:.1f} %); "
             f"L1 there {d['l1']:.3f}, minus linear's {d['minus_linear']['difference']:+.3f} "
             f"[{d['minus_linear']['interval95'][0]:+.3f}, {d['minus_linear']['interval95'][1]:+.3f}]")
+        a = report["model"].get("anticipation")
+        if a:
+            log(f"anticipation ({a['frames']} frames ahead): L1 {a['model_l1']:.4f}, copying the motion before "
+                f"{a['copy_l1']:.4f} (minus {a['minus_copy']['difference']:+.4f} [{a['minus_copy']['interval95'][0]:+.4f}, "
+                f"{a['minus_copy']['interval95'][1]:+.4f}]); with another window's images "
+                f"{a['other_images_l1']:.4f} (minus its own {a['other_minus_own']['difference']:+.5f} "
+                f"[{a['other_minus_own']['interval95'][0]:+.5f}, {a['other_minus_own']['interval95'][1]:+.5f}])")
     return report
 
 
