@@ -213,13 +213,10 @@ def test_metric_depth_without_the_rendered_stand_in_is_refused(dataset, tmp_path
         Trainer(dataset, tmp_path / "metric", config, log=lambda *a: None).run()
 
 
-def test_the_blindfolded_score_is_the_model_on_another_windows_images(dataset):
-    """``reference_l1``'s ``model.other_images``: the same windows with the images of the
-    window half the set away. A model that cannot see (a fresh residual DVGFormer: its
-    head is zero, so it copies the previous motion) loses nothing; one that reads its
-    images scores exactly what a hand-built blindfolded batch gives."""
+def scored_sets(dataset) -> tuple[WindowDataset, WindowDataset]:
+    """The training and validation windows ``reference_l1`` scores (6 images each), the
+    validation ones with their features."""
     from train.features import FeatureExtractor, features_for
-    from train.reference import reference_l1
 
     manifest = Manifest(dataset)
     config, norm = DataConfig(val_fraction=0.5, frames=6), Normalizer.from_stats(manifest.stats, 0.02)
@@ -227,6 +224,17 @@ def test_the_blindfolded_score_is_the_model_on_another_windows_images(dataset):
     val_set = WindowDataset(manifest, "val", config, norm, noise_dim=48)
     val_set.features = features_for(val_set.m, FeatureExtractor.tiny(seed=0, hidden=32), dataset.parent / "features",
                                     log=lambda *a: None)
+    return train_set, val_set
+
+
+def test_the_blindfolded_score_is_the_model_on_another_windows_images(dataset):
+    """``reference_l1``'s ``model.other_images``: the same windows with the images of the
+    window half the set away. A model that cannot see (a fresh residual DVGFormer: its
+    head is zero, so it copies the previous motion) loses nothing; one that reads its
+    images scores exactly what a hand-built blindfolded batch gives."""
+    from train.reference import reference_l1
+
+    train_set, val_set = scored_sets(dataset)
     n = len(val_set)
     assert n >= 4
     torch.manual_seed(0)
@@ -374,16 +382,10 @@ def test_reference_l1_scores_the_anticipation_head_beside_copying_and_blindfolde
     """``model.anticipation``: a zero head guesses the motion before the frame, so it scores
     what copying scores and loses nothing blind-folded; a head that reads its input scores
     exactly what its guesses give by hand."""
-    from train.features import FeatureExtractor, features_for
     from train.model import future_mean
     from train.reference import reference_l1
 
-    manifest = Manifest(dataset)
-    config, norm = DataConfig(val_fraction=0.5, frames=6), Normalizer.from_stats(manifest.stats, 0.02)
-    train_set = WindowDataset(manifest, "train", config, norm, noise_dim=48)
-    val_set = WindowDataset(manifest, "val", config, norm, noise_dim=48)
-    val_set.features = features_for(val_set.m, FeatureExtractor.tiny(seed=0, hidden=32), dataset.parent / "features",
-                                    log=lambda *a: None)
+    train_set, val_set = scored_sets(dataset)
     torch.manual_seed(0)
     model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2)).eval()
     zero = reference_l1(train_set, val_set, model)["model"]["anticipation"]
