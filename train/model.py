@@ -121,9 +121,9 @@ class DVGFormerConfig(ModelConfig):
     correction to the motion before the frame (zero-initialised). Its L1 joins the training
     loss (``anticipation_weight``); validation, inference and the saved function's motions
     never use it. Why (issue 19): a flight turns away from a wall at one step only, and
-    after it history says the rest, so the motion L1 rewards sight on ≈ 0.1 % of its
-    steps (``train.reference``'s departure steps: the trained models agree with a turn's
-    onset as often with another window's images as with their own). The mean of the next
+    after it history says the rest, so the motion L1 rewards sight on very few steps (the
+    wall set's models trained without the head lose ≤ 0.0001 of it when each window gets
+    another window's images: ``train.reference``'s ``other_images``). The mean of the next
     2 s differs from what the history says on every frame before a turn, and only the
     images can tell it. 0: no such head (checkpoints from before it)."""
     anticipation_weight: float = bounded(1.0, ge=0)
