@@ -148,6 +148,9 @@ def test_pipeline_train_writes_the_report_and_the_command_gives_the_same(dataset
     assert again["model"]["other_images"]["l1"] == pytest.approx(report["model"]["other_images"]["l1"], rel=1e-5)
     assert again["model"]["departures"]["steps"] == report["model"]["departures"]["steps"]
     assert again["model"]["departures"]["agree"] == pytest.approx(report["model"]["departures"]["agree"], abs=1e-9)
+    first = report["model"]["first_motion"]
+    assert first["windows"] == report["val_windows"]
+    assert again["model"]["first_motion"]["model_l1"] == pytest.approx(first["model_l1"], rel=1e-5)
     assert main(["reference-l1", "--dataset", str(dataset), "--checkpoint", str(out / "checkpoint"), *args]) == 2
     assert "leave out --config and --set" in capsys.readouterr().err
 
@@ -207,3 +210,32 @@ def test_departure_steps_and_their_sign_agreement_by_hand():
     assert score["linear_l1"] == pytest.approx(5 / 12)
     assert score["l1"] == pytest.approx(4.5 / 12)
     assert score["minus_linear"]["difference"] == pytest.approx(-0.5 / 12)
+
+
+def test_the_first_motion_scores_each_windows_history_free_motion_by_hand():
+    """``model.first_motion``: only motion k = 0 of frame 0 of each window counts. Two
+    windows, 2 components counted in the first (one masked out), 3 in the second."""
+    from train.reference import _L1, first_motion_report
+
+    target = torch.zeros(2, 2, 5, 3)
+    target[:, :, :, :] = 9.0  # every other motion: far off, never counted
+    target[0, 0, 0] = torch.tensor([1.0, 2.0, 4.0])
+    target[1, 0, 0] = torch.tensor([-1.0, 0.0, 1.0])
+    mask = torch.ones(2, 2, 5, 3, dtype=torch.bool)
+    mask[0, 0, 0, 2] = False
+    own = torch.zeros_like(target)
+    own[0, 0, 0] = torch.tensor([1.0, 1.0, 0.0])  # errors 0, 1 (the third is masked)
+    own[1, 0, 0] = torch.tensor([-1.0, 0.0, 0.0])  # errors 0, 0, 1
+    blind = torch.zeros_like(target)  # errors 1, 2 and 1, 0, 1
+    scores = {name: _L1(1) for name in ("model", "other_images", "constant", "mean")}
+    head = lambda x: x[:, :1, :1]
+    for name, pred in (("model", own), ("other_images", blind), ("constant", torch.full_like(target, 1.0)),
+                       ("mean", torch.zeros_like(target))):
+        scores[name].add(head(pred), head(target), head(mask))
+    r = first_motion_report(scores)
+    assert r["windows"] == 2
+    assert r["model_l1"] == pytest.approx(2 / 5)
+    assert r["other_images_l1"] == r["mean_l1"] == pytest.approx(5 / 5)
+    assert r["constant_l1"] == pytest.approx((0 + 1 + 2 + 1 + 0) / 5)
+    assert r["other_minus_own"]["difference"] == pytest.approx(3 / 5)
+    assert r["minus_mean"]["difference"] == pytest.approx(-3 / 5)

@@ -1,5 +1,6 @@
 """Training levers of issue 19: ``data.surprise_weight`` (motions that depart from linear
-extrapolation count more in training), ``init_from`` (fine-tuning from a checkpoint's
+extrapolation count more in training), ``data.first_motion_weight`` (each window's first,
+history-free motion counts more), ``init_from`` (fine-tuning from a checkpoint's
 weights) and ``depth_scale_m`` (metric depth into the depth branch).
 
 Issue 19: nearly every 15-fps step continues the two before it, so a plain L1 lets a
@@ -87,6 +88,27 @@ def test_validation_and_the_default_never_weight(dataset):
     assert "loss_weight" not in training_batch(window_set(dataset, weight=0.0))
     val = window_set(dataset, weight=4.0, split="val")
     assert "loss_weight" not in val.batch(np.arange(len(val)))
+
+
+def test_the_first_motion_weight_multiplies_each_windows_first_motion_only(dataset):
+    manifest = Manifest(dataset)
+
+    def weights(first: float, surprise: float, split: str = "train"):
+        config = DataConfig(val_fraction=0.0 if split == "train" else 0.5, surprise_weight=surprise,
+                            first_motion_weight=first, frames=6)
+        ds = WindowDataset(manifest, split, config, Normalizer.from_stats(manifest.stats, config.position_scale),
+                           noise_dim=48)
+        batch = training_batch(ds, start_u=0.5) if split == "train" else ds.batch(np.arange(len(ds)))
+        return batch.get("loss_weight")
+
+    alone = weights(30.0, 0.0).numpy().reshape(len(FRAMES), -1)
+    assert (alone[:, 0] == 30.0).all() and (alone[:, 1:] == 1.0).all()
+    surprise = weights(1.0, 4.0).numpy().reshape(len(FRAMES), -1)
+    both = weights(30.0, 4.0).numpy().reshape(len(FRAMES), -1)
+    np.testing.assert_allclose(both[:, 0], 30.0 * surprise[:, 0], rtol=1e-6)  # mid-trajectory: they multiply
+    np.testing.assert_allclose(both[:, 1:], surprise[:, 1:], rtol=1e-6)
+    assert weights(1.0, 0.0) is None  # the default: no weight at all
+    assert weights(30.0, 0.0, split="val") is None  # validation never weights
 
 
 def test_the_weighted_l1_is_the_weighted_mean_over_what_counts():
@@ -403,3 +425,45 @@ def test_reference_l1_scores_the_anticipation_head_beside_copying_and_blindfolde
     assert report["model_l1"] == pytest.approx(float(by_hand), rel=1e-5)
     assert report["copy_l1"] == pytest.approx(zero["copy_l1"], rel=1e-6)  # other batches: float32 sums
     assert report["other_images_l1"] != report["model_l1"]
+
+
+def test_boa_sees_the_depth_grid_per_cell_and_decodes_as_it_trains():
+    """``dvgformer.boa_sees_depth``: zero-initialised, the model computes what it does
+    without it; trained (random last layer), ``<BoA>``'s input tells a depth grid from its
+    mirror, and KV-cache decoding still equals teacher forcing."""
+    from train.infer import generate
+
+    torch.manual_seed(0)
+    plain = DVGFormer(DVGFormerConfig(**TINY, max_frames=6)).eval()
+    torch.manual_seed(0)
+    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, boa_sees_depth=True)).eval()
+    model.load_state_dict(plain.state_dict(), strict=False)
+    assert {k.split(".")[0] for k in set(model.state_dict()) - set(plain.state_dict())} == {"depth_view"}
+    g = torch.Generator().manual_seed(3)
+    dino, depth = torch.randn(6, 2, 45, 32, generator=g), torch.rand(6, 2, 5, 9, generator=g) + 0.1
+    for m in (plain, model):  # heads with weights, as training gives them
+        torch.manual_seed(1)
+        m.head.reset_parameters()
+    norm = Normalizer([0.0] * 6, [1.0] * 6)
+    noise = torch.randn(2, 48, generator=g)
+    features = lambda t, p, q: (dino[t], depth[t])
+    torch.testing.assert_close(generate(model, norm, features, 6, noise)["motions"],
+                               generate(plain, norm, features, 6, noise)["motions"])
+    with torch.no_grad():
+        model.depth_view[-1].weight.normal_(0, 0.3)
+    left = depth[:1, :1]  # (1, 1, 5, 9)
+    boa = lambda d: model.boa_tokens(torch.zeros(1, 1, 1, 6), (1, 1, 1), d)
+    assert (boa(left) - boa(left.flip(-1))).abs().max() > 1e-3
+    assert (plain.boa_tokens(torch.zeros(1, 1, 1, 6), (1, 1, 1), left)
+            - plain.boa_tokens(torch.zeros(1, 1, 1, 6), (1, 1, 1), left.flip(-1))).abs().max() == 0
+    cached = generate(model, norm, features, 6, noise)
+    full = generate(model, norm, features, 6, noise, use_cache=False)
+    torch.testing.assert_close(cached["motions"], full["motions"], atol=1e-5, rtol=0)
+    pose = norm.pose_tokens(cached["positions"][:, :-1:5], cached["quats"][:, :-1:5])
+    batch = {"pose": pose, "dino": dino.transpose(0, 1), "depth": depth.transpose(0, 1), "motion": cached["motions"],
+             "noise": noise, "motion_mask": torch.ones(2, 6, 5, dtype=torch.bool), "fpv": torch.tensor([2, 2])}
+    with torch.no_grad():
+        torch.testing.assert_close(model(batch)["pred"], cached["motions"], atol=1e-5, rtol=0)
+    # a checkpoint from before the field has no such input
+    assert DVGFormerConfig.from_dict({k: v for k, v in model.config.to_dict().items()
+                                      if k != "boa_sees_depth"}).boa_sees_depth is False

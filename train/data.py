@@ -19,8 +19,8 @@ motions, with the feature of the mirrored image (the feature cache holds both).
 Loss mask: ``loss_mask`` (B, T, 5, 6) says which motion *components* count in the L1.
 Steps from or to an interpolated frame (a pose SfM did not measure) count nowhere
 (``mask_interpolated_steps``).
-With ``surprise_weight`` > 0, training batches also carry ``loss_weight`` (B, T, 5):
-how many times each motion counts (``DataConfig.surprise_weight``). With
+With ``surprise_weight`` > 0 or ``first_motion_weight`` ≠ 1, training batches also carry
+``loss_weight`` (B, T, 5): how many times each motion counts (``DataConfig``). With
 ``history_noise`` > 0 they carry ``motion_input`` (B, T, 5, 6): the motions DVGFormer
 reads, perturbed, while ``motion`` stays the target.
 Padding counts nowhere (as ``motion_mask``); on a trajectory whose manifest row says
@@ -83,6 +83,17 @@ class DataConfig:
     learns to extrapolate and can ignore the few steps where a flight starts to turn or
     climb away from something (issue 19). 0: every motion counts once. Validation and the
     reference predictors never weight."""
+    first_motion_weight: float = bounded(1.0, ge=1)
+    """Training only: how many times each window's first motion counts in the L1 (1: like
+    every other). It is the one motion predicted with no motion history, from the pose
+    and the images alone, which is what a closed-loop episode's first step must do.
+    Why: the reactive flights decide which way to turn around a wall in their first frame
+    (median onset 0.5 frames on the 3,200-flight set W2); every later motion of a window
+    continues the turn already in its history. One motion in 150 is too little loss to
+    learn the decision from: a model trained without this predicts ≈ 0 there, while a
+    linear probe of the first frame's rendered depth tells the open side in 99 % of
+    W2's validation wall flights (docs/TRAINING-RUN.md, session 14). With
+    ``surprise_weight`` the two multiply. Validation and the reference predictors never weight."""
     history_noise: float = bounded(0.0, ge=0)
     """Training only, DVGFormer: the motions the model *reads* (its motion tokens, the
     ``<BoA>`` token's previous motion and the residual base) get a Gaussian random walk
@@ -237,9 +248,10 @@ class WindowDataset:
         if c.mask_interpolated_steps:  # a step from or to a pose SfM did not measure
             next_row = np.minimum(row + 1, len(m.interpolated) - 1)
             loss_mask &= ~(m.interpolated[row] | m.interpolated[next_row])[..., None]
-        weighted = random["target_u"] is not None and c.surprise_weight > 0  # training batches only
-        if weighted:
+        weighted = random["target_u"] is not None and (c.surprise_weight > 0 or c.first_motion_weight != 1)
+        if weighted:  # training batches only
             weight = 1.0 + c.surprise_weight * np.minimum(self.surprise(row, local, motion_mask), 1.0)
+            weight[:, 0] *= c.first_motion_weight
         pose = np.where(frame_mask[..., None], self.norm.pose_tokens(positions, quats), 0.0)
         image_id = np.where(frame_mask, m.image_id[image_row], -1)
 

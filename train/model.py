@@ -129,6 +129,17 @@ class DVGFormerConfig(ModelConfig):
     anticipation_weight: float = bounded(1.0, ge=0)
     """Weight of the mean anticipation L1 against the mean motion L1 (a frame whose H
     frames ahead are not all in the window, or not all counted, adds nothing)."""
+    boa_sees_depth: bool = False
+    """``<BoA>``'s input also gets the whole depth grid of its frame (5 × 9, scaled as the
+    depth branch scales it) through an MLP with weights per grid cell, its last layer
+    zero-initialised (an untrained one adds nothing). Why (issue 19): the depth branch is a
+    convolution, the same at every cell, and ``<BoA>`` starts by attending evenly to the 45
+    image tokens, so what it gets is close to the same for a view and its mirror: which
+    side of a wall is open does not reach the motion until attention learns to look to the
+    side. On the 3,200-flight wall set W2 a linear probe of the first frame's depth grid
+    tells the open side in 99 % of the validation wall flights, while a model trained
+    without this predicts the same first yaw rate for all of them (docs/TRAINING-RUN.md,
+    session 14). Not part of the paper."""
     release_layout: bool = False
     """The release's prefix order ``[drone type, noise]``, both LayerNorm'd, and raw pooled
     depth (no division by its mean): set by ``--init-from-release`` (with residual_motion
@@ -176,17 +187,21 @@ class ImageTokenizer(nn.Module):
                                    nn.Conv2d(d, d, 3, padding=1), nn.GELU(),
                                    nn.Conv2d(d, d, 3, padding=1))
 
-    def forward(self, dino: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        """dino (..., 45, C), depth (..., 5, 9) → (..., 45, d)."""
-        lead = depth.shape[:-2]
+    def scaled_depth(self, depth: torch.Tensor) -> torch.Tensor:
+        """(..., 5, 9) pooled depth as the branch reads it."""
         # Depth-Anything's output is relative (inverse) depth with an arbitrary scale per
         # image: divide by the image's mean so that only the shape of the map counts (the
         # release feeds it raw: off in its layout).
         if self.scale_invariant_depth:
-            depth = depth / depth.mean((-2, -1), keepdim=True).abs().clamp_min(1e-20)
-        elif self.depth_scale_m:  # metric inverse depth (``ModelConfig.depth_scale_m``)
-            depth = depth * self.depth_scale_m
-        z = self.depth(depth.reshape(-1, 1, *self.grid)).flatten(2).transpose(1, 2)
+            return depth / depth.mean((-2, -1), keepdim=True).abs().clamp_min(1e-20)
+        if self.depth_scale_m:  # metric inverse depth (``ModelConfig.depth_scale_m``)
+            return depth * self.depth_scale_m
+        return depth
+
+    def forward(self, dino: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """dino (..., 45, C), depth (..., 5, 9) → (..., 45, d)."""
+        lead = depth.shape[:-2]
+        z = self.depth(self.scaled_depth(depth).reshape(-1, 1, *self.grid)).flatten(2).transpose(1, 2)
         return self.dino(dino) + z.reshape(*lead, -1, z.shape[-1])
 
 
@@ -228,6 +243,11 @@ class DVGFormer(nn.Module):
         if c.residual_motion:  # the correction starts at zero: an untrained model copies the previous motion
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
+        if c.boa_sees_depth:
+            cells = c.image_grid[0] * c.image_grid[1]
+            self.depth_view = mlp([cells, d, d])
+            nn.init.zeros_(self.depth_view[-1].weight)
+            nn.init.zeros_(self.depth_view[-1].bias)
         if c.anticipation_frames:
             self.anticipation_head = nn.Linear(d, c.motion_dim)
             nn.init.zeros_(self.anticipation_head.weight)
@@ -256,12 +276,17 @@ class DVGFormer(nn.Module):
             return self.embed_ln(torch.stack([fpv_token, noise], 1)) + self.prefix_pe[[1, 0]]
         return torch.stack([noise, self.embed_ln(fpv_token)], 1) + self.prefix_pe
 
-    def boa_tokens(self, previous: torch.Tensor | None, lead: tuple) -> torch.Tensor:
+    def boa_tokens(self, previous: torch.Tensor | None, lead: tuple, depth: torch.Tensor | None = None) -> torch.Tensor:
         """(*lead, d) ``<BoA>`` inputs: the learned token, plus the embedded previous motion
-        (*lead, 6) with residual motions."""
-        if not self.config.residual_motion:
-            return self.boa.expand(*lead, -1)
-        return self.boa + self.motion_tokenizer(previous)
+        (*lead, 6) with residual motions, plus the frame's depth grid (*lead[:-1], 5, 9)
+        with ``boa_sees_depth``."""
+        x = self.boa.expand(*lead, -1)
+        if self.config.residual_motion:
+            x = x + self.motion_tokenizer(previous)
+        if self.config.boa_sees_depth:
+            view = self.depth_view(self.image_tokenizer.scaled_depth(depth).flatten(-2))
+            x = x + view.reshape(*lead, -1)
+        return x
 
     def frame_tokens(self, pose, dino, depth, motion, first_frame: int = 0) -> torch.Tensor:
         """(B, T, 52, d) for T frames: pose (B, T, 7), dino (B, T, 45, C), depth
@@ -269,7 +294,7 @@ class DVGFormer(nn.Module):
         B, T = pose.shape[:2]
         previous = previous_motions(motion)[:, :, :1] if self.config.residual_motion else None
         parts = [self.pose_tokenizer(pose).unsqueeze(2), self.image_tokenizer(dino, depth),
-                 self.boa_tokens(previous, (B, T, 1)), self.motion_tokenizer(motion)]
+                 self.boa_tokens(previous, (B, T, 1), depth), self.motion_tokenizer(motion)]
         x = self.embed_ln(torch.cat(parts, 2))
         frame = torch.arange(first_frame, first_frame + T, device=x.device)
         sub = torch.arange(self.config.tokens_per_frame, device=x.device)
@@ -284,7 +309,7 @@ class DVGFormer(nn.Module):
         if pose is not None:
             B = pose.shape[0]
             x = torch.cat([self.pose_tokenizer(pose)[:, None], self.image_tokenizer(dino, depth),
-                           self.boa_tokens(None if previous is None else previous[:, None], (B, 1))], 1)
+                           self.boa_tokens(None if previous is None else previous[:, None], (B, 1), depth)], 1)
             sub = torch.arange(self.config.boa_index + 1, device=device)
         else:
             x = self.motion_tokenizer(motion)[:, None]

@@ -45,6 +45,10 @@ the way the flight turns, and loses that share when blindfolded. For a DVGFormer
 an anticipation head (``dvgformer.anticipation_frames``), ``model.anticipation`` scores
 the head the same way: its L1 against the mean motion of the next H frames, beside
 copying the motion before the frame and beside itself with another window's images.
+``model.first_motion`` scores each window's first motion alone, the one predicted with no
+motion history (what a closed-loop episode's first step is): the model beside the
+constant, the mean motion and itself with another window's images. On the reactive
+flights the decision which way to turn around a wall is made there (issue 19).
 ``pipeline train`` writes the report beside ``metrics.csv`` at the end of training
 (``reference_l1.json``); ``pipeline reference-l1 --dataset D`` computes it alone.
 """
@@ -207,6 +211,7 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
     departures = _Departures()
     anticipates = model is not None and getattr(model.config, "anticipation_frames", 0) > 0
     anticipation = {name: _L1(1) for name in ("model", "other_images", "copy")} if anticipates else {}
+    first = {name: _L1(1) for name in ("model", "other_images", "constant", "mean")} if model is not None else {}
     counted = 0
     was_training = model.training if model is not None else False
     if model is not None:
@@ -225,6 +230,11 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
                 pred_other = model({k: v.to(device) for k, v in blind.items()})["pred"].cpu()
                 scores["other_images"].add(pred_other, motion, mask)
                 departures.add(motion, mask, motion_base(motion, "linear"), out["pred"].cpu(), pred_other)
+                head = lambda x: x[:, :1, :1]  # each window's first motion: no motion history
+                for name, pred in (("model", out["pred"].cpu()), ("other_images", pred_other),
+                                   ("constant", motion.new_tensor(median).expand_as(motion)),
+                                   ("mean", torch.zeros_like(motion))):
+                    first[name].add(head(pred), head(motion), head(mask))
                 if anticipates:
                     score_anticipation(model, batch, blind, anticipation, device)
     if model is not None and was_training:
@@ -243,6 +253,7 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
             **report.pop("other_images"),
             "minus_own": paired_l1_difference(np.concatenate(scores["other_images"].window_err), model_err, count)}
         report["model"]["departures"] = departures.score()
+        report["model"]["first_motion"] = first_motion_report(first)
         if anticipates:
             report["model"]["anticipation"] = anticipation_report(anticipation, model.config.anticipation_frames)
     return report
@@ -273,6 +284,20 @@ def anticipation_report(scores: dict, frames: int) -> dict:
     count = np.concatenate(scores["model"].window_count)
     return {"frames": frames, **{f"{k}_l1": s.result()["l1"] for k, s in scores.items()},
             "minus_copy": paired_l1_difference(err["model"], err["copy"], count),
+            "other_minus_own": paired_l1_difference(err["other_images"], err["model"], count)}
+
+
+def first_motion_report(scores: dict) -> dict:
+    """Each validation window's first motion, the one predicted with no motion history (a
+    closed-loop episode's first step): the model's L1 beside the constant (median) and the
+    mean motion (what the residual base gives there), and beside itself with another
+    window's images. ``other_minus_own`` above 0: the model reads it from the images;
+    ``minus_mean`` below 0: it knows more than the mean."""
+    err = {k: np.concatenate(s.window_err) for k, s in scores.items()}
+    count = np.concatenate(scores["model"].window_count)
+    return {"windows": int((count > 0).sum()), **{f"{k}_l1": s.result()["l1"] for k, s in scores.items()},
+            "minus_mean": paired_l1_difference(err["model"], err["mean"], count),
+            "minus_constant": paired_l1_difference(err["model"], err["constant"], count),
             "other_minus_own": paired_l1_difference(err["other_images"], err["model"], count)}
 
 
@@ -309,6 +334,12 @@ def write_reference_l1(path: str | Path, train_set: WindowDataset, val_set: Wind
             f"{100 * d['agree_interval95'][1]:.1f}] (with another window's images {100 * d['other_images_agree']:.1f} %); "
             f"L1 there {d['l1']:.3f}, minus linear's {d['minus_linear']['difference']:+.3f} "
             f"[{d['minus_linear']['interval95'][0]:+.3f}, {d['minus_linear']['interval95'][1]:+.3f}]")
+        f = report["model"]["first_motion"]
+        log(f"first motion of each window (no history; {f['windows']} windows): L1 {f['model_l1']:.4f}, the mean "
+            f"motion {f['mean_l1']:.4f} (minus {f['minus_mean']['difference']:+.4f} [{f['minus_mean']['interval95'][0]:+.4f}, "
+            f"{f['minus_mean']['interval95'][1]:+.4f}]); with another window's images {f['other_images_l1']:.4f} "
+            f"(minus its own {f['other_minus_own']['difference']:+.4f} [{f['other_minus_own']['interval95'][0]:+.4f}, "
+            f"{f['other_minus_own']['interval95'][1]:+.4f}])")
         a = report["model"].get("anticipation")
         if a:
             log(f"anticipation ({a['frames']} frames ahead): L1 {a['model_l1']:.4f}, copying the motion before "
