@@ -7,7 +7,8 @@
                       [--executor dask [--scheduler ADDR]] [--batch N]
 
 ``--policy`` takes ``name[:arg]`` from ``sim.evaluate.POLICIES`` (``straight``, ``orbit``;
-and the learned ``dvgformer:CKPT`` / ``rt1:CKPT``, registered here).
+and the learned ``dvgformer:CKPT`` / ``rt1:CKPT`` and ``dvgformer-foresight:CKPT[@BLEND]``,
+registered here).
 """
 from __future__ import annotations
 
@@ -31,6 +32,24 @@ def learned_factory(kind: str, arg: str | None):
     return LearnedPolicy.from_checkpoint(arg, kind=kind)
 
 
+def foresight_factory(arg: str | None):
+    """``dvgformer-foresight:CKPT[@BLEND]``: a DVGFormer checkpoint with an anticipation head,
+    flying BLEND (default 1) × the head's guess of the next frames' mean motion plus the
+    rest × its own motions (``train.infer.DVGFormerDecoder._fly_foresight``)."""
+    from train.infer import LearnedPolicy
+
+    if not arg:
+        raise ValueError("dvgformer-foresight needs its checkpoint: dvgformer-foresight:runs/NAME/checkpoint[@BLEND]")
+    path, at, blend = arg.rpartition("@") if "@" in arg else (arg, "", "")
+    try:
+        foresight = float(blend) if at else 1.0
+    except ValueError:
+        raise ValueError(f"dvgformer-foresight:{arg}: BLEND after @ must be a number in (0, 1], got {blend!r}") from None
+    if not 0.0 < foresight <= 1.0:
+        raise ValueError(f"dvgformer-foresight:{arg}: BLEND must be in (0, 1], got {foresight}")
+    return LearnedPolicy.from_checkpoint(path, kind="dvgformer", foresight=foresight)
+
+
 def checkpoint_motion_mean(arg: str) -> tuple:
     """The mean motion of the data a checkpoint was trained on (its normaliser statistics):
     what the report's ``constant`` row flies beside it."""
@@ -47,6 +66,9 @@ def add_parsers(sub) -> None:
     for kind in model_names():  # every registered model flies as NAME:CKPT (a policy of that name stays)
         if kind not in POLICIES:
             register_policy(kind, partial(learned_factory, kind), motion_mean=checkpoint_motion_mean)
+    if "dvgformer-foresight" not in POLICIES:
+        register_policy("dvgformer-foresight", foresight_factory,
+                        motion_mean=lambda arg: checkpoint_motion_mean(arg.rpartition("@")[0] if "@" in arg else arg))
     r = sub.add_parser("reaction", help="did each policy react to the block? obstacle-ahead vs training, start by start",
                        description="Pair each obstacle-ahead episode with the same start flown without the block "
                                    "(a training-set evaluation of the same policies, scenes and starts) and report "

@@ -467,3 +467,43 @@ def test_boa_sees_the_depth_grid_per_cell_and_decodes_as_it_trains():
     # a checkpoint from before the field has no such input
     assert DVGFormerConfig.from_dict({k: v for k, v in model.config.to_dict().items()
                                       if k != "boa_sees_depth"}).boa_sees_depth is False
+
+
+def test_foresight_flies_the_anticipation_heads_guess_and_keeps_what_it_flew():
+    """``foresight = 1``: every motion flown is the anticipation head's guess at its frame's
+    ``<BoA>``, and the context holds the flown motions: teacher-forced on the path it flew,
+    the model's head guesses exactly those motions (KV cache or not). A blend flies the
+    share of each; a model without the head is refused."""
+    from app.sim_commands import foresight_factory
+    from train.infer import LearnedPolicy, generate
+
+    torch.manual_seed(0)
+    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2)).eval()
+    with torch.no_grad():
+        model.head.weight.normal_(0, 0.05)
+        model.anticipation_head.weight.normal_(0, 0.05)
+    g = torch.Generator().manual_seed(3)
+    dino, depth = torch.randn(6, 2, 45, 32, generator=g), torch.rand(6, 2, 5, 9, generator=g) + 0.1
+    features = lambda t, p, q: (dino[t], depth[t])
+    norm, noise = Normalizer([0.0] * 6, [1.0] * 6), torch.randn(2, 48, generator=g)
+    flown = generate(model, norm, features, 6, noise, foresight=1.0)
+    assert (flown["motions"] - flown["motions"][:, :, :1]).abs().max() == 0  # one guess per frame
+    uncached = generate(model, norm, features, 6, noise, foresight=1.0, use_cache=False)
+    torch.testing.assert_close(uncached["motions"], flown["motions"], atol=1e-5, rtol=0)
+    pose = norm.pose_tokens(flown["positions"][:, :-1:5], flown["quats"][:, :-1:5])
+    batch = {"pose": pose, "dino": dino.transpose(0, 1), "depth": depth.transpose(0, 1), "motion": flown["motions"],
+             "noise": noise, "motion_mask": torch.ones(2, 6, 5, dtype=torch.bool), "fpv": torch.tensor([2, 2])}
+    with torch.no_grad():
+        hidden, read = model.frame_hidden(batch)
+        guess = model.anticipation(hidden[:, :, model.config.boa_index], read)
+    torch.testing.assert_close(guess, flown["motions"][:, :, 0], atol=1e-5, rtol=0)
+    own = generate(model, norm, features, 6, noise)["motions"]
+    half = generate(model, norm, features, 1, noise, foresight=0.5)["motions"]  # frame 0: same context
+    torch.testing.assert_close(half, 0.5 * own[:, :1] + 0.5 * flown["motions"][:, :1], atol=1e-5, rtol=0)
+    plain = DVGFormer(DVGFormerConfig(**TINY, max_frames=6)).eval()
+    with pytest.raises(ValueError, match="anticipation head"):
+        generate(plain, norm, features, 1, noise, foresight=1.0)
+    with pytest.raises(ValueError, match="anticipation head"):
+        LearnedPolicy(plain, norm, None, foresight=0.5)
+    with pytest.raises(ValueError, match="BLEND"):
+        foresight_factory("runs/x/checkpoint@1.5")

@@ -104,8 +104,13 @@ class DVGFormerDecoder:
     token history when decoding without it), the chunk's first frame."""
 
     def __init__(self, model: DVGFormer, normalizer: Normalizer, noise: torch.Tensor, fpv: torch.Tensor,
-                 use_cache: bool = True, chunk_step: int = CHUNK_STEP):
-        self.model, self.norm, self.use_cache = model, normalizer, use_cache
+                 use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0):
+        if foresight and not getattr(model.config, "anticipation_frames", 0):
+            raise ValueError("foresight flies the anticipation head's guess: this model has none "
+                             "(trained without dvgformer.anticipation_frames)")
+        if not 0.0 <= foresight <= 1.0:
+            raise ValueError(f"foresight is a blend in [0, 1], got {foresight}")
+        self.model, self.norm, self.use_cache, self.foresight = model, normalizer, use_cache, foresight
         self.noise, self.fpv = noise, fpv
         self.chunk_step = chunk_step
         self.frames: list[dict] = []  # per frame: position, quat (episode frame), dino, depth, motion
@@ -115,16 +120,18 @@ class DVGFormerDecoder:
         self.pending = None  # the previous frame's last motion token, fed with the next frame
         self.rebuilds = 0
 
-    def _feed(self, x: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+    def _feed(self, x: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
         """Feed new tokens; the motion predicted by the last one (B, 6), ``previous`` the
-        motion before it (the base of a residual prediction)."""
+        motion before it (the base of a residual prediction; None: only feed). The last
+        token's output stays in ``self.last_hidden``."""
         if self.use_cache:
             hidden, self.cache = self.model.run(x, self.cache if self.cache is not None else new_cache(),
                                                 use_cache=True)
         else:
             self.tokens = x if self.tokens is None else torch.cat([self.tokens, x], 1)
             hidden, _ = self.model.run(self.tokens)
-        return self.model.predict(hidden[:, -1], previous)
+        self.last_hidden = hidden[:, -1]
+        return None if previous is None else self.model.predict(self.last_hidden, previous)
 
     def _pose_tokens(self, position, quat):
         """(B, L, 7) pose tokens of (B, L, 3/4) episode poses, relative to the chunk's first frame."""
@@ -170,14 +177,34 @@ class DVGFormerDecoder:
         parts = ([m.prefix_tokens(self.noise, self.fpv)] if self.cache is None and self.tokens is None else [])
         parts += ([self.pending] if self.pending is not None else []) + [x]
         motions = [self._feed(torch.cat(parts, 1), base())]
+        boa_hidden = self.last_hidden
         context.append(motions[-1])
         for k in range(c.motions_per_frame - 1):
             motions.append(self._feed(m.partial_frame_tokens(t, motion=motions[-1], k=k), base()))
             context.append(motions[-1])
-        self.pending = m.partial_frame_tokens(t, motion=motions[-1], k=c.motions_per_frame - 1)
         out = torch.stack(motions, 1)
+        if self.foresight:
+            out = self._fly_foresight(t, out, boa_hidden, previous)
+        self.pending = m.partial_frame_tokens(t, motion=out[:, -1], k=c.motions_per_frame - 1)
         self.frames[-1]["motion"] = out
         return out
+
+    def _fly_foresight(self, t: int, motions: torch.Tensor, boa_hidden: torch.Tensor,
+                       previous: torch.Tensor) -> torch.Tensor:
+        """The frame's flown motions (B, K, 6): ``foresight`` × the anticipation head's guess
+        of the mean motion of the next H frames (read at ``<BoA>``) + the rest × the
+        model's own. The context then holds what was flown: the frame's motion tokens fed
+        for the model's own motions are taken back and the flown ones fed instead."""
+        m, K = self.model, self.model.config.motions_per_frame
+        guess = m.anticipation_head(boa_hidden).float() + (previous.float() if m.config.residual_motion else 0.0)
+        flown = (1 - self.foresight) * motions + self.foresight * guess[:, None]
+        if K > 1:
+            if self.use_cache:
+                self.cache.crop(-(K - 1))
+            else:
+                self.tokens = self.tokens[:, :-(K - 1)]
+            self._feed(torch.cat([m.partial_frame_tokens(t, motion=flown[:, k], k=k) for k in range(K - 1)], 1), None)
+        return flown
 
     def keep(self, rows: torch.Tensor) -> None:
         """Keep only these rows (B') of the batch: every other path's state — its frames,
@@ -228,27 +255,31 @@ def fpv_code(model, fpv: bool | None) -> int:
 
 
 def make_decoder(model, normalizer: Normalizer, noise: torch.Tensor, fpv: bool | None = None,
-                 use_cache: bool = True, chunk_step: int = CHUNK_STEP):
+                 use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0):
     """A decoder for B = len(noise) paths: a registered model's own (``model.make_decoder``,
-    ``train.registry``), else DVGFormer's or the baseline's."""
+    ``train.registry``), else DVGFormer's or the baseline's. ``foresight`` (DVGFormer with an
+    anticipation head only): ``DVGFormerDecoder._fly_foresight``."""
+    if foresight and (hasattr(model, "make_decoder") or isinstance(model, RT1Baseline)):
+        raise ValueError(f"foresight needs a DVGFormer with an anticipation head, not {getattr(model, 'kind', model)!r}")
     if hasattr(model, "make_decoder"):
         return model.make_decoder(normalizer, noise, fpv, use_cache)
     if isinstance(model, RT1Baseline):
         return RT1Decoder(model, len(noise))
     code = torch.full((len(noise),), fpv_code(model, fpv), dtype=torch.long, device=noise.device)
-    return DVGFormerDecoder(model, normalizer, noise, code, use_cache, chunk_step)
+    return DVGFormerDecoder(model, normalizer, noise, code, use_cache, chunk_step, foresight)
 
 
 @torch.inference_mode()
 def generate(model, normalizer: Normalizer, features, n_frames: int, noise: torch.Tensor,
-             fpv: bool | None = None, use_cache: bool = True, chunk_step: int = CHUNK_STEP) -> dict:
+             fpv: bool | None = None, use_cache: bool = True, chunk_step: int = CHUNK_STEP,
+             foresight: float = 0.0) -> dict:
     """An open-loop path of ``n_frames`` frames (5 motions each) for each noise row.
 
     ``features(t, position, quat)`` gives frame t's (dino (B, 45, C), depth (B, 5, 9)) at
     the pose reached so far (a renderer would render there; a test may ignore it).
     Returns normalised and raw motions (B, N, 5, 6) and the path (B, 5N + 1, 3 / 4)."""
     B = len(noise)
-    decoder = make_decoder(model, normalizer, noise, fpv, use_cache, chunk_step)
+    decoder = make_decoder(model, normalizer, noise, fpv, use_cache, chunk_step, foresight)
     position = noise.new_zeros(B, 3)
     quat = noise.new_tensor([1.0, 0, 0, 0]).expand(B, 4)
     normalised, raw = [], []
@@ -285,10 +316,12 @@ class LearnedPolicy:
     ``select_action(observation)`` every 3-fps frame → (5, 6) motions (manifest units).
 
     The ``<Cond>`` noise of episode k is drawn from ``seed`` and k: the same seed gives the
-    same episodes, another seed other paths."""
+    same episodes, another seed other paths. ``foresight`` (0 to 1; a DVGFormer with an
+    anticipation head): fly that share of the head's guess of the next 2 s's mean motion in
+    place of the model's own motions (``DVGFormerDecoder._fly_foresight``)."""
 
     def __init__(self, model, normalizer: Normalizer, extractor, seed: int = 0, use_cache: bool = True,
-                 images: dict | None = None):
+                 images: dict | None = None, foresight: float = 0.0):
         per_image = getattr(model.config, "motions_per_frame", MOTIONS_PER_IMAGE)
         if per_image != MOTIONS_PER_IMAGE:
             # the simulator steps 3 images a second, 5 motions each (sim.policy): a model of
@@ -297,7 +330,11 @@ class LearnedPolicy:
                              f"an image every {per_image} frames); the simulator flies {MOTIONS_PER_IMAGE} per "
                              "image (3 images a second): it cannot fly this model")
         self.model, self.norm, self.extractor = model.eval(), normalizer, extractor
-        self.seed, self.use_cache = seed, use_cache
+        self.seed, self.use_cache, self.foresight = seed, use_cache, foresight
+        if foresight and not (isinstance(model, DVGFormer) and model.config.anticipation_frames):
+            # refused now, not at the first episode
+            raise ValueError("foresight flies the anticipation head's guess: this model has none (a DVGFormer "
+                             "trained with dvgformer.anticipation_frames has one)")
         # how the training images were stored: observations take the same route (dataset.images)
         images = images or {}
         self.image_size = tuple(images.get("image_size") or IMAGE_SIZE)
@@ -308,7 +345,7 @@ class LearnedPolicy:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, extractor=None, seed: int = 0, device="cpu",
-                        kind: str | None = None) -> "LearnedPolicy":
+                        kind: str | None = None, foresight: float = 0.0) -> "LearnedPolicy":
         from train.features import FeatureExtractor
 
         model, norm, ckpt = load_checkpoint(path, device, kind=kind)
@@ -322,7 +359,7 @@ class LearnedPolicy:
         if extractor.revision != ckpt["backbone_revision"]:
             raise ValueError(f"the model was trained on features of backbone revision {ckpt['backbone_revision']}, "
                              f"this extractor is {extractor.revision}")
-        return cls(model, norm, extractor, seed, images=ckpt.get("images"))
+        return cls(model, norm, extractor, seed, images=ckpt.get("images"), foresight=foresight)
 
     def episode_noise(self, episode: int) -> torch.Tensor:
         """(1, d): the ``<Cond>`` noise of episode ``episode``, a function of (seed, episode)."""
@@ -331,7 +368,8 @@ class LearnedPolicy:
 
     def reset(self, observation: dict, fpv: bool | None = None) -> None:
         self.episode += 1
-        self.decoder = make_decoder(self.model, self.norm, self.episode_noise(self.episode), fpv, self.use_cache)
+        self.decoder = make_decoder(self.model, self.norm, self.episode_noise(self.episode), fpv, self.use_cache,
+                                    foresight=self.foresight)
 
     # -- batched: N episodes at once (``sim.vector.run_episodes``) ---------------------------
     def reset_batch(self, observations: list[dict], fpv: bool | None = None) -> None:
@@ -340,7 +378,7 @@ class LearnedPolicy:
         so a batch flies the same paths as the one-at-a-time run."""
         noise = torch.cat([self.episode_noise(self.episode + 1 + i) for i in range(len(observations))])
         self.episode += len(observations)
-        self.decoder = make_decoder(self.model, self.norm, noise, fpv, self.use_cache)
+        self.decoder = make_decoder(self.model, self.norm, noise, fpv, self.use_cache, foresight=self.foresight)
 
     def select_actions(self, observations: list[dict]) -> np.ndarray:
         """(B, 5, 6) motions for the B live episodes (in the batch's current row order): the
