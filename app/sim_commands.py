@@ -38,16 +38,22 @@ def foresight_factory(arg: str | None):
     rest × its own motions (``train.infer.DVGFormerDecoder._fly_foresight``)."""
     from train.infer import LearnedPolicy
 
+    path, foresight = foresight_spec(arg)
+    return LearnedPolicy.from_checkpoint(path, kind="dvgformer", foresight=foresight)
+
+
+def foresight_spec(arg: str | None) -> tuple[str, float]:
+    """``CKPT[@BLEND]`` → (CKPT, BLEND), BLEND 1 when not given."""
     if not arg:
         raise ValueError("dvgformer-foresight needs its checkpoint: dvgformer-foresight:runs/NAME/checkpoint[@BLEND]")
     path, at, blend = arg.rpartition("@") if "@" in arg else (arg, "", "")
     try:
         foresight = float(blend) if at else 1.0
     except ValueError:
-        raise ValueError(f"dvgformer-foresight:{arg}: BLEND after @ must be a number in (0, 1], got {blend!r}") from None
+        raise ValueError(f"BLEND after @ must be a number in (0, 1], got {blend!r}") from None
     if not 0.0 < foresight <= 1.0:
-        raise ValueError(f"dvgformer-foresight:{arg}: BLEND must be in (0, 1], got {foresight}")
-    return LearnedPolicy.from_checkpoint(path, kind="dvgformer", foresight=foresight)
+        raise ValueError(f"BLEND must be in (0, 1], got {foresight}")
+    return path, foresight
 
 
 def checkpoint_motion_mean(arg: str) -> tuple:
@@ -68,7 +74,7 @@ def add_parsers(sub) -> None:
             register_policy(kind, partial(learned_factory, kind), motion_mean=checkpoint_motion_mean)
     if "dvgformer-foresight" not in POLICIES:
         register_policy("dvgformer-foresight", foresight_factory,
-                        motion_mean=lambda arg: checkpoint_motion_mean(arg.rpartition("@")[0] if "@" in arg else arg))
+                        motion_mean=lambda arg: checkpoint_motion_mean(foresight_spec(arg)[0]))
     r = sub.add_parser("reaction", help="did each policy react to the block? obstacle-ahead vs training, start by start",
                        description="Pair each obstacle-ahead episode with the same start flown without the block "
                                    "(a training-set evaluation of the same policies, scenes and starts) and report "

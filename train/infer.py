@@ -105,11 +105,7 @@ class DVGFormerDecoder:
 
     def __init__(self, model: DVGFormer, normalizer: Normalizer, noise: torch.Tensor, fpv: torch.Tensor,
                  use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0):
-        if foresight and not getattr(model.config, "anticipation_frames", 0):
-            raise ValueError("foresight flies the anticipation head's guess: this model has none "
-                             "(trained without dvgformer.anticipation_frames)")
-        if not 0.0 <= foresight <= 1.0:
-            raise ValueError(f"foresight is a blend in [0, 1], got {foresight}")
+        check_foresight(model, foresight)
         self.model, self.norm, self.use_cache, self.foresight = model, normalizer, use_cache, foresight
         self.noise, self.fpv = noise, fpv
         self.chunk_step = chunk_step
@@ -196,7 +192,7 @@ class DVGFormerDecoder:
         model's own. The context then holds what was flown: the frame's motion tokens fed
         for the model's own motions are taken back and the flown ones fed instead."""
         m, K = self.model, self.model.config.motions_per_frame
-        guess = m.anticipation_head(boa_hidden).float() + (previous.float() if m.config.residual_motion else 0.0)
+        guess = m.anticipate(boa_hidden, previous)
         flown = (1 - self.foresight) * motions + self.foresight * guess[:, None]
         if K > 1:
             if self.use_cache:
@@ -254,13 +250,22 @@ def fpv_code(model, fpv: bool | None) -> int:
     return code
 
 
+def check_foresight(model, foresight: float) -> None:
+    """Refuse a ``foresight`` blend outside [0, 1], or any foresight for a model that is not
+    a DVGFormer with an anticipation head (there is no guess to fly)."""
+    if not 0.0 <= foresight <= 1.0:
+        raise ValueError(f"foresight is a blend in [0, 1], got {foresight}")
+    if foresight and not (isinstance(model, DVGFormer) and model.config.anticipation_frames):
+        raise ValueError(f"foresight flies the anticipation head's guess: this {getattr(model, 'kind', 'model')} has "
+                         "none (a DVGFormer trained with dvgformer.anticipation_frames has one)")
+
+
 def make_decoder(model, normalizer: Normalizer, noise: torch.Tensor, fpv: bool | None = None,
                  use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0):
     """A decoder for B = len(noise) paths: a registered model's own (``model.make_decoder``,
     ``train.registry``), else DVGFormer's or the baseline's. ``foresight`` (DVGFormer with an
     anticipation head only): ``DVGFormerDecoder._fly_foresight``."""
-    if foresight and (hasattr(model, "make_decoder") or isinstance(model, RT1Baseline)):
-        raise ValueError(f"foresight needs a DVGFormer with an anticipation head, not {getattr(model, 'kind', model)!r}")
+    check_foresight(model, foresight)
     if hasattr(model, "make_decoder"):
         return model.make_decoder(normalizer, noise, fpv, use_cache)
     if isinstance(model, RT1Baseline):
@@ -330,11 +335,8 @@ class LearnedPolicy:
                              f"an image every {per_image} frames); the simulator flies {MOTIONS_PER_IMAGE} per "
                              "image (3 images a second): it cannot fly this model")
         self.model, self.norm, self.extractor = model.eval(), normalizer, extractor
+        check_foresight(model, foresight)  # now, not at the first episode
         self.seed, self.use_cache, self.foresight = seed, use_cache, foresight
-        if foresight and not (isinstance(model, DVGFormer) and model.config.anticipation_frames):
-            # refused now, not at the first episode
-            raise ValueError("foresight flies the anticipation head's guess: this model has none (a DVGFormer "
-                             "trained with dvgformer.anticipation_frames has one)")
         # how the training images were stored: observations take the same route (dataset.images)
         images = images or {}
         self.image_size = tuple(images.get("image_size") or IMAGE_SIZE)

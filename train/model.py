@@ -368,8 +368,13 @@ class DVGFormer(nn.Module):
 
     def anticipation(self, boa_hidden: torch.Tensor, read: torch.Tensor) -> torch.Tensor:
         """(B, T, 6) the anticipation head's guess of each frame's ``future_mean``."""
-        base = previous_motions(read)[:, :, 0] if self.config.residual_motion else 0.0
-        return self.anticipation_head(boa_hidden).float() + base
+        return self.anticipate(boa_hidden, previous_motions(read)[:, :, 0])
+
+    def anticipate(self, boa_hidden: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        """(…, 6) the anticipation head's guess at ``<BoA>`` outputs (…, d), ``previous`` (…, 6)
+        the motion before each frame (its base with residual motions)."""
+        out = self.anticipation_head(boa_hidden).float()
+        return out + previous.float() if self.config.residual_motion else out
 
     def anticipation_l1(self, boa_hidden: torch.Tensor, read: torch.Tensor, motion: torch.Tensor,
                         mask: torch.Tensor):

@@ -221,7 +221,8 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
             batch = val_set.batch(np.arange(start, min(start + batch_size, len(val_set))))
             motion, mask = batch["motion"], batch["loss_mask"]
             counted += int(mask.sum())
-            for name, pred in reference_predictions(motion, median).items():
+            references = reference_predictions(motion, median)
+            for name, pred in references.items():
                 scores[name].add(pred, motion, mask)
             if model is not None:
                 out = model({k: v.to(device) for k, v in batch.items()})
@@ -232,7 +233,7 @@ def reference_l1(train_set: WindowDataset, val_set: WindowDataset, model=None, d
                 departures.add(motion, mask, motion_base(motion, "linear"), out["pred"].cpu(), pred_other)
                 head = lambda x: x[:, :1, :1]  # each window's first motion: no motion history
                 for name, pred in (("model", out["pred"].cpu()), ("other_images", pred_other),
-                                   ("constant", motion.new_tensor(median).expand_as(motion)),
+                                   ("constant", references["constant"]),
                                    ("mean", torch.zeros_like(motion))):
                     first[name].add(head(pred), head(motion), head(mask))
                 if anticipates:
