@@ -7,7 +7,7 @@
                       [--executor dask [--scheduler ADDR]] [--batch N]
 
 ``--policy`` takes ``name[:arg]`` from ``sim.evaluate.POLICIES`` (``straight``, ``orbit``;
-and the learned ``dvgformer:CKPT`` / ``rt1:CKPT`` and ``dvgformer-foresight:CKPT[@BLEND]``,
+and the learned ``dvgformer:CKPT`` / ``rt1:CKPT`` and ``dvgformer-foresight:CKPT[@BLEND[,ramp]]``,
 registered here).
 """
 from __future__ import annotations
@@ -33,27 +33,32 @@ def learned_factory(kind: str, arg: str | None):
 
 
 def foresight_factory(arg: str | None):
-    """``dvgformer-foresight:CKPT[@BLEND]``: a DVGFormer checkpoint with an anticipation head,
-    flying BLEND (default 1) × the head's guess of the next frames' mean motion plus the
-    rest × its own motions (``train.infer.DVGFormerDecoder._fly_foresight``)."""
+    """``dvgformer-foresight:CKPT[@BLEND[,ramp]]``: a DVGFormer checkpoint with an
+    anticipation head, flying BLEND (default 1) × the head's guess of the next frames' mean
+    motion plus the rest × its own motions, ramped into each frame with ``,ramp``
+    (``train.infer.DVGFormerDecoder._fly_foresight``)."""
     from train.infer import LearnedPolicy
 
-    path, foresight = foresight_spec(arg)
-    return LearnedPolicy.from_checkpoint(path, kind="dvgformer", foresight=foresight)
+    path, foresight, ramp = foresight_spec(arg)
+    return LearnedPolicy.from_checkpoint(path, kind="dvgformer", foresight=foresight, ramp=ramp)
 
 
-def foresight_spec(arg: str | None) -> tuple[str, float]:
-    """``CKPT[@BLEND]`` → (CKPT, BLEND), BLEND 1 when not given."""
+def foresight_spec(arg: str | None) -> tuple[str, float, bool]:
+    """``CKPT[@BLEND[,ramp]]`` → (CKPT, BLEND, ramp), BLEND 1 when not given."""
     if not arg:
-        raise ValueError("dvgformer-foresight needs its checkpoint: dvgformer-foresight:runs/NAME/checkpoint[@BLEND]")
+        raise ValueError("dvgformer-foresight needs its checkpoint: "
+                         "dvgformer-foresight:runs/NAME/checkpoint[@BLEND[,ramp]]")
     path, at, blend = arg.rpartition("@") if "@" in arg else (arg, "", "")
+    blend, comma, option = blend.partition(",")
+    if comma and option != "ramp":
+        raise ValueError(f"after BLEND, the one option is ',ramp'; got {option!r} in {arg!r}")
     try:
         foresight = float(blend) if at else 1.0
     except ValueError:
         raise ValueError(f"BLEND after @ must be a number in (0, 1], got {blend!r}") from None
     if not 0.0 < foresight <= 1.0:
         raise ValueError(f"BLEND must be in (0, 1], got {foresight}")
-    return path, foresight
+    return path, foresight, bool(comma)
 
 
 def checkpoint_motion_mean(arg: str) -> tuple:

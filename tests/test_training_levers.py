@@ -507,3 +507,49 @@ def test_foresight_flies_the_anticipation_heads_guess_and_keeps_what_it_flew():
         LearnedPolicy(plain, norm, None, foresight=0.5)
     with pytest.raises(ValueError, match="BLEND"):
         foresight_factory("runs/x/checkpoint@1.5")
+
+
+def test_ramped_foresight_eases_each_frame_from_the_last_flown_motion_to_the_guess():
+    """``ramp``: motion k of a frame goes (k + 1)/K of the way from the previous frame's last
+    flown motion to the foresight blend, so the frame ends on it; the first frame (nothing
+    flown before it) is not ramped. Teacher-forced on the path it flew, the head guesses
+    each frame's target again (the context holds the ramped motions), cache or not. The
+    CLI spec reads ``@BLEND,ramp`` and refuses another option; a ramp needs a blend."""
+    from app.sim_commands import foresight_spec
+    from train.infer import generate
+
+    torch.manual_seed(0)
+    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2)).eval()
+    with torch.no_grad():
+        model.head.weight.normal_(0, 0.05)
+        model.anticipation_head.weight.normal_(0, 0.5)
+    g = torch.Generator().manual_seed(4)
+    dino, depth = torch.randn(6, 2, 45, 32, generator=g), torch.rand(6, 2, 5, 9, generator=g) + 0.1
+    features = lambda t, p, q: (dino[t], depth[t])
+    norm, noise = Normalizer([0.0] * 6, [1.0] * 6), torch.randn(2, 48, generator=g)
+    stepped = generate(model, norm, features, 6, noise, foresight=1.0)["motions"]
+    ramped = generate(model, norm, features, 6, noise, foresight=1.0, ramp=True)
+    flown = ramped["motions"]
+    torch.testing.assert_close(flown[:, 0], stepped[:, 0], atol=1e-6, rtol=0)
+    torch.testing.assert_close(generate(model, norm, features, 6, noise, foresight=1.0, ramp=True,
+                                        use_cache=False)["motions"], flown, atol=1e-5, rtol=0)
+    pose = norm.pose_tokens(ramped["positions"][:, :-1:5], ramped["quats"][:, :-1:5])
+    batch = {"pose": pose, "dino": dino.transpose(0, 1), "depth": depth.transpose(0, 1), "motion": flown,
+             "noise": noise, "motion_mask": torch.ones(2, 6, 5, dtype=torch.bool), "fpv": torch.tensor([2, 2])}
+    with torch.no_grad():
+        hidden, read = model.frame_hidden(batch)
+        guess = model.anticipation(hidden[:, :, model.config.boa_index], read)  # (B, T, 6)
+    K = flown.shape[2]
+    for t in range(1, 6):
+        last = flown[:, t - 1, -1]
+        for k in range(K):
+            torch.testing.assert_close(flown[:, t, k], last + (k + 1) / K * (guess[:, t] - last), atol=1e-5, rtol=0)
+    # the ramp is a real change: the stepped path jumps further between frames than the ramped one
+    jump = lambda m: (m[:, 1:, 0] - m[:, :-1, -1]).abs().max()
+    assert jump(flown) < jump(stepped)
+    assert foresight_spec("runs/x/checkpoint@0.5,ramp") == ("runs/x/checkpoint", 0.5, True)
+    assert foresight_spec("runs/x/checkpoint@0.5") == ("runs/x/checkpoint", 0.5, False)
+    with pytest.raises(ValueError, match="ramp"):
+        foresight_spec("runs/x/checkpoint@0.5,smooth")
+    with pytest.raises(ValueError, match="foresight > 0"):
+        generate(model, norm, features, 1, noise, ramp=True)

@@ -104,9 +104,9 @@ class DVGFormerDecoder:
     token history when decoding without it), the chunk's first frame."""
 
     def __init__(self, model: DVGFormer, normalizer: Normalizer, noise: torch.Tensor, fpv: torch.Tensor,
-                 use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0):
-        check_foresight(model, foresight)
-        self.model, self.norm, self.use_cache, self.foresight = model, normalizer, use_cache, foresight
+                 use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0, ramp: bool = False):
+        check_foresight(model, foresight, ramp)
+        self.model, self.norm, self.use_cache, self.foresight, self.ramp = model, normalizer, use_cache, foresight, ramp
         self.noise, self.fpv = noise, fpv
         self.chunk_step = chunk_step
         self.frames: list[dict] = []  # per frame: position, quat (episode frame), dino, depth, motion
@@ -189,11 +189,19 @@ class DVGFormerDecoder:
                        previous: torch.Tensor) -> torch.Tensor:
         """The frame's flown motions (B, K, 6): ``foresight`` × the anticipation head's guess
         of the mean motion of the next H frames (read at ``<BoA>``) + the rest × the
-        model's own. The context then holds what was flown: the frame's motion tokens fed
-        for the model's own motions are taken back and the flown ones fed instead."""
+        model's own. With ``ramp``, motion k goes only (k + 1)/K of the way from the last
+        flown motion to that blend: the guess changes once a frame, and flown as a step it
+        is the largest jump of the path (Δω is a maximum); the first frame, with nothing
+        flown before it, is not ramped. The context then holds what was flown: the frame's
+        motion tokens fed for the model's own motions are taken back and the flown ones fed
+        instead."""
         m, K = self.model, self.model.config.motions_per_frame
         guess = m.anticipate(boa_hidden, previous)
         flown = (1 - self.foresight) * motions + self.foresight * guess[:, None]
+        if self.ramp and len(self.frames) > 1:
+            last = self.frames[-2]["motion"][:, -1:]
+            share = torch.arange(1, K + 1, dtype=flown.dtype, device=flown.device)[None, :, None] / K
+            flown = last + share * (flown - last)
         if K > 1:
             if self.use_cache:
                 self.cache.crop(-(K - 1))
@@ -250,41 +258,44 @@ def fpv_code(model, fpv: bool | None) -> int:
     return code
 
 
-def check_foresight(model, foresight: float) -> None:
+def check_foresight(model, foresight: float, ramp: bool = False) -> None:
     """Refuse a ``foresight`` blend outside [0, 1], or any foresight for a model that is not
-    a DVGFormer with an anticipation head (there is no guess to fly)."""
+    a DVGFormer with an anticipation head (there is no guess to fly); ``ramp`` ramps into
+    the foresight blend, so it needs one."""
     if not 0.0 <= foresight <= 1.0:
         raise ValueError(f"foresight is a blend in [0, 1], got {foresight}")
+    if ramp and not foresight:
+        raise ValueError("ramp ramps each frame into the foresight blend: give a foresight > 0 with it")
     if foresight and not (isinstance(model, DVGFormer) and model.config.anticipation_frames):
         raise ValueError(f"foresight flies the anticipation head's guess: this {getattr(model, 'kind', 'model')} has "
                          "none (a DVGFormer trained with dvgformer.anticipation_frames has one)")
 
 
 def make_decoder(model, normalizer: Normalizer, noise: torch.Tensor, fpv: bool | None = None,
-                 use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0):
+                 use_cache: bool = True, chunk_step: int = CHUNK_STEP, foresight: float = 0.0, ramp: bool = False):
     """A decoder for B = len(noise) paths: a registered model's own (``model.make_decoder``,
-    ``train.registry``), else DVGFormer's or the baseline's. ``foresight`` (DVGFormer with an
-    anticipation head only): ``DVGFormerDecoder._fly_foresight``."""
-    check_foresight(model, foresight)
+    ``train.registry``), else DVGFormer's or the baseline's. ``foresight`` and ``ramp``
+    (DVGFormer with an anticipation head only): ``DVGFormerDecoder._fly_foresight``."""
+    check_foresight(model, foresight, ramp)
     if hasattr(model, "make_decoder"):
         return model.make_decoder(normalizer, noise, fpv, use_cache)
     if isinstance(model, RT1Baseline):
         return RT1Decoder(model, len(noise))
     code = torch.full((len(noise),), fpv_code(model, fpv), dtype=torch.long, device=noise.device)
-    return DVGFormerDecoder(model, normalizer, noise, code, use_cache, chunk_step, foresight)
+    return DVGFormerDecoder(model, normalizer, noise, code, use_cache, chunk_step, foresight, ramp)
 
 
 @torch.inference_mode()
 def generate(model, normalizer: Normalizer, features, n_frames: int, noise: torch.Tensor,
              fpv: bool | None = None, use_cache: bool = True, chunk_step: int = CHUNK_STEP,
-             foresight: float = 0.0) -> dict:
+             foresight: float = 0.0, ramp: bool = False) -> dict:
     """An open-loop path of ``n_frames`` frames (5 motions each) for each noise row.
 
     ``features(t, position, quat)`` gives frame t's (dino (B, 45, C), depth (B, 5, 9)) at
     the pose reached so far (a renderer would render there; a test may ignore it).
     Returns normalised and raw motions (B, N, 5, 6) and the path (B, 5N + 1, 3 / 4)."""
     B = len(noise)
-    decoder = make_decoder(model, normalizer, noise, fpv, use_cache, chunk_step, foresight)
+    decoder = make_decoder(model, normalizer, noise, fpv, use_cache, chunk_step, foresight, ramp)
     position = noise.new_zeros(B, 3)
     quat = noise.new_tensor([1.0, 0, 0, 0]).expand(B, 4)
     normalised, raw = [], []
@@ -323,10 +334,11 @@ class LearnedPolicy:
     The ``<Cond>`` noise of episode k is drawn from ``seed`` and k: the same seed gives the
     same episodes, another seed other paths. ``foresight`` (0 to 1; a DVGFormer with an
     anticipation head): fly that share of the head's guess of the next 2 s's mean motion in
-    place of the model's own motions (``DVGFormerDecoder._fly_foresight``)."""
+    place of the model's own motions, ``ramp``ed into each frame or not
+    (``DVGFormerDecoder._fly_foresight``)."""
 
     def __init__(self, model, normalizer: Normalizer, extractor, seed: int = 0, use_cache: bool = True,
-                 images: dict | None = None, foresight: float = 0.0):
+                 images: dict | None = None, foresight: float = 0.0, ramp: bool = False):
         per_image = getattr(model.config, "motions_per_frame", MOTIONS_PER_IMAGE)
         if per_image != MOTIONS_PER_IMAGE:
             # the simulator steps 3 images a second, 5 motions each (sim.policy): a model of
@@ -335,8 +347,8 @@ class LearnedPolicy:
                              f"an image every {per_image} frames); the simulator flies {MOTIONS_PER_IMAGE} per "
                              "image (3 images a second): it cannot fly this model")
         self.model, self.norm, self.extractor = model.eval(), normalizer, extractor
-        check_foresight(model, foresight)  # now, not at the first episode
-        self.seed, self.use_cache, self.foresight = seed, use_cache, foresight
+        check_foresight(model, foresight, ramp)  # now, not at the first episode
+        self.seed, self.use_cache, self.foresight, self.ramp = seed, use_cache, foresight, ramp
         # how the training images were stored: observations take the same route (dataset.images)
         images = images or {}
         self.image_size = tuple(images.get("image_size") or IMAGE_SIZE)
@@ -347,7 +359,7 @@ class LearnedPolicy:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, extractor=None, seed: int = 0, device="cpu",
-                        kind: str | None = None, foresight: float = 0.0) -> "LearnedPolicy":
+                        kind: str | None = None, foresight: float = 0.0, ramp: bool = False) -> "LearnedPolicy":
         from train.features import FeatureExtractor
 
         model, norm, ckpt = load_checkpoint(path, device, kind=kind)
@@ -361,7 +373,7 @@ class LearnedPolicy:
         if extractor.revision != ckpt["backbone_revision"]:
             raise ValueError(f"the model was trained on features of backbone revision {ckpt['backbone_revision']}, "
                              f"this extractor is {extractor.revision}")
-        return cls(model, norm, extractor, seed, images=ckpt.get("images"), foresight=foresight)
+        return cls(model, norm, extractor, seed, images=ckpt.get("images"), foresight=foresight, ramp=ramp)
 
     def episode_noise(self, episode: int) -> torch.Tensor:
         """(1, d): the ``<Cond>`` noise of episode ``episode``, a function of (seed, episode)."""
@@ -371,7 +383,7 @@ class LearnedPolicy:
     def reset(self, observation: dict, fpv: bool | None = None) -> None:
         self.episode += 1
         self.decoder = make_decoder(self.model, self.norm, self.episode_noise(self.episode), fpv, self.use_cache,
-                                    foresight=self.foresight)
+                                    foresight=self.foresight, ramp=self.ramp)
 
     # -- batched: N episodes at once (``sim.vector.run_episodes``) ---------------------------
     def reset_batch(self, observations: list[dict], fpv: bool | None = None) -> None:
@@ -380,7 +392,8 @@ class LearnedPolicy:
         so a batch flies the same paths as the one-at-a-time run."""
         noise = torch.cat([self.episode_noise(self.episode + 1 + i) for i in range(len(observations))])
         self.episode += len(observations)
-        self.decoder = make_decoder(self.model, self.norm, noise, fpv, self.use_cache, foresight=self.foresight)
+        self.decoder = make_decoder(self.model, self.norm, noise, fpv, self.use_cache, foresight=self.foresight,
+                                    ramp=self.ramp)
 
     def select_actions(self, observations: list[dict]) -> np.ndarray:
         """(B, 5, 6) motions for the B live episodes (in the batch's current row order): the
