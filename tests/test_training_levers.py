@@ -469,6 +469,31 @@ def test_boa_sees_the_depth_grid_per_cell_and_decodes_as_it_trains():
                                       if k != "boa_sees_depth"}).boa_sees_depth is False
 
 
+def _anticipating_model(head_std: float, seed: int):
+    """A tiny DVGFormer with an anticipation head (random heads of ``head_std``), 6 frames of
+    random features for 2 paths, and the guess its head makes at each ``<BoA>`` of a flown
+    path teacher-forced: (model, norm, noise, features, guess_on(flown))."""
+    torch.manual_seed(0)
+    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2)).eval()
+    with torch.no_grad():
+        model.head.weight.normal_(0, 0.05)
+        model.anticipation_head.weight.normal_(0, head_std)
+    g = torch.Generator().manual_seed(seed)
+    dino, depth = torch.randn(6, 2, 45, 32, generator=g), torch.rand(6, 2, 5, 9, generator=g) + 0.1
+    features = lambda t, p, q: (dino[t], depth[t])
+    norm, noise = Normalizer([0.0] * 6, [1.0] * 6), torch.randn(2, 48, generator=g)
+
+    def guess_on(flown: dict) -> torch.Tensor:
+        pose = norm.pose_tokens(flown["positions"][:, :-1:5], flown["quats"][:, :-1:5])
+        batch = {"pose": pose, "dino": dino.transpose(0, 1), "depth": depth.transpose(0, 1),
+                 "motion": flown["motions"], "noise": noise, "motion_mask": torch.ones(2, 6, 5, dtype=torch.bool),
+                 "fpv": torch.tensor([2, 2])}
+        with torch.no_grad():
+            hidden, read = model.frame_hidden(batch)
+            return model.anticipation(hidden[:, :, model.config.boa_index], read)  # (B, T, 6)
+    return model, norm, noise, features, guess_on
+
+
 def test_foresight_flies_the_anticipation_heads_guess_and_keeps_what_it_flew():
     """``foresight = 1``: every motion flown is the anticipation head's guess at its frame's
     ``<BoA>``, and the context holds the flown motions: teacher-forced on the path it flew,
@@ -477,25 +502,12 @@ def test_foresight_flies_the_anticipation_heads_guess_and_keeps_what_it_flew():
     from app.sim_commands import foresight_factory
     from train.infer import LearnedPolicy, generate
 
-    torch.manual_seed(0)
-    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2)).eval()
-    with torch.no_grad():
-        model.head.weight.normal_(0, 0.05)
-        model.anticipation_head.weight.normal_(0, 0.05)
-    g = torch.Generator().manual_seed(3)
-    dino, depth = torch.randn(6, 2, 45, 32, generator=g), torch.rand(6, 2, 5, 9, generator=g) + 0.1
-    features = lambda t, p, q: (dino[t], depth[t])
-    norm, noise = Normalizer([0.0] * 6, [1.0] * 6), torch.randn(2, 48, generator=g)
+    model, norm, noise, features, guess_on = _anticipating_model(0.05, 3)
     flown = generate(model, norm, features, 6, noise, foresight=1.0)
     assert (flown["motions"] - flown["motions"][:, :, :1]).abs().max() == 0  # one guess per frame
     uncached = generate(model, norm, features, 6, noise, foresight=1.0, use_cache=False)
     torch.testing.assert_close(uncached["motions"], flown["motions"], atol=1e-5, rtol=0)
-    pose = norm.pose_tokens(flown["positions"][:, :-1:5], flown["quats"][:, :-1:5])
-    batch = {"pose": pose, "dino": dino.transpose(0, 1), "depth": depth.transpose(0, 1), "motion": flown["motions"],
-             "noise": noise, "motion_mask": torch.ones(2, 6, 5, dtype=torch.bool), "fpv": torch.tensor([2, 2])}
-    with torch.no_grad():
-        hidden, read = model.frame_hidden(batch)
-        guess = model.anticipation(hidden[:, :, model.config.boa_index], read)
+    guess = guess_on(flown)
     torch.testing.assert_close(guess, flown["motions"][:, :, 0], atol=1e-5, rtol=0)
     own = generate(model, norm, features, 6, noise)["motions"]
     half = generate(model, norm, features, 1, noise, foresight=0.5)["motions"]  # frame 0: same context
@@ -518,27 +530,14 @@ def test_ramped_foresight_eases_each_frame_from_the_last_flown_motion_to_the_gue
     from app.sim_commands import foresight_spec
     from train.infer import generate
 
-    torch.manual_seed(0)
-    model = DVGFormer(DVGFormerConfig(**TINY, max_frames=6, anticipation_frames=2)).eval()
-    with torch.no_grad():
-        model.head.weight.normal_(0, 0.05)
-        model.anticipation_head.weight.normal_(0, 0.5)
-    g = torch.Generator().manual_seed(4)
-    dino, depth = torch.randn(6, 2, 45, 32, generator=g), torch.rand(6, 2, 5, 9, generator=g) + 0.1
-    features = lambda t, p, q: (dino[t], depth[t])
-    norm, noise = Normalizer([0.0] * 6, [1.0] * 6), torch.randn(2, 48, generator=g)
+    model, norm, noise, features, guess_on = _anticipating_model(0.5, 4)
     stepped = generate(model, norm, features, 6, noise, foresight=1.0)["motions"]
     ramped = generate(model, norm, features, 6, noise, foresight=1.0, ramp=True)
     flown = ramped["motions"]
     torch.testing.assert_close(flown[:, 0], stepped[:, 0], atol=1e-6, rtol=0)
     torch.testing.assert_close(generate(model, norm, features, 6, noise, foresight=1.0, ramp=True,
                                         use_cache=False)["motions"], flown, atol=1e-5, rtol=0)
-    pose = norm.pose_tokens(ramped["positions"][:, :-1:5], ramped["quats"][:, :-1:5])
-    batch = {"pose": pose, "dino": dino.transpose(0, 1), "depth": depth.transpose(0, 1), "motion": flown,
-             "noise": noise, "motion_mask": torch.ones(2, 6, 5, dtype=torch.bool), "fpv": torch.tensor([2, 2])}
-    with torch.no_grad():
-        hidden, read = model.frame_hidden(batch)
-        guess = model.anticipation(hidden[:, :, model.config.boa_index], read)  # (B, T, 6)
+    guess = guess_on(ramped)
     K = flown.shape[2]
     for t in range(1, 6):
         last = flown[:, t - 1, -1]
