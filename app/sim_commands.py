@@ -7,7 +7,7 @@
                       [--executor dask [--scheduler ADDR]] [--batch N]
 
 ``--policy`` takes ``name[:arg]`` from ``sim.evaluate.POLICIES`` (``straight``, ``orbit``;
-and the learned ``dvgformer:CKPT`` / ``rt1:CKPT`` and ``dvgformer-foresight:CKPT[@BLEND[,ramp]]``,
+and the learned ``dvgformer:CKPT`` / ``rt1:CKPT`` and ``dvgformer-foresight[-ramp]:CKPT[@BLEND]``,
 registered here).
 """
 from __future__ import annotations
@@ -32,33 +32,29 @@ def learned_factory(kind: str, arg: str | None):
     return LearnedPolicy.from_checkpoint(arg, kind=kind)
 
 
-def foresight_factory(arg: str | None):
-    """``dvgformer-foresight:CKPT[@BLEND[,ramp]]``: a DVGFormer checkpoint with an
-    anticipation head, flying BLEND (default 1) × the head's guess of the next frames' mean
-    motion plus the rest × its own motions, ramped into each frame with ``,ramp``
-    (``train.infer.DVGFormerDecoder._fly_foresight``)."""
+def foresight_factory(arg: str | None, ramp: bool = False):
+    """``dvgformer-foresight:CKPT[@BLEND]``: a DVGFormer checkpoint with an anticipation head,
+    flying BLEND (default 1) × the head's guess of the next frames' mean motion plus the
+    rest × its own motions; ``dvgformer-foresight-ramp:CKPT[@BLEND]`` ramps each frame into
+    that blend (``train.infer.DVGFormerDecoder._fly_foresight``)."""
     from train.infer import LearnedPolicy
 
-    path, foresight, ramp = foresight_spec(arg)
+    path, foresight = foresight_spec(arg)
     return LearnedPolicy.from_checkpoint(path, kind="dvgformer", foresight=foresight, ramp=ramp)
 
 
-def foresight_spec(arg: str | None) -> tuple[str, float, bool]:
-    """``CKPT[@BLEND[,ramp]]`` → (CKPT, BLEND, ramp), BLEND 1 when not given."""
+def foresight_spec(arg: str | None) -> tuple[str, float]:
+    """``CKPT[@BLEND]`` → (CKPT, BLEND), BLEND 1 when not given."""
     if not arg:
-        raise ValueError("dvgformer-foresight needs its checkpoint: "
-                         "dvgformer-foresight:runs/NAME/checkpoint[@BLEND[,ramp]]")
+        raise ValueError("dvgformer-foresight needs its checkpoint: dvgformer-foresight:runs/NAME/checkpoint[@BLEND]")
     path, at, blend = arg.rpartition("@") if "@" in arg else (arg, "", "")
-    blend, comma, option = blend.partition(",")
-    if comma and option != "ramp":
-        raise ValueError(f"after BLEND, the one option is ',ramp'; got {option!r} in {arg!r}")
     try:
         foresight = float(blend) if at else 1.0
     except ValueError:
         raise ValueError(f"BLEND after @ must be a number in (0, 1], got {blend!r}") from None
     if not 0.0 < foresight <= 1.0:
         raise ValueError(f"BLEND must be in (0, 1], got {foresight}")
-    return path, foresight, bool(comma)
+    return path, foresight
 
 
 def checkpoint_motion_mean(arg: str) -> tuple:
@@ -77,9 +73,10 @@ def add_parsers(sub) -> None:
     for kind in model_names():  # every registered model flies as NAME:CKPT (a policy of that name stays)
         if kind not in POLICIES:
             register_policy(kind, partial(learned_factory, kind), motion_mean=checkpoint_motion_mean)
-    if "dvgformer-foresight" not in POLICIES:
-        register_policy("dvgformer-foresight", foresight_factory,
-                        motion_mean=lambda arg: checkpoint_motion_mean(foresight_spec(arg)[0]))
+    for name, ramp in (("dvgformer-foresight", False), ("dvgformer-foresight-ramp", True)):
+        if name not in POLICIES:
+            register_policy(name, partial(foresight_factory, ramp=ramp),
+                            motion_mean=lambda arg: checkpoint_motion_mean(foresight_spec(arg)[0]))
     r = sub.add_parser("reaction", help="did each policy react to the block? obstacle-ahead vs training, start by start",
                        description="Pair each obstacle-ahead episode with the same start flown without the block "
                                    "(a training-set evaluation of the same policies, scenes and starts) and report "

@@ -526,7 +526,7 @@ def test_ramped_foresight_eases_each_frame_from_the_last_flown_motion_to_the_gue
     flown motion to the foresight blend, so the frame ends on it; the first frame (nothing
     flown before it) is not ramped. Teacher-forced on the path it flew, the head guesses
     each frame's target again (the context holds the ramped motions), cache or not. The
-    CLI spec reads ``@BLEND,ramp`` and refuses another option; a ramp needs a blend."""
+    CLI flies it as ``dvgformer-foresight-ramp:CKPT@BLEND``; a ramp needs a blend."""
     from app.sim_commands import foresight_spec
     from train.infer import generate
 
@@ -546,9 +546,11 @@ def test_ramped_foresight_eases_each_frame_from_the_last_flown_motion_to_the_gue
     # the ramp is a real change: the stepped path jumps further between frames than the ramped one
     jump = lambda m: (m[:, 1:, 0] - m[:, :-1, -1]).abs().max()
     assert jump(flown) < jump(stepped)
-    assert foresight_spec("runs/x/checkpoint@0.5,ramp") == ("runs/x/checkpoint", 0.5, True)
-    assert foresight_spec("runs/x/checkpoint@0.5") == ("runs/x/checkpoint", 0.5, False)
-    with pytest.raises(ValueError, match="ramp"):
-        foresight_spec("runs/x/checkpoint@0.5,smooth")
+    from sim.evaluate import POLICIES
+    from app.sim_commands import add_parsers
+    import argparse
+    add_parsers(argparse.ArgumentParser().add_subparsers())
+    assert POLICIES["dvgformer-foresight-ramp"].keywords == {"ramp": True}
+    assert foresight_spec("runs/x/checkpoint@0.5") == ("runs/x/checkpoint", 0.5)
     with pytest.raises(ValueError, match="foresight > 0"):
         generate(model, norm, features, 1, noise, ramp=True)
