@@ -9,3 +9,5 @@ OMP_NUM_THREADS=1 .venv/bin/pipeline evaluate "$@" \
 echo "rc=$?" >> /work/r15/heldout-$TAG.log
 # bash /work/r15/heldout.sh wall wall-ahead --policy nf-f50r=dvgformer-foresight-ramp:/work/r15/runs/ftNF/steps/step000400@0.5 --policy nf=dvgformer:/work/r15/runs/ftNF/steps/step000400 --policy rt1-w2=rt1:/work/r15/runs/rt1W2/steps/step000600
 # bash /work/r15/heldout.sh obst obstacle-ahead --policy nf-f50r=dvgformer-foresight-ramp:/work/r15/runs/ftNF/steps/step000400@0.5 --policy nf=dvgformer:/work/r15/runs/ftNF/steps/step000400 --policy rt1-w2=rt1:/work/r15/runs/rt1W2/steps/step000600
+# JOBS=2 bash heldout.sh ns-obst obstacle-ahead --policy ns-f50r=dvgformer-foresight-ramp:/work/r15/runs/ftNS/steps/step000400@0.5  (after the others: a second candidate)
+# JOBS=2 bash heldout.sh ns-wall wall-ahead --policy ns-f50r=dvgformer-foresight-ramp:/work/r15/runs/ftNS/steps/step000400@0.5

@@ -11,3 +11,5 @@ echo "rc=$?" >> /work/r15/screen-$TAG.log
 #   --policy fd=dvgformer:$C --policy fd-f50r=dvgformer-foresight-ramp:$C@0.5 --policy yaw-0.0105=constant:-0.0363,-0.2096,0.7912,0,-0.0105,0 --policy orbit
 # JOBS=2 bash screen.sh wall wall-ahead --policy nf-f50r=dvgformer-foresight-ramp:$N@0.5 --policy nf=dvgformer:$N \
 #   --policy s0b-f50r=dvgformer-foresight-ramp:$S@0.5 --policy s0b=dvgformer:$S
+# M=ftNS step 400: JOBS=2 bash screen.sh ns-obst obstacle-ahead --policy ns-f50r=dvgformer-foresight-ramp:$M@0.5
+#                  JOBS=2 bash screen.sh ns-wall wall-ahead --policy ns-f50r=dvgformer-foresight-ramp:$M@0.5

@@ -13,3 +13,4 @@ echo "rc=$?" >> /work/r15/train-$NAME.log
 # bash train.sh ftS0b 400 dvgformer $D --set data.surprise_weight=0 --set lr=1e-4 --set init_from=/work/r15/runs/ftS0/steps/step000400
 # bash train.sh ftNF 400 dvgformer $D --set data.flip_prob=0 --set lr=2.5e-4 --set init_from=/work/r14/runs/w2FD/steps/step001000
 # pipeline reference-l1 --dataset /work/r13/W2/dataset --checkpoint /work/r15/runs/rt1W2/steps/step000600
+# THREADS=2 bash train.sh ftNS 400 dvgformer $D --set data.flip_prob=0 --set data.surprise_weight=0 --set lr=1e-4 --set init_from=/work/r15/runs/ftNF/steps/step000400
