@@ -183,6 +183,10 @@ def add_parsers(sub) -> None:
     c.add_argument("--dataset", help="also score each candidate's validation L1 on this final manifest (the one "
                    "it was trained on) against linear extrapolation's (pipeline reference-l1 --checkpoint, "
                    "OUT/reference_l1/LABEL.json); only a candidate measurably below linear is then eligible")
+    c.add_argument("--fly-as", metavar="POLICY[@ARG]", default=None,
+                   help="fly every candidate as this checkpoint policy, POLICY:CKPT[@ARG] (e.g. "
+                        "dvgformer-foresight-ramp@0.5, the form the checkpoint will be flown in); default: "
+                        "as its own model kind (dvgformer:CKPT, rt1:CKPT)")
     c.add_argument("--scenes", type=int, default=11, help="selection scenes (default 11: one of each kind)")
     c.add_argument("--starts", type=int, default=5, help="starts per scene (default 5)")
     c.add_argument("--scene-offset", type=int, default=None,
@@ -480,6 +484,23 @@ def checkpoint_candidates(args: list[str]) -> list[tuple[str, str, str]]:
     return found
 
 
+def candidate_specs(candidates: list[tuple[str, str, str]], fly_as: str | None) -> list[str]:
+    """``LABEL=POLICY:FOLDER[@ARG]`` for each (label, kind, folder): POLICY is the candidate's
+    own model kind unless ``fly_as`` (``POLICY[@ARG]``) names another checkpoint policy. Why:
+    the checkpoint to pick is the one that flies best in the form it will be flown in (a
+    foresight blend flies differently from the model's own motions)."""
+    from sim.evaluate import MOTION_MEANS
+
+    if fly_as is None:
+        return [f"{name}={kind}:{folder}" for name, kind, folder in candidates]
+    policy, at, arg = fly_as.partition("@")
+    if policy not in MOTION_MEANS or ":" in fly_as:  # the policies that fly a checkpoint
+        raise ValueError(f"--fly-as {fly_as}: not a checkpoint policy; one of {', '.join(sorted(MOTION_MEANS))}, "
+                         "with @ARG if it takes one (e.g. dvgformer-foresight-ramp@0.5): each candidate's "
+                         "folder is its checkpoint")
+    return [f"{name}={policy}:{folder}{at}{arg}" for name, _, folder in candidates]
+
+
 def cmd_select_checkpoint(args) -> int:
     import json
 
@@ -501,7 +522,7 @@ def cmd_select_checkpoint(args) -> int:
     if unknown:
         raise ValueError(f"--kinds: unknown scene kinds {unknown}")
     candidates = checkpoint_candidates(args.candidates)
-    specs = [f"{name}={kind}:{folder}" for name, kind, folder in candidates]
+    specs = candidate_specs(candidates, args.fly_as)
     _check_policies(specs, _check_resolution(args.resolution, "--resolution"), flag="candidate")
     out = Path(args.out)
     l1 = None
@@ -550,6 +571,7 @@ def cmd_select_checkpoint(args) -> int:
                               forward_floor=FORWARD_SHARE * min(m[2] for m in means), reference_motion=means[0],
                               l1=l1, blind=blind, walls=reports.get("wall-ahead"), blind_walls=blind_walls)
     report["checkpoints"] = {name: folder for name, _, folder in candidates}
+    report["flown_as"] = {name: spec.partition("=")[2] for (name, _, _), spec in zip(candidates, specs)}
     atomic_write_bytes(out / "selection.json", json.dumps(report, indent=1).encode())
     print("\n".join(selection_lines(report)))
     if report["chosen"] is None:

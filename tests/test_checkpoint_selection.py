@@ -147,6 +147,44 @@ def test_select_checkpoint_flies_every_kept_step_on_selection_scenes(kept_run, t
     assert f"chosen: {report['chosen'] or 'none'}" in capsys.readouterr().out
 
 
+def test_fly_as_flies_every_candidate_in_the_named_form(kept_run, tmp_path, capsys):
+    """The candidates fly as ``--fly-as`` says (here ramped foresight): the same episodes as
+    ``evaluate --policy LABEL=dvgformer-foresight-ramp:CKPT@0.5`` on the same starts."""
+    run = tmp_path / "anticipating"
+    settings = {"backbones": "tiny", "batch_size": 2, "grad_accum": 1, "max_steps": 1, "checkpoint_every": 1,
+                "keep_checkpoints": "true", "progress": "false", "data.val_fraction": 0.25,
+                "dvgformer.hidden_size": 32, "dvgformer.n_layer": 1, "dvgformer.n_head": 2,
+                "dvgformer.anticipation_frames": 2}
+    args = [a for k, v in settings.items() for a in ("--set", f"{k}={v}")]
+    assert main(["train", "--dataset", str(kept_run.parent / "dataset"), "--out", str(run), *args]) == 0
+    fly = ["--scenes", "1", "--starts", "1", "--seconds", "2", "--kinds", "plain", "--scene-size", "240",
+           "--jobs", "1", "--no-progress"]
+    out = tmp_path / "selection"
+    code = main(["select-checkpoint", str(run), "--out", str(out), "--fly-as", "dvgformer-foresight-ramp@0.5", *fly])
+    report = json.loads((out / "selection.json").read_text())
+    assert code == (0 if report["chosen"] else 1)
+    folder = str(run / "steps" / "step000001")
+    assert report["flown_as"] == {"step000001": f"dvgformer-foresight-ramp:{folder}@0.5"}
+    flown = json.loads((out / "obstacle-ahead" / "report.json").read_text())
+    spec = flown["policy_specs"]["step000001"]  # reports show paths shortened (public_path)
+    assert spec.startswith("dvgformer-foresight-ramp:") and spec.endswith("/steps/step000001@0.5")
+    again = tmp_path / "evaluate"
+    assert main(["evaluate", "--policy", f"step000001=dvgformer-foresight-ramp:{folder}@0.5", "--no-constant",
+                 "--start-set", "obstacle-ahead", "--scene-offset", str(SELECTION_SCENE_OFFSET), "--no-plots",
+                 "--out", str(again), *fly]) == 0
+    direct = json.loads((again / "report.json").read_text())
+    np.testing.assert_allclose(direct["episodes"][0]["path"]["centers"], flown["episodes"][0]["path"]["centers"],
+                               atol=1e-6)
+    capsys.readouterr()
+    # a form that does not fly a checkpoint, or one the candidate cannot fly, is refused before any flight
+    for fly_as, candidates, cause in (("orbit", run, "not a checkpoint policy"),
+                                      ("dvgformer-foresight-ramp@0.5", kept_run, "anticipation head")):
+        refused = tmp_path / f"refused-{fly_as.partition('@')[0]}"
+        assert main(["select-checkpoint", str(candidates), "--out", str(refused), "--fly-as", fly_as, *fly]) == 2
+        err = capsys.readouterr().err
+        assert cause in err and fly_as.partition("@")[0] in err and not refused.exists()
+
+
 def test_a_folder_without_checkpoints_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["select-checkpoint", str(tmp_path / "empty"), "--out", str(tmp_path / "sel")]) == 2
