@@ -132,7 +132,8 @@ def parse_policy(text: str) -> tuple[str, str]:
     if name == "constant":
         return "constant", text
     if arg and _is_path(arg):
-        p = Path(arg)
+        # ``CKPT@ARG`` (dvgformer-foresight:runs/dvg/checkpoint@0.5): the folder is before the @
+        p = Path(arg.rpartition("@")[0] if "@" in Path(arg).name else arg)
         folder = p.parent if (p.suffix or p.name.startswith("checkpoint")) else p
         label = folder.name or name
         return (label if _LABEL.match(label) else _safe(label)), text

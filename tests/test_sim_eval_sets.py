@@ -133,6 +133,10 @@ def test_policy_labels_name_rows_plots_and_videos_and_no_report_holds_an_absolut
     assert parse_policy("dvgformer:/x/runs/dvg-big/checkpoint.pt") == ("dvg-big", "dvgformer:/x/runs/dvg-big/checkpoint.pt")
     assert parse_policy("fast=straight:1.5") == ("fast", "straight:1.5")
     assert parse_policy("orbit:25") == ("orbit:25", "orbit:25")
+    # an @ARG after the checkpoint (foresight's blend) is not part of its folder's name
+    ramp = "dvgformer-foresight-ramp:docs/checkpoints/dvgformer-w2NH-step1000@0.5"
+    assert parse_policy(ramp) == ("dvgformer-w2NH-step1000", ramp)
+    assert parse_policy("dvgformer-foresight:/x/runs/dvg/checkpoint@1")[0] == "dvg"
     ckpt = tmp_path / "runs" / "run7" / "checkpoint.pt"
     ckpt.parent.mkdir(parents=True)
     ckpt.write_bytes(b"not a real checkpoint")
