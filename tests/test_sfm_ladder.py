@@ -121,11 +121,17 @@ def test_ladder_and_preset_are_in_the_item_key_threads_are_not(tmp_path):
         build_params(SfmParams, {"ladder": ["fast", "slow"]}, "sfm")
 
 
-def test_a_pan_the_fixed_stride_loses_escalates_to_keyframes_and_records_the_rung(tmp_path):
+def test_a_pan_goes_up_the_ladder_until_a_rung_is_ok_and_the_ok_rung_is_right(tmp_path):
     from sim.stress import render_stress_clip
+    from sim.video import accuracy_against
 
-    # 120°/s for 8 s: fast's stride of 4 makes 32° steps (its model comes out suspect);
-    # keyframes by overlap keep every 8° step. 270×480: at 180×320 the keyframes model held
+    # 120°/s for 8 s: fast's stride of 4 makes 32° steps of a 74° lens; keyframes by overlap
+    # keep every 8° step. Here fast's model comes out suspect (4 points per frame, rotations
+    # 3° off the two-view geometry) and keyframes takes the clip; on another CPU fast's
+    # global mapper held the 32° steps and came out ok (a fresh-clone CI run). Which rung takes
+    # the clip is the mapper's floats; what holds everywhere is the ladder's contract: every
+    # rung before the last tried was not ok, the row names the rung that was, and an ok row's
+    # rotations agree with the rendered truth. 270×480: at 180×320 the keyframes model held
     # only 7 points per frame (suspect, rightly: one step 18° off)
     clip = render_stress_clip("pan120", tmp_path / "clips", seconds=8.0, fps=15, size=(270, 480))
     config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(clip.video)], workers=1,
@@ -134,24 +140,24 @@ def test_a_pan_the_fixed_stride_loses_escalates_to_keyframes_and_records_the_run
     pipe.run(until="sfm", progress=False, log=lambda *a: None)
     [row] = pipe.current_view("sfm").to_pylist()
     attempts = json.loads(row["rung_attempts"])
-    assert [a["rung"] for a in attempts] == ["fast", "keyframes"], attempts
-    assert attempts[0]["outcome"] in ("failed", "suspect"), attempts
-    if attempts[1]["outcome"] != "ok":
+    rungs = [a["rung"] for a in attempts]
+    assert rungs in (["fast"], ["fast", "keyframes"]), attempts
+    assert all(a["outcome"] in ("failed", "suspect") for a in attempts[:-1]), attempts
+    assert all(a["detail"] for a in attempts), attempts  # each attempt says why it stopped
+    assert set(json.loads(row["timings"])["rung_cpu_s"]) == set(rungs)
+    if attempts[-1]["outcome"] != "ok":
         # keyframes' model of this pan can come out suspect too (mapper and render floats vary
         # between runs; seen once in a fresh-clone suite here): then it is flagged, never ok
-        assert row["status"] != "ok", row
+        assert rungs == ["fast", "keyframes"] and row["status"] != "ok", row
         return
-    assert row["status"] == "ok" and row["sfm_rung"] == "keyframes" and row["preset"] == "ladder"
-    assert row["reconstructed"] == attempts[1]["reconstructed"] > 100
-    assert set(json.loads(row["timings"])["rung_cpu_s"]) == {"fast", "keyframes"}
-    # the rung that took the clip got its rotations right (fast's suspect model: 5° off)
-    from sim.video import accuracy_against
+    assert row["status"] == "ok" and row["sfm_rung"] == rungs[-1] and row["preset"] == "ladder"
+    assert row["reconstructed"] == attempts[-1]["reconstructed"] > 100
     rot_err = accuracy_against(row["trajectory_path"], clip.truth())["rot_err_deg"]
     if rot_err >= 1.5:
-        # Seen once in a fresh-clone suite on this machine (12.7° mean), never when the test
-        # runs alone here: the mapper's and the renders' floats vary between runs, and that
-        # model passed every consistency check. A wrong `ok` row is a defect (the session-6
+        # Seen once in a fresh-clone suite on this machine (keyframes, 12.7° mean), never when
+        # the test runs alone here: the mapper's and the renders' floats vary between runs, and
+        # that model passed every consistency check. A wrong `ok` row is a defect (the session-6
         # note, issue 21), reported as such rather than as a pass or a red CI.
-        pytest.xfail(f"known defect: the keyframes rung's model of this pan came out {rot_err:.1f}° off and "
-                     "passed every consistency check")
+        pytest.xfail(f"known defect: the {rungs[-1]} rung's model of this pan came out {rot_err:.1f}° off "
+                     "and passed every consistency check")
     assert rot_err < 1.5
