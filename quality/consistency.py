@@ -14,6 +14,16 @@ Per pair, two estimates and the closer one counts: the essential matrix (USAC, t
 ``recoverPose``), exact for a translating camera but degenerate for a pure rotation, and
 the best rotation between the two sets of bearings (Kabsch), exact for a pure rotation
 and biased by parallax otherwise. A sound model agrees with at least one of them.
+
+Neighbouring pairs cannot see a wrong focal length: on a pure pan the rotation between two
+frames and the two-view geometry of their keypoints are both read through the same lens,
+so a focal length 1.5 % long gives each step ≈ 1.5 % too little turn, every pair agrees,
+and after a 960° pan the model is 9–13° off (the 120°/s stress pan; seen in a fresh-clone
+suite, issue 21). Frames that look the same way again after the camera turned away can:
+their relative rotation is small and read almost without the lens, while the model's
+carries the whole turn's error. ``revisit_pairs`` finds them in a model; the sfm stage
+matches them (sequential matching never did), maps again with them, and
+``revisit_disagreement`` is the check on the result.
 """
 from __future__ import annotations
 
@@ -27,6 +37,19 @@ MAX_ROTATION_DISAGREEMENT_DEG = 1.6
 """Median over the pairs above this: the model's rotations are suspect. Calibrated on the
 rendered stress clips (bench/cache/stress models): sound models 0.02–0.70°, the wrong
 forward flight 3.81°; 1.6° is about the geometric middle of the gap (1.63°)."""
+REVISIT_AWAY_DEG = 90.0
+"""A camera has turned away from a view when its optical axis is this far from it."""
+REVISIT_BACK_DEG = 30.0
+"""... and is back when its axis is within this of the view again."""
+MAX_REVISIT_PAIRS = 200
+"""Pairs matched and compared per model at most (evenly spaced over the clip)."""
+MAX_REVISIT_DISAGREEMENT_DEG = 1.6
+"""Median over the revisit pairs above this: the model's rotations are suspect. The same
+bound as neighbours' (a rotation against the two-view geometry of one pair). On the 120°/s
+stress pan (270×480, 8 s): the sound models 0.16–0.18° (0.79° before they were mapped with
+their revisits); the same matches mapped with the focal length held 2 % or 3 % long 2.5°
+and 2.6° (up to 14.5° off the rendered truth, the neighbours agreeing to 0.16–0.22°), 1.5 %
+long 2.5–10.6°, 1.5 % short 4.2° (README "Views a turn brings back")."""
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -83,6 +106,44 @@ def rotation_disagreement(rotations: np.ndarray, bearings: np.ndarray, track_poi
         a, b = bearings[ri[ai]], bearings[rj[aj]]
         model = rotations[i + 1] @ rotations[i].T  # camera i → camera i+1
         candidates = [_kabsch(a, b), _essential_rotation(a, b, focal_px)]
+        angles.append(min(_angle_deg(R @ model.T) for R in candidates if R is not None))
+    if not angles:
+        return {"pairs": 0, "median_deg": float("nan"), "max_deg": float("nan")}
+    return {"pairs": len(angles), "median_deg": float(np.median(angles)), "max_deg": float(np.max(angles))}
+
+
+def revisit_pairs(rotations: np.ndarray, min_gap: int, most: int | None = MAX_REVISIT_PAIRS) -> list[tuple[int, int]]:
+    """Pairs (a, b) of cameras in time order, more than ``min_gap`` apart, where camera b
+    looks within ``REVISIT_BACK_DEG`` of camera a's view after some camera between them
+    looked ``REVISIT_AWAY_DEG`` or more away from it (a pan or orbit that came round);
+    at most ``most`` (None: all), evenly spaced. ``rotations``: (M, 3, 3) world→camera."""
+    axes = np.asarray(rotations, float)[:, 2, :]  # each camera's optical axis in the world
+    back, away = np.cos(np.radians(REVISIT_BACK_DEG)), np.cos(np.radians(REVISIT_AWAY_DEG))
+    pairs = []
+    for a in range(len(axes) - 1):
+        cos = axes[a + 1:] @ axes[a]
+        turned_away = np.minimum.accumulate(cos) <= away  # some camera up to here looked away
+        b = np.flatnonzero(turned_away & (cos >= back) & (np.arange(1, len(cos) + 1) > min_gap)) + a + 1
+        pairs += [(a, int(k)) for k in b]
+    if most is not None and len(pairs) > most:
+        pairs = [pairs[k] for k in np.linspace(0, len(pairs) - 1, most).round().astype(int)]
+    return pairs
+
+
+def revisit_disagreement(rotations: np.ndarray, pair_bearings: dict, focal_px: float,
+                         min_shared: int = MIN_SHARED_POINTS) -> dict:
+    """Per revisit pair (a, b) with at least ``min_shared`` verified matches: the angle
+    between the model's relative rotation and the closer of the two-view estimates (as in
+    ``rotation_disagreement``). ``pair_bearings[(a, b)]``: the matches' unit bearings in
+    camera a and in camera b, (N, 3) each. Returns ``pairs``, ``median_deg``, ``max_deg``
+    (NaN: no pair)."""
+    rotations = np.asarray(rotations, float)
+    angles = []
+    for (a, b), (in_a, in_b) in sorted(pair_bearings.items()):
+        if len(in_a) < min_shared:
+            continue
+        model = rotations[b] @ rotations[a].T
+        candidates = [_kabsch(in_a, in_b), _essential_rotation(in_a, in_b, focal_px)]
         angles.append(min(_angle_deg(R @ model.T) for R in candidates if R is not None))
     if not angles:
         return {"pairs": 0, "median_deg": float("nan"), "max_deg": float("nan")}

@@ -439,6 +439,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0
     images = len(image_names) if image_names else len(os.listdir(image_dir))
+    window = 0  # mapped frames apart that matching already paired (all, when exhaustive)
     if images < preset.exhaustive_below:
         matcher = "exhaustive"
         pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
@@ -446,7 +447,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     else:
         matcher = "sequential"
         pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = max(3, math.ceil(preset.overlap / step))
+        pairing.overlap = window = max(3, math.ceil(preset.overlap / step))
         pairing.quadratic_overlap = preset.quadratic_overlap
         pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
                                   verification_options=verification, device=pycolmap.Device.cpu)
@@ -487,7 +488,19 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
               "matcher": matcher, "focal_calibration": focal}
     if models:
         best = max(models.values(), key=lambda r: r.num_reg_images())
-        result.update(summarise(best))
+        revisits = match_revisits(db, work, best, window, matching, verification)
+        if revisits["verified"]:
+            # map again with the views seen again after a turn: they tie the turn's ends
+            # together, so the focal length can no longer drift (quality.consistency)
+            again = dict(global_(work / "sparse-revisits") if mapper_used == "global"
+                         else incremental(round_used == 2, work / "sparse-revisits"))
+            if again:
+                other = max(again.values(), key=lambda r: r.num_reg_images())
+                revisits["remapped"] = other.num_reg_images() >= CROSS_CHECK_MIN_REGISTERED * best.num_reg_images()
+                if revisits["remapped"]:
+                    best = other
+        result["revisits"] = revisits
+        result.update(summarise(best, db, window))
         suspect = suspect_reasons(result)
         if suspect:
             # Cross-check: map the same matches with the other mapper; keep whichever looks sound.
@@ -496,7 +509,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                          else global_(work / "sparse-check"))
             if cross:
                 other = max(cross.values(), key=lambda r: r.num_reg_images())
-                check = summarise(other)
+                check = summarise(other, db, window)
                 result["cross_check"] = {
                     "first_mapper": mapper_used, "first_suspect_reasons": suspect,
                     "mapper": other_name, "registered": check["registered"],
@@ -515,7 +528,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
             fixed = dict(global_(work / "sparse-fixed", fixed_intrinsics=True))
             if fixed:
                 other = max(fixed.values(), key=lambda r: r.num_reg_images())
-                check = summarise(other)
+                check = summarise(other, db, window)
                 result["fixed_intrinsics"] = {"first_mapper": result["mapper"], "registered": check["registered"],
                                               "focal_px": round(check["focal_px"], 2),
                                               "suspect_reasons": suspect_reasons(check)}
@@ -741,7 +754,58 @@ def calibrate_focal(db: Path) -> dict:
     return {"prior_px": round(prior, 2), **found, "used": bool(used)}
 
 
-def summarise(rec) -> dict:
+def match_revisits(db: Path, work: Path, rec, window: int, matching, verification) -> dict:
+    """Match (and verify) the pairs of ``rec``'s frames that look the same way again after
+    a turn, more than ``window`` mapped frames apart (``consistency.revisit_pairs``): the
+    pairs sequential matching left out. Returns ``pairs`` and ``verified`` (pairs with a
+    two-view geometry now)."""
+    import pycolmap
+
+    a = observability.reconstruction_arrays(rec)
+    pairs = consistency.revisit_pairs(a["rotations"], window)
+    if not pairs:
+        return {"pairs": 0, "verified": 0}
+    listing = work / "revisit-pairs.txt"
+    listing.write_text("".join(f"{a['names'][i]} {a['names'][j]}\n" for i, j in pairs))
+    pycolmap.match_image_pairs(db, matching_options=matching, verification_options=verification,
+                               pairing_options=pycolmap.ImportedPairingOptions(match_list_path=listing),
+                               device=pycolmap.Device.cpu)
+    return {"pairs": len(pairs), "verified": len(revisit_bearings(db, rec, a, pairs))}
+
+
+def revisit_bearings(db: Path, rec, arrays: dict, pairs: list[tuple[int, int]]) -> dict:
+    """Per pair (indices into ``arrays``' cameras) with a verified two-view geometry in the
+    database: the unit bearings of its inlier matches in each camera (with ``rec``'s lens)."""
+    import pycolmap
+
+    camera = next(iter(rec.cameras.values()))
+
+    def bearings(keypoints):
+        plane = np.asarray(camera.cam_from_img(keypoints), float).reshape(-1, 2)
+        ray = np.c_[plane, np.ones(len(plane))]
+        return ray / np.linalg.norm(ray, axis=1, keepdims=True)
+
+    found = {}
+    database = pycolmap.Database.open(db)
+    try:
+        ids = {name: database.read_image_with_name(name).image_id for name in arrays["names"]}
+        for i, j in pairs:
+            id_i, id_j = ids[arrays["names"][i]], ids[arrays["names"][j]]
+            if not database.exists_two_view_geometry(id_i, id_j):
+                continue
+            inliers = np.asarray(database.read_two_view_geometry(id_i, id_j).inlier_matches, int).reshape(-1, 2)
+            if not len(inliers):
+                continue
+            found[(i, j)] = (bearings(database.read_keypoints(id_i)[inliers[:, 0], :2].astype(np.float64)),
+                             bearings(database.read_keypoints(id_j)[inliers[:, 1], :2].astype(np.float64)))
+    finally:
+        database.close()
+    return found
+
+
+def summarise(rec, db: Path | None = None, window: int = 0) -> dict:
+    """What the ladder judges a model by (``suspect_reasons``); with ``db``, also its
+    rotations against the revisit pairs more than ``window`` frames apart matched there."""
     poses = {}
     for image in rec.images.values():
         if not image.has_pose:
@@ -762,6 +826,10 @@ def summarise(rec) -> dict:
             "observations_per_frame": rec.compute_num_observations() / max(len(poses), 1),
             # the model's rotations against each pair of neighbouring frames' own geometry
             "rotation_disagreement": consistency.reconstruction_rotation_disagreement(rec, arrays),
+            # ... and against the views seen again after a turn (matched in ``db``)
+            "revisit_disagreement": (None if db is None else consistency.revisit_disagreement(
+                arrays["rotations"], revisit_bearings(db, rec, arrays, consistency.revisit_pairs(
+                    arrays["rotations"], window, most=None)), arrays["focal_px"])),
             # parallax and baseline: is the translation of this model observable at all?
             "observability": observability.reconstruction_observability(rec, arrays)}
 
@@ -802,6 +870,11 @@ def suspect_reasons(summary: dict) -> list[str]:
     if disagreement is not None and disagreement > consistency.MAX_ROTATION_DISAGREEMENT_DEG:
         reasons.append(f"rotations disagree with the frames' two-view geometry by {disagreement:.2f}° "
                        f"(median over neighbouring pairs) > {consistency.MAX_ROTATION_DISAGREEMENT_DEG}°")
+    revisit = (summary.get("revisit_disagreement") or {}).get("median_deg")
+    if revisit is not None and revisit > consistency.MAX_REVISIT_DISAGREEMENT_DEG:
+        reasons.append(f"rotations disagree with the views seen again after a turn by {revisit:.2f}° "
+                       f"(median over {summary['revisit_disagreement']['pairs']} pairs) > "
+                       f"{consistency.MAX_REVISIT_DISAGREEMENT_DEG}°")
     return reasons
 
 
@@ -849,7 +922,10 @@ class Sfm(Stage):
                                        "suspect": [MAX_ABS_K1, FOCAL_RANGE, MAX_REPROJ_ERROR_PX, MIN_TRACK_LENGTH,
                                                    MIN_OBSERVATIONS_PER_FRAME, CROSS_CHECK_MIN_REGISTERED,
                                                    consistency.MAX_ROTATION_DISAGREEMENT_DEG,
-                                                   consistency.MIN_SHARED_POINTS]})[:12]
+                                                   consistency.MIN_SHARED_POINTS,
+                                                   consistency.MAX_REVISIT_DISAGREEMENT_DEG,
+                                                   consistency.REVISIT_AWAY_DEG, consistency.REVISIT_BACK_DEG,
+                                                   consistency.MAX_REVISIT_PAIRS]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
@@ -1016,6 +1092,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
                        focal_calibration=result.get("focal_calibration"))
         if result.get("fixed_intrinsics"):
             attempt["fixed_intrinsics"] = result["fixed_intrinsics"]
+        if (result.get("revisits") or {}).get("pairs"):  # a turn came round: matched, mapped again
+            attempt["revisits"] = result["revisits"]
         if not result["models"] or registered / len(selected) < params.min_registered:
             what = "no model" if not result["models"] else f"only {registered} of {len(selected)} frames registered"
             attempt.update(outcome="failed", detail=f"{what} after {result['round']} round(s) ({result['mapper']})")

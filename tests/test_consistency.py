@@ -1,25 +1,28 @@
-"""quality.consistency: a model's rotations against each neighbouring pair's own geometry."""
+"""quality.consistency: a model's rotations against each neighbouring pair's own geometry,
+and against the views a turn brings back."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from quality.consistency import MAX_ROTATION_DISAGREEMENT_DEG, rotation_disagreement
+from quality.consistency import (MAX_REVISIT_DISAGREEMENT_DEG, MAX_ROTATION_DISAGREEMENT_DEG, REVISIT_AWAY_DEG,
+                                 REVISIT_BACK_DEG, revisit_disagreement, revisit_pairs, rotation_disagreement)
 
 FOCAL_PX = 430.0
 
 
-def observe(centers, R_wc, points, rng, pixel_noise=0.3):
+def observe(centers, R_wc, points, rng, pixel_noise=0.3, lens_error=0.0):
     """Bearings of every point in front of every camera (keypoint noise in pixels), as
-    (bearings, track_point, track_camera)."""
+    (bearings, track_point, track_camera); ``lens_error``: the bearings read through a
+    focal length that much too long."""
     bearings, track_point, track_camera = [], [], []
     for k, (c, R) in enumerate(zip(centers, R_wc)):
         rays = (points - c) @ R.T  # world → camera k
         front = np.flatnonzero(rays[:, 2] > 1.0)
         xy = rays[front, :2] / rays[front, 2:] + rng.normal(0, pixel_noise / FOCAL_PX, (len(front), 2))
         inside = np.flatnonzero((np.abs(xy[:, 0]) < 0.75) & (np.abs(xy[:, 1]) < 0.42))
-        b = np.c_[xy[inside], np.ones(len(inside))]
+        b = np.c_[xy[inside] / (1 + lens_error), np.ones(len(inside))]
         bearings.append(b / np.linalg.norm(b, axis=1, keepdims=True))
         track_point += list(front[inside])
         track_camera += [k] * len(inside)
@@ -70,3 +73,60 @@ def test_rotations_that_drift_from_what_the_frames_show_are_caught():
     # pairs that share too few points are not compared
     none = rotation_disagreement(wrong, *observed, FOCAL_PX, min_shared=10**6)
     assert none["pairs"] == 0 and np.isnan(none["median_deg"])
+
+
+def around(rng):
+    """Ground all round a camera on the spot (a pan sees every side), 40–200 m away."""
+    azimuth, distance = rng.uniform(0, 2 * np.pi, 8000), rng.uniform(40, 200, 8000)
+    return np.c_[distance * np.sin(azimuth), rng.uniform(5, 40, 8000), distance * np.cos(azimuth)]
+
+
+def pair_bearings(pairs, bearings, track_point, track_camera):
+    """Per pair, the bearings of the points both cameras see (the verified matches)."""
+    found = {}
+    for a, b in pairs:
+        in_a, in_b = np.flatnonzero(track_camera == a), np.flatnonzero(track_camera == b)
+        _, ia, ib = np.intersect1d(track_point[in_a], track_point[in_b], return_indices=True)
+        found[(a, b)] = (bearings[in_a[ia]], bearings[in_b[ib]])
+    return found
+
+
+def test_revisit_pairs_are_the_views_a_turn_brings_back_and_only_those():
+    R = rotations_about_y(8.0, 90)  # 720°: twice round
+    pairs = revisit_pairs(R, min_gap=20, most=None)
+    axes = R[:, 2, :]
+    assert pairs and all(b - a > 20 for a, b in pairs)
+    for a, b in pairs:
+        assert np.degrees(np.arccos(np.clip(axes[a] @ axes[b], -1, 1))) <= REVISIT_BACK_DEG + 1e-9
+        between = axes[a + 1:b] @ axes[a]
+        assert between.min() <= np.cos(np.radians(REVISIT_AWAY_DEG)) + 1e-9
+    # every frame of the first turn comes back in the second (45 frames a turn, ±3 within 30°)
+    assert {a for a, _ in pairs} >= set(range(45))
+    assert len(revisit_pairs(R, min_gap=20, most=50)) == 50
+    # a 240° pan never looks the same way again after looking away; nor does a forward flight
+    assert revisit_pairs(rotations_about_y(8.0, 30), min_gap=0) == []
+    assert revisit_pairs(rotations_about_y(0.2, 300), min_gap=0) == []
+
+
+def test_a_focal_error_the_neighbours_cannot_see_shows_where_the_pan_comes_round():
+    """The failure of the 120°/s stress pan: a lens 1.5 % too long makes each step turn
+    1.5 % too little; each neighbouring pair agrees with its own geometry (read through the
+    same lens), and a turn later the model is 5° off."""
+    rng = np.random.default_rng(2)
+    points = around(rng)
+    n, step, error = 60, 8.0, 0.015  # 480°
+    still = np.zeros((n, 3))
+    truth = rotations_about_y(step, n)
+    for lens_error, model in ((0.0, truth), (error, rotations_about_y(step * (1 - error), n))):
+        observed = observe(still, truth, points, rng, lens_error=lens_error)
+        neighbours = rotation_disagreement(model, *observed, FOCAL_PX)
+        assert neighbours["pairs"] == n - 1 and neighbours["median_deg"] < 0.2, neighbours
+        pairs = revisit_pairs(model, min_gap=20)
+        revisits = revisit_disagreement(model, pair_bearings(pairs, *observed), FOCAL_PX)
+        assert revisits["pairs"] == len(pairs) > 10
+        if lens_error:  # ≈ the turn between the two (≥ 330°) times the error
+            assert revisits["median_deg"] == pytest.approx(360 * error, rel=0.2), revisits
+            assert revisits["median_deg"] > MAX_REVISIT_DISAGREEMENT_DEG
+        else:
+            assert revisits["median_deg"] < 0.2, revisits
+    assert revisit_disagreement(model, {}, FOCAL_PX)["pairs"] == 0

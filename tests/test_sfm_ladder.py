@@ -126,13 +126,13 @@ def test_a_pan_goes_up_the_ladder_until_a_rung_is_ok_and_the_ok_rung_is_right(tm
     from sim.video import accuracy_against
 
     # 120°/s for 8 s: fast's stride of 4 makes 32° steps of a 74° lens; keyframes by overlap
-    # keep every 8° step. Here fast's model comes out suspect (4 points per frame, rotations
-    # 3° off the two-view geometry) and keyframes takes the clip; on another CPU fast's
-    # global mapper held the 32° steps and came out ok (a fresh-clone CI run). Which rung takes
-    # the clip is the mapper's floats; what holds everywhere is the ladder's contract: every
-    # rung before the last tried was not ok, the row names the rung that was, and an ok row's
-    # rotations agree with the rendered truth. 270×480: at 180×320 the keyframes model held
-    # only 7 points per frame (suspect, rightly: one step 18° off)
+    # keep every 8° step. Which rung takes the clip is the mapper's floats: before revisits
+    # were matched, fast's model came out suspect here (4 points per frame, rotations 3° off
+    # the two-view geometry) and ok on another CPU (a fresh-clone CI run); with them it is
+    # ok here, 0.05° off. What holds everywhere is the ladder's contract: every rung before
+    # the last tried was not ok, the row names the rung that was, and an ok row's rotations
+    # agree with the rendered truth. 270×480: at 180×320 the keyframes model held only 7
+    # points per frame (suspect, rightly: one step 18° off)
     clip = render_stress_clip("pan120", tmp_path / "clips", seconds=8.0, fps=15, size=(270, 480))
     config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(clip.video)], workers=1,
                        stages={"sfm": {"threads": 1, "ladder": ["fast", "keyframes"]}})
@@ -147,17 +147,71 @@ def test_a_pan_goes_up_the_ladder_until_a_rung_is_ok_and_the_ok_rung_is_right(tm
     assert set(json.loads(row["timings"])["rung_cpu_s"]) == set(rungs)
     if attempts[-1]["outcome"] != "ok":
         # keyframes' model of this pan can come out suspect too (mapper and render floats vary
-        # between runs; seen once in a fresh-clone suite here): then it is flagged, never ok
+        # between runs): then it is flagged, never ok
         assert rungs == ["fast", "keyframes"] and row["status"] != "ok", row
         return
     assert row["status"] == "ok" and row["sfm_rung"] == rungs[-1] and row["preset"] == "ladder"
     assert row["reconstructed"] == attempts[-1]["reconstructed"] > 100
+    # Once (a fresh-clone suite, before revisits were matched) keyframes' model of this pan
+    # came out ok and 12.7° off, its neighbouring pairs all agreeing: the next test
     rot_err = accuracy_against(row["trajectory_path"], clip.truth())["rot_err_deg"]
-    if rot_err >= 1.5:
-        # Seen once in a fresh-clone suite on this machine (keyframes, 12.7° mean), never when
-        # the test runs alone here: the mapper's and the renders' floats vary between runs, and
-        # that model passed every consistency check. A wrong `ok` row is a defect (the session-6
-        # note, issue 21), reported as such rather than as a pass or a red CI.
-        pytest.xfail(f"known defect: the {rungs[-1]} rung's model of this pan came out {rot_err:.1f}° off "
-                     "and passed every consistency check")
     assert rot_err < 1.5
+
+
+def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_revisits(tmp_path):
+    """The wrong `ok` model this file used to xfail on: a pan whose focal length came out a
+    few per cent long turns too little at every step, every neighbouring pair agrees (read
+    through the same lens), and 960° later it is degrees off. The views the pan brings back,
+    matched, say so. (The stage maps again with those matches, which pins the focal length:
+    the ladder test above.)"""
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    from sim.stress import render_stress_clip
+    from quality.consistency import MAX_REVISIT_DISAGREEMENT_DEG
+    from stages.sfm import _set_camera, match_revisits, summarise, suspect_reasons
+
+    clip = render_stress_clip("pan120", tmp_path / "clips", seconds=8.0, fps=15, size=(270, 480))
+    images = tmp_path / "images"
+    images.mkdir()
+    for k, frame in enumerate(grey_ticks(clip.video, clip.seconds)):
+        cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
+    db = tmp_path / "database.db"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads, extraction.sift.max_num_features = 1, PRESETS["keyframes"].max_num_features
+    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    matching, verification = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    matching.num_threads, verification.ransac.random_seed = 1, 0
+    window = 20
+    pycolmap.match_sequential(db, matching_options=matching, verification_options=verification,
+                              pairing_options=pycolmap.SequentialPairingOptions(overlap=window),
+                              device=pycolmap.Device.cpu)
+    _set_camera(db, 1.02 * clip.intrinsics.focal_px)
+    options = pycolmap.GlobalPipelineOptions()
+    options.num_threads = options.mapper.num_threads = 1
+    options.random_seed = options.mapper.random_seed = 0
+    options.mapper.bundle_adjustment.refine_focal_length = False
+    (tmp_path / "sparse").mkdir()
+    models = pycolmap.global_mapping(db, images, tmp_path / "sparse", options=options)
+    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    assert rec.num_reg_images() >= 110
+
+    before = summarise(rec, db, window)
+    names = sorted(before["poses"])
+    model = Rotation.from_quat([np.roll(before["poses"][n]["qvec"], -1) for n in names])  # world→camera
+    truth = Rotation.from_quat([np.roll(clip.poses.quats[int(n[:5])], -1) for n in names])  # camera→world
+    world = [model[k].inv() * truth[k].inv() for k in range(len(names))]  # truth's world → the model's
+    relative = [world[0].inv() * w for w in world]
+    off = np.degrees([r.magnitude() for r in relative])
+    assert off.max() > 5  # wrong by the end of the pan (here 14.5°)
+    assert before["rotation_disagreement"]["median_deg"] < 1.6  # and its neighbours agree
+    assert before["revisit_disagreement"]["pairs"] == 0  # sequential matching paired no revisit
+    assert suspect_reasons(before) == []  # the defect: nothing said so
+
+    revisits = match_revisits(db, tmp_path, rec, window, matching, verification)
+    assert revisits["verified"] > 50, revisits
+    after = summarise(rec, db, window)
+    # here 2.5° (the same model, one turn apart, drifts 2–3°); sound models ≤ 0.8°
+    assert after["revisit_disagreement"]["median_deg"] > MAX_REVISIT_DISAGREEMENT_DEG, after["revisit_disagreement"]
+    assert any("seen again after a turn" in r for r in suspect_reasons(after)), suspect_reasons(after)
