@@ -488,7 +488,9 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
               "matcher": matcher, "focal_calibration": focal}
     if models:
         best = max(models.values(), key=lambda r: r.num_reg_images())
-        revisits = match_revisits(db, work, best, window, matching, verification)
+        # exhaustive matching paired every two frames already: nothing to add, nothing to map again
+        revisits = (match_revisits(db, work, best, window, matching, verification) if matcher == "sequential"
+                    else {"pairs": 0, "verified": 0})
         if revisits["verified"]:
             # map again with the views seen again after a turn: they tie the turn's ends
             # together, so the focal length can no longer drift (quality.consistency)
