@@ -305,6 +305,9 @@ def per_kind(rows: list[dict]) -> dict:
                 # per 15-fps step (worst clip of the kind), and how much of it was interpolated
                 **{k: _worst([r.get(k) for r in mine]) for k in RPE_KEYS},
                 "interpolated_share": _worst([r.get("interpolated_share") for r in mine]),
+                # false: some clip's translation was not observable, so its step lengths and
+                # directions are not measurements (a pan's, a rotation-only hover's)
+                "translation_observable": all(r.get("translation_observable") is not False for r in mine),
                 "localise_cpu_s": round(sum(r.get("localise_cpu_s") or 0 for r in mine), 2)}
         entry = {"presets": presets}
         if "paper" in presets:
@@ -346,8 +349,12 @@ def targets_rpe(kinds: dict) -> dict:
                 if a is None or b is None:
                     result[key] = None
                     continue
-                ok = a <= max(TARGET_RPE_RATIO * b, RPE_NOISE_FLOOR[key])
-                result[key] = {"ladder": a, "paper": b, "ratio": round(a / max(b, 1e-9), 2), "ok": bool(ok)}
+                result[key] = {"ladder": a, "paper": b, "ratio": round(a / max(b, 1e-9), 2)}
+                if key != "rot_err_deg_per_step" and not mine.get("translation_observable", True):
+                    result[key]["ok"] = None  # not judged: the default's row says it has no translation
+                    result[key]["why"] = "translation unobservable"
+                    continue
+                result[key]["ok"] = bool(a <= max(TARGET_RPE_RATIO * b, RPE_NOISE_FLOOR[key]))
         out[kind] = result
     return out
 

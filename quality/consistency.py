@@ -24,6 +24,16 @@ their relative rotation is small and read almost without the lens, while the mod
 carries the whole turn's error. ``revisit_pairs`` finds them in a model; the sfm stage
 matches them (sequential matching never did), maps again with them, and
 ``revisit_disagreement`` is the check on the result.
+
+A model can also have right rotations and no structure at all: a hover (±0.2 m at 50 m)
+gives every pair of frames a homography and no parallax, COLMAP verifies them all as
+PLANAR_OR_PANORAMIC, and the global mapper averages their rotations into a model of 0
+3-D points (0.01° per step off the rendered truth) that the structure checks call
+suspect. ``pair_rotation_fit`` reads such a model against the verified pairs themselves
+(their inlier matches, not 3-D tracks): how far the model's rotations are from each
+pair's own, and how much parallax the pairs show once that rotation is taken out. A model
+that agrees and whose pairs have no parallax is a rotation-only model (the sfm stage:
+``rotation_only_check``): its rotations are measured, its translation is not.
 """
 from __future__ import annotations
 
@@ -56,7 +66,7 @@ def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The rotation R minimising Σ |b − R a|² (rows of ``a``, ``b``: unit bearings)."""
     U, _, Vt = np.linalg.svd(b.T @ a)
     return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
@@ -105,7 +115,7 @@ def rotation_disagreement(rotations: np.ndarray, bearings: np.ndarray, track_poi
             continue
         a, b = bearings[ri[ai]], bearings[rj[aj]]
         model = rotations[i + 1] @ rotations[i].T  # camera i → camera i+1
-        candidates = [_kabsch(a, b), _essential_rotation(a, b, focal_px)]
+        candidates = [kabsch(a, b), _essential_rotation(a, b, focal_px)]
         angles.append(min(_angle_deg(R @ model.T) for R in candidates if R is not None))
     if not angles:
         return {"pairs": 0, "median_deg": float("nan"), "max_deg": float("nan")}
@@ -143,11 +153,45 @@ def revisit_disagreement(rotations: np.ndarray, pair_bearings: dict, focal_px: f
         if len(in_a) < min_shared:
             continue
         model = rotations[b] @ rotations[a].T
-        candidates = [_kabsch(in_a, in_b), _essential_rotation(in_a, in_b, focal_px)]
+        candidates = [kabsch(in_a, in_b), _essential_rotation(in_a, in_b, focal_px)]
         angles.append(min(_angle_deg(R @ model.T) for R in candidates if R is not None))
     if not angles:
         return {"pairs": 0, "median_deg": float("nan"), "max_deg": float("nan")}
     return {"pairs": len(angles), "median_deg": float(np.median(angles)), "max_deg": float(np.max(angles))}
+
+
+MIN_PAIR_COVERAGE = 0.9
+"""A rotation-only model needs a verified pair between at least this share of its
+consecutive frames (the chain its rotations hang on)."""
+
+
+def pair_rotation_fit(rotations: np.ndarray, pair_bearings: dict,
+                      min_shared: int = MIN_SHARED_POINTS) -> dict:
+    """Per verified pair (a, b) with ``min_shared`` inlier matches (``pair_bearings[(a, b)]``:
+    their unit bearings in camera a and in camera b): the angle between the model's
+    relative rotation and the best rotation between the two sets of bearings (Kabsch: exact
+    when the camera only turns), and the angles the bearings still differ by after that
+    rotation (parallax plus noise). Returns ``pairs``, ``consecutive`` (pairs with
+    b = a + 1), ``median_deg``, ``max_deg``, and ``parallax_p90_deg`` / ``parallax_median_deg``:
+    the largest / the median, over the pairs, of each pair's 90th-percentile leftover angle
+    (the widest pair decides, as a point's widest pair does in
+    ``observability.derotated_parallax``; NaN: no pair)."""
+    rotations = np.asarray(rotations, float)
+    angles, parallax, consecutive = [], [], 0
+    for (a, b), (in_a, in_b) in sorted(pair_bearings.items()):
+        if len(in_a) < min_shared:
+            continue
+        R = kabsch(in_a, in_b)
+        angles.append(_angle_deg(R @ (rotations[b] @ rotations[a].T).T))
+        left = np.degrees(np.arccos(np.clip(np.sum((in_a @ R.T) * in_b, axis=1), -1.0, 1.0)))
+        parallax.append(float(np.percentile(left, 90)))
+        consecutive += b == a + 1
+    if not angles:
+        return {"pairs": 0, "consecutive": 0, "median_deg": float("nan"), "max_deg": float("nan"),
+                "parallax_p90_deg": float("nan"), "parallax_median_deg": float("nan")}
+    return {"pairs": len(angles), "consecutive": consecutive, "median_deg": float(np.median(angles)),
+            "max_deg": float(np.max(angles)), "parallax_p90_deg": float(np.max(parallax)),
+            "parallax_median_deg": float(np.median(parallax))}
 
 
 def reconstruction_rotation_disagreement(rec, arrays: dict | None = None) -> dict:

@@ -18,7 +18,11 @@ holds (``sfm_rung``) and what each rung tried did (``rung_attempts``). A reconst
 that registers every frame can still be wrong (seen: focal 40 % off, k1 ≈ 0.5, a bent
 path); ``suspect_reasons`` flags the signs, a suspect result is cross-checked by the
 other mapper on the same matches, and one still suspect after the whole ladder is a
-``dropped`` row that keeps its files for review.
+``dropped`` row that keeps its files for review. A model suspect only for having no 3-D
+structure whose frames' pairs show no parallax and agree with its rotations (a hover:
+``rotation_only_check``; ``rotation_averaged_model`` when no mapper starts) is a
+rotation-only row: rotations measured at every frame, centres at the origin,
+``translation_observable`` false.
 
 Files per clip (under the item's key folder): ``model/`` (COLMAP), ``trajectory.parquet``
 (``poses.io.trajectory_schema``: one row per 15-fps frame, gaps explicit) and
@@ -48,7 +52,7 @@ from poses import FPS
 from poses.align import trajectory_error
 from poses.io import trajectory_schema, write_tum
 from poses.path import interpolate
-from poses.quaternion import camera_from_colmap, colmap_from_camera, to_matrix
+from poses.quaternion import camera_from_colmap, colmap_from_camera, from_matrix, to_matrix
 from poses.video import CorruptVideo, frame_to_array, iter_frames_at
 from quality import consistency, observability
 
@@ -484,6 +488,12 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     if not models:
         round_used, mapper_used = 2, "incremental-relaxed"
         models = dict(incremental(True, out))
+    if not models:
+        # no mapper could start: a camera that only turns gives it nothing to triangulate,
+        # but its frames' pairs still say how it turned
+        turned = rotation_averaged_model(db, image_names, window)
+        if turned is not None:
+            round_used, mapper_used, models = 3, "rotation averaging", {0: turned}
     result = {"models": len(models), "round": round_used, "mapper": mapper_used,
               "matcher": matcher, "focal_calibration": focal}
     if models:
@@ -504,7 +514,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         result["revisits"] = revisits
         result.update(summarise(best, db, window))
         suspect = suspect_reasons(result)
-        if suspect:
+        if suspect and mapper_used != "rotation averaging":  # both mappers failed on these matches already
             # Cross-check: map the same matches with the other mapper; keep whichever looks sound.
             other_name = "incremental" if mapper_used == "global" else "global"
             cross = dict(incremental(False, work / "sparse-check") if other_name == "incremental"
@@ -539,6 +549,23 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                     best, result["mapper"] = other, "global (fixed intrinsics)"
                     result.update(check)
         result["suspect_reasons"] = suspect_reasons(result)
+        if result["suspect_reasons"] and not suspect_reasons({**result, "track_length": math.inf,
+                                                              "observations_per_frame": None}):
+            # suspect only for having no 3-D structure: a camera that only turns (a hover)
+            # has none to find, and its rotations can still be right
+            result["rotation_only"] = rotation_only_check(db, best, window)
+            if result["rotation_only"]["sound"]:
+                result["suspect_reasons"] = []
+                result["mapper"] += " (rotation only)"
+                # no structure, so no translation: every centre is held at the origin (the
+                # mapper's positions for such a model are noise, here 28× the true path)
+                for pose in result["poses"].values():
+                    pose["tvec"] = [0.0, 0.0, 0.0]
+                fit = result["rotation_only"]
+                # translation was never measured: the pairs' own parallax is the verdict's number
+                result["observability"] = {**result["observability"], "translation_observable": False,
+                                           "derotated_parallax_p90_deg": fit["parallax_p90_deg"],
+                                           "derotated_parallax_median_deg": fit["parallax_median_deg"]}
         model_dir = work / "model"
         shutil.rmtree(model_dir, ignore_errors=True)
         model_dir.mkdir()
@@ -550,7 +577,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         # the rendered hover localising into paper's suspect map cost 26 CPU-s for nothing
         localise_started = time.process_time()
         result["localised"], result["localisation"] = localise_frames(
-            db, image_dir, work, best, extraction, clip_names)
+            db, image_dir, work, best, extraction, clip_names,
+            rotation_only=bool((result.get("rotation_only") or {}).get("sound")))
         timings["localise_cpu_s"] = time.process_time() - localise_started
     timings["wall_s"] = time.perf_counter() - wall
     result["timings"] = timings
@@ -574,7 +602,8 @@ MAX_INTERPOLATED_RUN = 3
 interpolation (0.2 s: at most what ``fast``'s stride of 4 leaves between its frames)."""
 
 
-def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip_names: list[str]) -> tuple[dict, dict]:
+def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip_names: list[str],
+                    rotation_only: bool = False) -> tuple[dict, dict]:
     """Register each frame of ``clip_names`` that the model ``rec`` has no pose for into
     the model, which stays fixed: its SIFT features (``extraction``, as the map's) are
     matched against the keypoints with a 3-D point of the ``LOCALISE_NEIGHBOURS`` nearest
@@ -586,15 +615,22 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
     run, leaves a gap. Why not the incremental mapper's own image registration: it
     triangulates and bundle-adjusts as it goes, so the keyframe map (and its consistency
     checks) would change under the frames it localises, at several times the cost.
+    ``rotation_only``: the map has no 3-D points (``rotation_only_check``), so each frame
+    is turned, not placed: its matches with each neighbour's keypoints are filtered by a
+    RANSAC homography (a turning camera's exact model; same threshold), the rotation
+    between their bearings (Kabsch) is applied to the neighbour's, the neighbours'
+    results are averaged (weighted by inliers), and the camera centre is the origin, as
+    for the map's frames (the row's translation is not measured).
     Returns the poses (``qvec``/``tvec`` world→camera, ``inliers``, ``matches``) by name
-    and a summary (``tried``, ``localised``, median inliers, the failures' reasons)."""
+    and a summary (``tried``, ``localised``, ``method``, median inliers, the failures'
+    reasons)."""
     import cv2
     import pycolmap
 
     mapped = {img.name: img for img in rec.images.values() if img.has_pose}
     order = {name: k for k, name in enumerate(clip_names)}
     todo = [n for n in clip_names if n not in mapped]
-    summary = {"tried": len(todo), "localised": 0}
+    summary = {"tried": len(todo), "localised": 0, "method": "rotation" if rotation_only else "absolute pose"}
     if not todo or not mapped:
         return {}, summary
     local_db = work / "localise.db"
@@ -613,6 +649,10 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
 
     def map_frame(name):
         # keypoints of a map frame that have a 3-D point: their descriptors and the points
+        # (rotation only: every keypoint, and its pixel position instead of a point)
+        if name not in map_features and rotation_only:
+            keypoints, descriptors = features_of(main, name)
+            map_features[name] = (descriptors, keypoints, None)
         if name not in map_features:
             image = mapped[name]
             with_point = [(j, p.point3D_id) for j, p in enumerate(image.points2D) if p.has_point3D()]
@@ -621,6 +661,40 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
             xyz = np.array([rec.points3D[pid].xyz for _, pid in with_point]).reshape(-1, 3)
             map_features[name] = (descriptors[index], xyz, np.array([pid for _, pid in with_point], np.int64))
         return map_features[name]
+
+    def bearings(pixels):
+        plane = np.asarray(camera.cam_from_img(pixels), float).reshape(-1, 2)
+        ray = np.c_[plane, np.ones(len(plane))]
+        return ray / np.linalg.norm(ray, axis=1, keepdims=True)
+
+    def turn_from_neighbours(name, keypoints, descriptors, neighbours):
+        # rotation only: each neighbour's rotation turned by the rotation between the
+        # bearings of the homography's inliers
+        total, inliers, matched = np.zeros((3, 3)), 0, 0
+        for neighbour in neighbours if len(descriptors) else []:
+            map_desc, map_xy, _ = map_frame(neighbour)
+            pairs = [p[0] for p in matcher.knnMatch(descriptors, map_desc, k=2)
+                     if len(p) == 2 and p[0].distance < LOCALISE_RATIO * p[1].distance]
+            matched += len(pairs)
+            if len(pairs) < 8:
+                continue
+            here = keypoints[[m.queryIdx for m in pairs]]
+            there = map_xy[[m.trainIdx for m in pairs]]
+            cv2.setRNGSeed(0)
+            _, mask = cv2.findHomography(there, here, cv2.RANSAC, LOCALISE_MAX_ERROR_PX)
+            keep = np.flatnonzero(mask.ravel()) if mask is not None else []
+            if len(keep) < 8:
+                continue
+            turn = consistency.kabsch(bearings(there[keep]), bearings(here[keep]))
+            total += len(keep) * (turn @ mapped[neighbour].cam_from_world().rotation.matrix())
+            inliers += len(keep)
+        if inliers < LOCALISE_MIN_INLIERS or inliers < LOCALISE_MIN_INLIER_RATIO * max(matched, 1):
+            return f"{inliers} inliers of {matched} matches"
+        U, _, Vt = np.linalg.svd(total)  # the inlier-weighted mean rotation (chordal)
+        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        w, x, y, z = from_matrix(R)
+        return {"qvec": [float(w), float(x), float(y), float(z)], "tvec": [0.0, 0.0, 0.0],  # centre at the origin
+                "inliers": int(inliers), "matches": int(matched)}
 
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.ransac.max_error = LOCALISE_MAX_ERROR_PX
@@ -633,6 +707,14 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
             keypoints, descriptors = features_of(local, name)
             at = np.searchsorted(key_index, order[name])
             neighbours = [n for _, n in keys[max(0, at - LOCALISE_NEIGHBOURS):at + LOCALISE_NEIGHBOURS]]
+            if rotation_only:
+                found = turn_from_neighbours(name, keypoints, descriptors, neighbours)
+                if isinstance(found, str):
+                    failures[name] = found
+                else:
+                    poses[name] = found
+                    inliers_seen.append(found["inliers"])
+                continue
             best: dict[int, tuple] = {}  # query keypoint -> (distance, xyz): each keypoint once
             for neighbour in neighbours if len(descriptors) else []:
                 map_desc, xyz, _ = map_frame(neighbour)
@@ -772,10 +854,10 @@ def match_revisits(db: Path, work: Path, rec, window: int, matching, verificatio
     pycolmap.match_image_pairs(db, matching_options=matching, verification_options=verification,
                                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=listing),
                                device=pycolmap.Device.cpu)
-    return {"pairs": len(pairs), "verified": len(revisit_bearings(db, rec, a, pairs))}
+    return {"pairs": len(pairs), "verified": len(verified_pair_bearings(db, rec, a, pairs))}
 
 
-def revisit_bearings(db: Path, rec, arrays: dict, pairs: list[tuple[int, int]]) -> dict:
+def verified_pair_bearings(db: Path, rec, arrays: dict, pairs: list[tuple[int, int]]) -> dict:
     """Per pair (indices into ``arrays``' cameras) with a verified two-view geometry in the
     database: the unit bearings of its inlier matches in each camera (with ``rec``'s lens)."""
     import pycolmap
@@ -805,6 +887,110 @@ def revisit_bearings(db: Path, rec, arrays: dict, pairs: list[tuple[int, int]]) 
     return found
 
 
+ROTATION_AVERAGING_ROUNDS = 20
+"""Sweeps of ``rotation_averaged_model``'s averaging (each frame to its pairs' mean)."""
+
+
+def rotation_averaged_model(db: Path, names: list[str] | None, window: int):
+    """A rotations-only model (a pycolmap ``Reconstruction`` of posed images, no points,
+    every camera centre at the origin) from the verified pairs in ``db`` of frames up to
+    ``window`` apart, or None when they do not describe a camera that only turns (a
+    consecutive pair missing in more than ``1 − MIN_PAIR_COVERAGE`` of the steps, or
+    ``observability.MIN_DEROTATED_PARALLAX_DEG`` of parallax left: the mapper failed for
+    another reason). Each pair's rotation is the best one between its inliers' bearings
+    (Kabsch, through the database's prior camera); the frames are chained along the
+    strongest pair to an earlier frame, then each frame is set to the inlier-weighted mean
+    of what its pairs say (``ROTATION_AVERAGING_ROUNDS`` sweeps; Hartley et al. 2013's
+    chordal L2 averaging)."""
+    import pycolmap
+
+    database = pycolmap.Database.open(db)
+    try:
+        images = sorted(database.read_all_images(), key=lambda image: image.name)
+        if names:
+            wanted = set(names)
+            images = [image for image in images if image.name in wanted]
+        if len(images) < 3:
+            return None
+        camera = database.read_camera(images[0].camera_id)
+
+        def bearings(image_id, rows):
+            plane = np.asarray(camera.cam_from_img(database.read_keypoints(image_id)[rows, :2].astype(np.float64)),
+                               float).reshape(-1, 2)
+            ray = np.c_[plane, np.ones(len(plane))]
+            return ray / np.linalg.norm(ray, axis=1, keepdims=True)
+
+        found = {}
+        for i, a in enumerate(images):
+            for j in range(i + 1, min(len(images), i + max(window, 1) + 1)):
+                b = images[j]
+                if not database.exists_two_view_geometry(a.image_id, b.image_id):
+                    continue
+                inliers = np.asarray(database.read_two_view_geometry(a.image_id, b.image_id).inlier_matches,
+                                     int).reshape(-1, 2)
+                if len(inliers) >= consistency.MIN_SHARED_POINTS:
+                    found[(i, j)] = (bearings(a.image_id, inliers[:, 0]), bearings(b.image_id, inliers[:, 1]))
+    finally:
+        database.close()
+    turn = {pair: consistency.kabsch(*found[pair]) for pair in found}  # camera i → camera j
+    weight = {pair: len(found[pair][0]) for pair in found}
+    rotations = [np.eye(3)]
+    for j in range(1, len(images)):
+        earlier = [(weight[(i, j)], i) for i in range(j) if (i, j) in turn]
+        if not earlier:
+            return None  # a break in the chain: nothing ties the frames after it to those before
+        _, i = max(earlier)
+        rotations.append(turn[(i, j)] @ rotations[i])
+    rotations = np.array(rotations)
+    pairs_of = {k: [] for k in range(len(images))}  # per frame: (other frame, its turn to this one, weight)
+    for (i, j), R in turn.items():
+        pairs_of[j].append((i, R, weight[(i, j)]))
+        pairs_of[i].append((j, R.T, weight[(i, j)]))
+    for _ in range(ROTATION_AVERAGING_ROUNDS):
+        for k in range(1, len(images)):  # frame 0 stays the world's axes
+            total = sum(w * (R @ rotations[other]) for other, R, w in pairs_of[k])
+            U, _, Vt = np.linalg.svd(total)
+            rotations[k] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    fit = consistency.pair_rotation_fit(rotations, found)
+    if (fit["consecutive"] < consistency.MIN_PAIR_COVERAGE * (len(images) - 1)
+            or not fit["parallax_p90_deg"] < observability.MIN_DEROTATED_PARALLAX_DEG):
+        return None
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(camera)
+    for image, R in zip(images, rotations):
+        posed = pycolmap.Image(name=image.name, camera_id=camera.camera_id, image_id=image.image_id)
+        rec.add_image_with_trivial_frame(posed, pycolmap.Rigid3d(pycolmap.Rotation3d(R), np.zeros(3)))
+    return rec
+
+
+def rotation_only_check(db: Path, rec, window: int) -> dict:
+    """Is ``rec`` (suspect for having no 3-D structure) a sound rotation-only model? Its
+    rotations against the verified pairs of its frames up to ``window`` apart in ``db``
+    (their inlier matches, read with ``rec``'s lens: ``consistency.pair_rotation_fit``).
+    ``sound`` when a verified pair links at least ``consistency.MIN_PAIR_COVERAGE`` of its
+    consecutive frames, the median disagreement is within the neighbours' bound
+    (``MAX_ROTATION_DISAGREEMENT_DEG``), and the pairs show less parallax than translation
+    needs (``observability.MIN_DEROTATED_PARALLAX_DEG``): the model has no structure
+    because there is none to find, not because the mapper failed to find it."""
+    arrays = observability.reconstruction_arrays(rec)
+    count = len(arrays["names"])
+    pairs = [(i, j) for i in range(count) for j in range(i + 1, min(count, i + max(window, 1) + 1))]
+    found = verified_pair_bearings(db, rec, arrays, pairs)
+    fit = consistency.pair_rotation_fit(arrays["rotations"], found)
+    per_pair = [p for p in found if len(found[p][0]) >= consistency.MIN_SHARED_POINTS]
+    coverage = fit["consecutive"] / max(count - 1, 1)
+    why = []
+    if coverage < consistency.MIN_PAIR_COVERAGE:
+        why.append(f"{fit['consecutive']} of {count - 1} consecutive frames verified")
+    if not fit["median_deg"] <= consistency.MAX_ROTATION_DISAGREEMENT_DEG:
+        why.append(f"rotations {fit['median_deg']:.2f}° off the pairs' own")
+    if not fit["parallax_p90_deg"] < observability.MIN_DEROTATED_PARALLAX_DEG:
+        why.append(f"the pairs show {fit['parallax_p90_deg']:.2f}° of parallax: structure was there to find")
+    return {**{k: (round(v, 4) if isinstance(v, float) else v) for k, v in fit.items()},
+            "pairs_tried": len(pairs), "pairs_matched": len(per_pair),
+            "sound": not why, "why_not": "; ".join(why) or None}
+
+
 def summarise(rec, db: Path | None = None, window: int = 0) -> dict:
     """What the ladder judges a model by (``suspect_reasons``); with ``db``, also its
     rotations against the revisit pairs more than ``window`` frames apart matched there."""
@@ -830,7 +1016,7 @@ def summarise(rec, db: Path | None = None, window: int = 0) -> dict:
             "rotation_disagreement": consistency.reconstruction_rotation_disagreement(rec, arrays),
             # ... and against the views seen again after a turn (matched in ``db``)
             "revisit_disagreement": (None if db is None else consistency.revisit_disagreement(
-                arrays["rotations"], revisit_bearings(db, rec, arrays, consistency.revisit_pairs(
+                arrays["rotations"], verified_pair_bearings(db, rec, arrays, consistency.revisit_pairs(
                     arrays["rotations"], window, most=None)), arrays["focal_px"])),
             # parallax and baseline: is the translation of this model observable at all?
             "observability": observability.reconstruction_observability(rec, arrays)}
@@ -912,7 +1098,7 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset (or a suspect threshold) is code: editing one must re-run the clips it made.
-    code_version = "10-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+    code_version = "11-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
                                        # every frame localised in the map (issue 21)
                                        "localise": [LOCALISE_NEIGHBOURS, LOCALISE_RATIO, LOCALISE_MAX_ERROR_PX,
                                                     LOCALISE_MIN_INLIERS, LOCALISE_MIN_INLIER_RATIO,
@@ -927,7 +1113,10 @@ class Sfm(Stage):
                                                    consistency.MIN_SHARED_POINTS,
                                                    consistency.MAX_REVISIT_DISAGREEMENT_DEG,
                                                    consistency.REVISIT_AWAY_DEG, consistency.REVISIT_BACK_DEG,
-                                                   consistency.MAX_REVISIT_PAIRS]})[:12]
+                                                   consistency.MAX_REVISIT_PAIRS],
+                                       # a model without structure may be rotation-only (a hover)
+                                       "rotation_only": [consistency.MIN_PAIR_COVERAGE, ROTATION_AVERAGING_ROUNDS,
+                                                         observability.MIN_DEROTATED_PARALLAX_DEG]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}

@@ -130,3 +130,32 @@ def test_a_focal_error_the_neighbours_cannot_see_shows_where_the_pan_comes_round
         else:
             assert revisits["median_deg"] < 0.2, revisits
     assert revisit_disagreement(model, {}, FOCAL_PX)["pairs"] == 0
+
+
+def test_a_hover_has_no_parallax_to_find_and_its_rotations_are_read_from_its_pairs():
+    """``pair_rotation_fit``, what decides a rotation-only model (a hover): the pairs of a
+    camera that sways ±0.2 m 50 m up show almost no parallax once their rotation is taken
+    out, and a model whose rotations are 1° a step off disagrees with them; a forward
+    flight's pairs show more parallax than translation needs."""
+    from quality.consistency import MIN_PAIR_COVERAGE, pair_rotation_fit
+    from quality.observability import MIN_DEROTATED_PARALLAX_DEG
+
+    rng = np.random.default_rng(3)
+    points = scene(rng)
+    n, window = 16, 5  # the keyframes rung's window: 20 15-fps frames, ≈ 4 apart
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, min(n, i + window + 1))]
+    # hovering: ±0.2 m of sway, turning 0.3° a frame
+    sway = rng.uniform(-0.2, 0.2, (n, 3))
+    R = rotations_about_y(0.3, n)
+    hover = pair_rotation_fit(R, pair_bearings(pairs, *observe(sway, R, points, rng)))
+    assert hover["pairs"] == len(pairs) and hover["consecutive"] >= MIN_PAIR_COVERAGE * (n - 1)
+    assert hover["median_deg"] < 0.2 and hover["parallax_p90_deg"] < 0.25 * MIN_DEROTATED_PARALLAX_DEG
+    # the same pairs against rotations drifting 1° a frame too far
+    drifted = pair_rotation_fit(rotations_about_y(1.3, n), pair_bearings(pairs, *observe(sway, R, points, rng)))
+    assert drifted["median_deg"] > MAX_ROTATION_DISAGREEMENT_DEG
+    # flying forward 3.3 m a frame (10 m/s, keyframes ≈ 4 frames apart): parallax that no
+    # rotation explains
+    forward = np.c_[np.zeros(n), np.zeros(n), np.arange(n) * 3.3]
+    flight = pair_rotation_fit(R, pair_bearings(pairs, *observe(forward, R, points, rng)))
+    assert flight["parallax_p90_deg"] > MIN_DEROTATED_PARALLAX_DEG
+    print({k: (round(v["median_deg"], 3), round(v["parallax_p90_deg"], 3)) for k, v in (("hover", hover), ("drifted", drifted), ("flight", flight))})

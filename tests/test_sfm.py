@@ -73,8 +73,14 @@ def test_paper_preset_runs_the_papers_settings_on_the_same_clip(tmp_path, flight
     assert accuracy["ate_pct"] < 1.0, accuracy
 
 
-def test_a_static_clip_is_a_failed_row_not_a_path(tmp_path):
+def test_a_static_clip_is_measured_as_not_turning_and_never_becomes_a_path(tmp_path):
+    """Real frames of a drone standing still (EuRoC V1_01's first 1.5 s: 2 mm and 0.18° of
+    true motion). No mapper can start (every pair is PLANAR_OR_PANORAMIC), but its pairs say
+    how it turned: nothing. So the first rung gives a rotation-only row (stages.sfm
+    ``rotation_averaged_model``) whose every step turns less than 0.1°, centres at the
+    origin, and ukf-threshold drops it as static: it never becomes a path."""
     import av
+    import numpy as np
 
     frames = sorted(shared("sfm", "kimera_micro_euroc_static", "mav0", "cam0", "data").glob("*.png"))
     video = tmp_path / "static.mp4"
@@ -90,15 +96,23 @@ def test_a_static_clip_is_a_failed_row_not_a_path(tmp_path):
         for packet in stream.encode():
             out.mux(packet)
     # the two cheap rungs (the whole ladder would also try dense and paper: minutes here)
-    rows = run_sfm(tmp_path, [video], ladder=["keyframes", "fast"])
-    assert len(rows) == 1
-    [row] = rows
-    assert row["status"] == "failed" and row["error_class"] == "NoReconstruction"
-    assert "static.mp4" in row["clip_id"] or "static" in row["error_message"]
-    assert row["trajectory_path"] is None
-    # the failed row still says what each rung tried
-    assert [a["rung"] for a in json.loads(row["rung_attempts"])] == ["keyframes", "fast"]
-    assert all(a["outcome"] == "failed" for a in json.loads(row["rung_attempts"]))
+    config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(video)], workers=1,
+                       stages={"sfm": {"threads": 1, "ladder": ["keyframes", "fast"]}})
+    pipe = Pipeline(default_stages(), config)
+    pipe.run(until="ukf-threshold", progress=False, log=lambda *a: None)
+    [row] = pipe.current_view("sfm").to_pylist()
+    attempts = json.loads(row["rung_attempts"])
+    print(row["status"], row["mapper"], [(a["rung"], a["outcome"], a["detail"]) for a in attempts])
+    assert row["status"] == "ok" and "rotation only" in row["mapper"]
+    assert row["translation_observable"] is False and row["interpolated_share"] <= 0.05
+    table = pq.read_table(row["trajectory_path"]).to_pandas()
+    measured = table[table["registered"]]
+    assert np.allclose(measured[["cx", "cy", "cz"]].to_numpy(), 0.0)
+    q = measured[["qw", "qx", "qy", "qz"]].to_numpy()
+    turn = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(q[1:] * q[:-1], axis=1)), 0, 1)))
+    assert turn.max() < 0.1, turn.max()
+    [verdict] = pipe.current_view("ukf-threshold").to_pylist()
+    assert verdict["status"] == "dropped" and verdict["drop_rule"] == "static"
 
 
 def test_wall_time_limit_becomes_a_timeout_row(tmp_path, flight):

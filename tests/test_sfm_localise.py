@@ -53,17 +53,23 @@ def interpolation_rotation_errors(truth, every: int) -> np.ndarray:
     return np.array(errors)
 
 
+def default_ladder_on(kind: str, tmp_path, until: str):
+    """A 3-s rendered stress clip (270×480, 15 fps) through the default ladder up to ``until``."""
+    from sim.stress import render_stress_clip
+
+    clip = render_stress_clip(kind, tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
+    config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(clip.video)], workers=1,
+                       stages={"sfm": {"threads": 1}})
+    pipe = Pipeline(default_stages(), config)
+    pipe.run(until=until, **QUIET)
+    return clip, pipe
+
+
 def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(tmp_path):
     """Gimbal jitter (0.5–2° at 2–8 Hz) on an 8 m/s flight: the default ladder's row
     measures at least 95 % of the 15-fps poses, and each step's rotation is right to a
     fraction of what interpolating between keyframes would miss."""
-    from sim.stress import render_stress_clip
-
-    clip = render_stress_clip("gimbal_jitter", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
-    config = RunConfig(workdir=str(tmp_path / "w"), sources=[str(clip.video)], workers=1,
-                       stages={"sfm": {"threads": 1}})
-    pipe = Pipeline(default_stages(), config)
-    pipe.run(until="sfm", **QUIET)
+    clip, pipe = default_ladder_on("gimbal_jitter", tmp_path, until="sfm")
     [row] = pipe.current_view("sfm").to_pylist()
     assert row["status"] == "ok", (row["error_message"], row["reason"])
     print(row["sfm_rung"], row["mapped"], row["localised"], row["localisation"])
@@ -190,3 +196,40 @@ def test_a_long_run_without_a_measured_pose_is_a_gap():
     assert rows[5]["cx"] == pytest.approx(5.0)
     assert gaps == [[10, 10 + MAX_INTERPOLATED_RUN + 1]]
     assert [r["registered"] for r in rows] == [k not in missing for k in range(20)]
+
+
+def test_a_hover_is_a_rotation_only_row_measured_at_every_frame_and_stops_the_ladder(tmp_path):
+    """A rendered hover (±0.2 m at 50 m, the gimbal turning): no rung can triangulate it,
+    so until now it climbed all four rungs to a dropped row, 48 % interpolated. Its pairs
+    still show how it turned and that there is no parallax (``rotation_only_check``), so
+    the first rung that models its rotations (the mapper's, or ``rotation_averaged_model``
+    when no mapper starts) holds it: every frame's rotation measured, each step right, the
+    translation not measured (centres at the origin, ``translation_observable`` false), and
+    ukf-threshold drops it by default."""
+    clip, pipe = default_ladder_on("hover", tmp_path, until="ukf-threshold")
+    [row] = pipe.current_view("sfm").to_pylist()
+    attempts = json.loads(row["rung_attempts"])
+    print(row["sfm_rung"], row["mapper"], [(a["rung"], a["outcome"], a["detail"]) for a in attempts], row["localisation"])
+    assert row["status"] == "ok", (row["error_message"], row["reason"])
+    assert "rotation only" in row["mapper"] and row["points"] == 0
+    assert attempts[-1]["rung"] == row["sfm_rung"] and attempts[-1]["outcome"] == "ok"  # the ladder stopped there
+    assert all(a["outcome"] in ("failed", "suspect") for a in attempts[:-1])
+    assert row["translation_observable"] is False and row["derotated_parallax_p90_deg"] < 2.4
+    assert row["frames"] == 45 and row["interpolated_share"] <= 0.05 and row["registered"] >= 0.95 * row["frames"]
+    table = pq.read_table(row["trajectory_path"]).to_pandas()
+    measured = table[table["registered"]]
+    assert np.allclose(measured[["cx", "cy", "cz"]].to_numpy(), 0.0)  # translation not measured
+    errors = step_rotation_errors(row["trajectory_path"], clip.truth())
+    true_steps = step_rotation_errors_of_truth(clip.truth())
+    print(f"per-step rotation error: mean {errors.mean():.4f}°, max {errors.max():.4f}°; "
+          f"true step mean {true_steps.mean():.3f}°")
+    assert errors.mean() < 0.3 * true_steps.mean() and errors.max() < 0.5
+    [verdict] = pipe.current_view("ukf-threshold").to_pylist()
+    assert verdict["status"] == "dropped" and verdict["drop_rule"] == "static"
+
+
+def step_rotation_errors_of_truth(truth) -> np.ndarray:
+    """Degrees each true 15-fps step turns (the scale the errors above are read against)."""
+    frames = truth["frames"]
+    R = to_matrix(camera_from_colmap([f["qvec"] for f in frames], [f["tvec"] for f in frames])[1])
+    return np.array([np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))) for a, b in zip(R, R[1:])])
