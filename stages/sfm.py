@@ -854,7 +854,15 @@ def match_revisits(db: Path, work: Path, rec, window: int, matching, verificatio
     pycolmap.match_image_pairs(db, matching_options=matching, verification_options=verification,
                                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=listing),
                                device=pycolmap.Device.cpu)
-    return {"pairs": len(pairs), "verified": len(verified_pair_bearings(db, rec, a, pairs))}
+    database = pycolmap.Database.open(db)
+    try:
+        ids = [database.read_image_with_name(name).image_id for name in a["names"]]
+        verified = sum(database.exists_two_view_geometry(ids[i], ids[j])
+                       and len(database.read_two_view_geometry(ids[i], ids[j]).inlier_matches) > 0
+                       for i, j in pairs)
+    finally:
+        database.close()
+    return {"pairs": len(pairs), "verified": int(verified)}
 
 
 def verified_pair_bearings(db: Path, rec, arrays: dict, pairs: list[tuple[int, int]]) -> dict:
