@@ -36,7 +36,35 @@ machine (wall times are not comparable).
 Metrics are bench/sfm.py's (``step_errors``) and sim/video.py's (``accuracy_against``),
 fed a truth dict built from the GT (or, on TUM, from pycolmap's model).
 
+Three moving real sequences with true camera poses (``--realgt``, default
+``../shared/data/sfm_gt``; where they come from and how to lay them out:
+bench/real_gt.md):
+
+- ``temple``: Middlebury templeRing, 47 images 640×480 of a plaster temple from a ring
+  of a spherical gantry's viewpoints around it (≈7.7° and 7.5 cm between neighbours),
+  GT ``templeR_par.txt`` (K, world→camera R, t; metres). The files are not in ring order
+  (two gantry configurations): the sequence is ordered by the gantry's longitude from
+  ``templeR_ang.txt``, a latitude +82° image taken as the view at (−lat, lon + 180°)
+  (the Middlebury README), starting after the largest gap in longitude so the walk does
+  not cross it. The images are used as published: the +82° ones are turned 180° in the
+  image plane against the −82° ones, and the GT describes them so.
+- ``herzjesu`` / ``castle``: Strecha et al. 2008 Herz-Jesus-P25 (25) and castle-P30 (30),
+  the 1152×768 copies (3/8 of 3072×2048) and their scaled GT
+  (``gt_world_to_cam_1152x768.txt``), in file (capture) order. Herz-Jesu's 0013→0014 is a
+  30 m jump between two walks along the same façade; castle's 0000→0001 a 24 m one.
+
+The images have no capture times: image k is put at k / 15 s (only the order matters:
+keyframes and matching windows count frames). Both methods get the same images
+(pycolmap's defaults at that size, the ladder scaling them to each rung's height). With
+poses as truth each method is measured on the frames it registers (mapped or localised;
+``accuracy``) and on the frames both register (``accuracy_common``): ATE after Sim(3) (%
+of the true path, metres), rotation error after alignment, per-step RPE (rotation,
+translation relative to the step, direction) between consecutive images that both have
+a pose; and the ratios ours / pycolmap's of each.
+
     .venv/bin/python bench/sfm_real.py      # writes bench/results/sfm_real.json
+    .venv/bin/python bench/sfm_real.py --sequences temple,herzjesu,castle --realgt DIR
+        # merges: the sequences run replace theirs in the file, the others are kept
 """
 from __future__ import annotations
 
@@ -61,6 +89,10 @@ from stages.sfm import MAX_INTERPOLATED_RUN, ClipFrames, SfmParams, run_ladder, 
 DATA = ROOT.parent / "shared" / "data" / "sfm"
 EUROC = DATA / "kimera_micro_euroc_static"
 TUM = DATA / "tum_fr3_office_superglue_frames"
+REAL_GT = ROOT.parent / "shared" / "data" / "sfm_gt"
+"""Where the moving sequences with true poses are (``--realgt``; bench/real_gt.md)."""
+SEQUENCE_RATE = 15.0
+"""Images without capture times are put this many per second (a frame per image)."""
 
 
 # -- the sequences ------------------------------------------------------------------------
@@ -97,6 +129,80 @@ def tum_sequence() -> dict:
     return {"name": "tum_fr3_office_1hz", "paths": [TUM / "rgb" / f"{s}.png" for s in stamps],
             "times": [float(s) - float(stamps[0]) for s in stamps], "truth": None, "height": intrinsics["height"],
             "K": [[intrinsics["fx"], 0, intrinsics["cx"]], [0, intrinsics["fy"], intrinsics["cy"]], [0, 0, 1]]}
+
+
+def truth_frame(k: int, R_cw: np.ndarray, t: np.ndarray) -> dict:
+    """One truth entry (``accuracy_against``, ``step_errors``) from a world→camera R, t."""
+    R_cw, t = np.asarray(R_cw, float), np.asarray(t, float)
+    return {"frame": k, "qvec": from_matrix(R_cw).tolist(), "tvec": t.tolist(), "center": (-R_cw.T @ t).tolist()}
+
+
+def temple_sequence(root: Path) -> dict:
+    """Middlebury templeRing ordered along the ring by the gantry's longitude
+    (``templeR_ang.txt``: lat, lon, image). A +82° image is the view of (−lat, lon + 180°)
+    (the set's README), so the longitude of the −82° configuration orders all 47; ties
+    (0001 and 0030 are the same viewpoint, lon −180° and 180°) by file name. The ring is
+    cut at its largest gap in longitude, so the sequence starts after it."""
+    d = root / "templeRing"
+    gt = {}
+    for line in (d / "templeR_par.txt").read_text().split("\n")[1:]:
+        if line.strip():
+            name, *v = line.split()
+            v = np.array(v, float)
+            gt[name] = (v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:21])
+    longitude = {}
+    for line in (d / "templeR_ang.txt").read_text().splitlines():
+        if line.strip():
+            lat, lon, name = line.split()
+            longitude[name] = (float(lon) + (180.0 if float(lat) > 0 else 0.0)) % 360.0
+    ring = sorted(gt, key=lambda n: (longitude[n], n))
+    lon = np.array([longitude[n] for n in ring])
+    gaps = np.diff(np.r_[lon, lon[0] + 360.0])
+    cut = int(np.argmax(gaps)) + 1
+    order = ring[cut:] + ring[:cut]
+    K = np.mean([gt[n][0] for n in order], axis=0)
+    return {"name": "middlebury_templeRing", "paths": [d / "images" / n for n in order],
+            "times": [k / SEQUENCE_RATE for k in range(len(order))], "height": 480, "K": K.tolist(),
+            "truth": {"frames": [truth_frame(k, gt[n][1], gt[n][2]) for k, n in enumerate(order)]},
+            "ordering": {"by": "gantry longitude (templeR_ang.txt), +82° images at lon + 180°, "
+                               "cut at the largest longitude gap",
+                         "largest_gap_deg": round(float(gaps.max()), 2),
+                         "longitude_step_deg_median": round(float(np.median(np.diff(lon))), 2),
+                         "images": order}}
+
+
+def strecha_sequence(root: Path, scene: str, name: str) -> dict:
+    """A Strecha 2008 scene's 1152×768 copies in file order with their scaled GT
+    (``gt_world_to_cam_1152x768.txt``: name fx fy cx cy R(9) t(3), world→camera, metres)."""
+    d = root / scene
+    rows = [line.split() for line in (d / "gt_world_to_cam_1152x768.txt").read_text().splitlines()
+            if line.strip() and not line.startswith("#")]
+    rows.sort(key=lambda r: r[0])
+    frames, Ks = [], []
+    for k, r in enumerate(rows):
+        v = np.array(r[1:], float)
+        Ks.append([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1]])
+        frames.append(truth_frame(k, v[4:13].reshape(3, 3), v[13:16]))
+    return {"name": name, "paths": [d / "images_1152x768" / r[0] for r in rows],
+            "times": [k / SEQUENCE_RATE for k in range(len(rows))], "height": 768,
+            "K": np.mean(Ks, axis=0).tolist(), "truth": {"frames": frames},
+            "ordering": {"by": "file name (capture order)", "images": [r[0] for r in rows]}}
+
+
+def true_motion(truth: dict) -> dict:
+    """How the true camera moves in a moving sequence (metres, degrees): path, steps
+    between consecutive images, the jumps (steps over 3× the median), rotation per step."""
+    centers, q_c2w = camera_from_colmap([f["qvec"] for f in truth["frames"]], [f["tvec"] for f in truth["frames"]])
+    R = to_matrix(q_c2w)
+    steps = np.linalg.norm(np.diff(centers, axis=0), axis=1)
+    turns = np.array([angle_deg(R[k].T @ R[k + 1]) for k in range(len(R) - 1)])
+    jumps = [{"from": int(k), "to": int(k) + 1, "m": round(float(steps[k]), 3), "deg": round(float(turns[k]), 1)}
+             for k in np.flatnonzero(steps > 3 * np.median(steps))]
+    return {"path_length_m": round(float(steps.sum()), 3), "step_m_median": round(float(np.median(steps)), 4),
+            "step_m_min": round(float(steps.min()), 4), "step_m_max": round(float(steps.max()), 4),
+            "extent_m": round(float(max(np.linalg.norm(a - b) for a in centers for b in centers)), 3),
+            "rotation_per_step_deg_median": round(float(np.median(turns)), 2),
+            "rotation_per_step_deg_max": round(float(turns.max()), 2), "jumps": jumps}
 
 
 def angle_deg(R: np.ndarray) -> float:
@@ -193,10 +299,10 @@ def database_stats(db: Path) -> dict:
             "inliers_per_pair_median": float(np.median(inliers)) if inliers else None}
 
 
-def run_default(seq: dict, work: Path) -> dict:
+def run_default(seq: dict, work: Path, timeout_s: float = 1800.0) -> dict:
     import pyarrow.parquet as pq
 
-    params = SfmParams(threads=1)
+    params = SfmParams(threads=1, timeout_s=timeout_s)
     cpu0, started = cpu_seconds(), time.perf_counter()
     frames = ImageFrames(seq["paths"], seq["times"], work / "scratch")
     ladder = run_ladder(params.rungs(), frames, work / "scratch", params, started)
@@ -205,7 +311,8 @@ def run_default(seq: dict, work: Path) -> dict:
     out = {"method": "default (ladder)", "cpu_s": round(cpu, 1), "wall_s": round(time.perf_counter() - started, 1),
            "keyframes": frames.keyframes,
            "attempts": [{k: v for k, v in a.items() if k in ("rung", "outcome", "detail", "mapped", "map_registered",
-                                                              "localised", "registered", "mapper", "matcher")}
+                                                              "localised", "registered", "mapper", "matcher",
+                                                              "focal_calibration", "fixed_intrinsics", "revisits")}
                         for a in attempts]}
     for a in out["attempts"]:
         db = work / "scratch" / f"colmap-{a['rung']}" / "database.db"
@@ -225,11 +332,11 @@ def run_default(seq: dict, work: Path) -> dict:
                frames=len(records), registered=len(poses), map_registered=len(result["poses"]),
                localised=len(result.get("localised") or {}),
                interpolated=int(np.sum(table["interpolated"].to_numpy(zero_copy_only=False))),
-               mapper=result["mapper"], reproj_error_px=round(result["reproj_error"], 3),
+               models=result["models"], mapper=result["mapper"], reproj_error_px=round(result["reproj_error"], 3),
                points=result["points"], focal_px=round(result["focal_px"], 1),
                image_height=result["height"], camera_model=result["camera_model"],
                camera_params=[round(p, 4) for p in result["camera_params"]],
-               suspect_reasons=result["suspect_reasons"],
+               suspect_reasons=result["suspect_reasons"], cross_check=result.get("cross_check"),
                translation_observable=obs.get("translation_observable"),
                observability={k: v for k, v in obs.items() if isinstance(v, (int, float, bool))},
                trajectory=str(path), _poses=poses, _records=records)
@@ -258,7 +365,8 @@ def defaults_child(spec_path: str) -> int:
     out_dir = work / "sparse"
     out_dir.mkdir(parents=True, exist_ok=True)
     models = pycolmap.incremental_mapping(db, image_dir, out_dir, options=options)
-    result = {"models": len(models), "database": database_stats(db)}
+    result = {"models": len(models), "database": database_stats(db),
+              "model_sizes": sorted((r.num_reg_images() for r in models.values()), reverse=True)}
     if models:
         best = max(models.values(), key=lambda r: r.num_reg_images())
         summary = summarise(best)
@@ -280,8 +388,13 @@ def run_defaults(seq: dict, work: Path, timeout_s: float) -> dict:
     spec.write_text(json.dumps({"work": str(work), "image_dir": str(image_dir), "out": str(out),
                                 "names": [p.name for p in seq["paths"]]}))
     cpu0, wall0 = cpu_seconds(), time.perf_counter()
-    proc = subprocess.run([sys.executable, __file__, "--defaults-child", str(spec)], capture_output=True,
-                          text=True, timeout=timeout_s, env={"OMP_NUM_THREADS": "1", **__import__("os").environ})
+    try:
+        proc = subprocess.run([sys.executable, __file__, "--defaults-child", str(spec)], capture_output=True,
+                              text=True, timeout=timeout_s,
+                              env={"OMP_NUM_THREADS": "1", **__import__("os").environ})
+    except subprocess.TimeoutExpired:  # the child is killed; its CPU is not counted
+        return {"method": "pycolmap defaults", "status": "timeout", "wall_s": round(time.perf_counter() - wall0, 1),
+                "detail": f"stopped after {timeout_s:.0f} s wall", "registered": 0, "frames": len(seq["paths"])}
     cpu, wall = cpu_seconds() - cpu0, time.perf_counter() - wall0
     entry = {"method": "pycolmap defaults", "cpu_s": round(cpu, 1), "wall_s": round(wall, 1)}
     if proc.returncode != 0 or not out.exists():
@@ -302,6 +415,7 @@ def run_defaults(seq: dict, work: Path, timeout_s: float) -> dict:
     path = work / "defaults.parquet"
     pq.write_table(table, path)
     entry.update(status="ok", frames=len(records), registered=result["registered"], models=result["models"],
+                 model_sizes=result["model_sizes"],
                  reproj_error_px=round(result["reproj_error"], 3), points=result["points"],
                  cameras=result["cameras"], focal_px=result["focal_px"], image_height=result["height"],
                  camera_model=result["camera_model"], extra_params=result["extra_params"],
@@ -345,13 +459,36 @@ def focal_check(entry: dict, seq: dict) -> dict:
             "reproj_error_px_full_res": round(entry["reproj_error_px"] * scale, 3)}
 
 
-RATIO_KEYS = ("ate_mm", "rot_err_deg", "rot_err_deg_per_step", "rpe_trans_rel_median", "rpe_dir_deg_median")
+def measure_on(entry: dict, truth: dict, frames: set[int]) -> dict:
+    """``measure`` on the truth's frames in ``frames`` only (a method's registered frames,
+    or those both methods register): ATE and rotation error over those frames, RPE over the
+    steps between consecutive images that are both among them. Adds the ATE in metres and
+    the true path it is a share of (the GT here is metric)."""
+    from poses.align import path_length
+
+    sub = {"frames": [f for f in truth["frames"] if f["frame"] in frames]}
+    if len(sub["frames"]) < 3:
+        return {"frames": len(sub["frames"]), "note": "fewer than 3 frames: no Sim(3) alignment"}
+    m = measure(entry, sub)
+    path = path_length(np.array([f["center"] for f in sorted(sub["frames"], key=lambda f: f["frame"])]))
+    return {"frames": len(sub["frames"]), "ate_m": round(m["ate_mm"] / 1000, 4), "path_length_m": round(path, 3), **m}
 
 
-def ratios(mine: dict, ref: dict) -> dict:
+def registered_frames(entry: dict) -> set[int]:
+    """The images a method registered (mapped or localised), by index in the sequence."""
+    index = {r["name"]: r["video_frame"] for r in entry["_records"]}
+    return {index[name] for name in entry["_poses"] if name in index}
+
+
+RATIO_KEYS = ("ate_pct", "ate_mm", "rot_err_deg", "rot_err_deg_per_step", "rpe_trans_rel_median",
+              "rpe_dir_deg_median")
+
+
+def ratios(mine: dict, ref: dict, key: str = "accuracy") -> dict:
     """Our default's numbers over pycolmap defaults' (below 1: ours is smaller): CPU-s,
     mean reprojection error and |focal error| where both have a model, ATE and RPE where
-    there is ground truth."""
+    there is ground truth (``key``: on each method's own frames, ``accuracy``, or on the
+    frames both register, ``accuracy_common``)."""
     def ratio(a, b):
         return round(a / b, 2) if a is not None and b else None
 
@@ -359,45 +496,79 @@ def ratios(mine: dict, ref: dict) -> dict:
     if "reproj_error_px_full_res" in mine and "reproj_error_px_full_res" in ref:
         out["reproj_error_px_full_res"] = ratio(mine["reproj_error_px_full_res"], ref["reproj_error_px_full_res"])
         out["abs_focal_error"] = ratio(abs(mine["focal_error_pct"]), abs(ref["focal_error_pct"]))
-    if "accuracy" in mine and "accuracy" in ref:
-        out.update({k: ratio(mine["accuracy"].get(k), ref["accuracy"].get(k)) for k in RATIO_KEYS})
+    if key in mine and key in ref:
+        out.update({k: ratio(mine[key].get(k), ref[key].get(k)) for k in RATIO_KEYS})
     return out
 
 
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "sfm_real.json"))
-    parser.add_argument("--sequences", default="euroc,tum")
-    parser.add_argument("--timeout-s", type=float, default=1800.0)
+    parser.add_argument("--sequences", default="euroc,tum",
+                        help="comma-separated: euroc, tum (../shared/data/sfm); temple, herzjesu, castle (--realgt)")
+    parser.add_argument("--realgt", default=str(REAL_GT),
+                        help="folder holding templeRing/, strecha_Herz-Jesus-P25/, strecha_castle-P30/ "
+                             "(bench/real_gt.md)")
+    parser.add_argument("--fresh", action="store_true",
+                        help="write --out anew instead of merging into it (default: the sequences run replace "
+                             "their entries, the others are kept)")
+    parser.add_argument("--timeout-s", type=float, default=1800.0,
+                        help="wall-time limit per method and sequence (pycolmap's child; the ladder's timeout_s)")
     parser.add_argument("--defaults-child", metavar="SPEC", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.defaults_child:
         return defaults_child(args.defaults_child)
+    import cv2
     import pycolmap
 
     run_started = time.perf_counter()
-    loaders = {"euroc": euroc_sequence, "tum": tum_sequence}
+    realgt = Path(args.realgt)
+    loaders = {"euroc": euroc_sequence, "tum": tum_sequence,
+               "temple": lambda: temple_sequence(realgt),
+               "herzjesu": lambda: strecha_sequence(realgt, "strecha_Herz-Jesus-P25", "strecha_herzjesu_P25"),
+               "castle": lambda: strecha_sequence(realgt, "strecha_castle-P30", "strecha_castle_P30")}
+    keys = args.sequences.split(",")
+    unknown = [k for k in keys if k not in loaders]
+    if unknown:
+        parser.error(f"unknown sequence(s) {unknown}; choose from {list(loaders)}")
     report = {"command": [Path(sys.executable).name, *sys.argv], "pycolmap_version": pycolmap.__version__,
               "stages_sfm_sha256": hashlib.sha256((ROOT / "stages" / "sfm.py").read_bytes()).hexdigest(),
               "ladder": list(SfmParams().ladder), "cpu_note": "CPU-s on a loaded 2-core machine, one thread",
-              "sequences": {}}
+              "date": time.strftime("%Y-%m-%d", time.gmtime()), "sequences": {}}
+    run = {k: report[k] for k in ("command", "pycolmap_version", "stages_sfm_sha256", "ladder", "date")}
     with tempfile.TemporaryDirectory() as tmp:
-        for key in args.sequences.split(","):
+        for key in keys:
             seq = loaders[key]()
             entry = {"frames": len(seq["paths"]), "duration_s": round(seq["times"][-1], 3)}
-            if seq["truth"]:
+            moving = "ordering" in seq  # the moving sequences with true poses
+            if moving:
+                entry["image_size"] = list(cv2.imread(str(seq["paths"][0])).shape[1::-1])  # width, height
+                entry["ordering"] = seq["ordering"]
+                entry["true_motion"] = true_motion(seq["truth"])
+            elif seq["truth"]:
                 entry["motion"] = motion(seq["truth"], seq["K"][0][0])
                 entry["motion_original_gt"] = original_gt_motion(seq["times_abs"])
             entry["true_focal_px"] = round((seq["K"][0][0] + seq["K"][1][1]) / 2, 2)
-            methods = {"default": run_default(seq, Path(tmp) / key / "default"),
+            methods = {"default": run_default(seq, Path(tmp) / key / "default", args.timeout_s),
                        "pycolmap_defaults": run_defaults(seq, Path(tmp) / key / "defaults", args.timeout_s)}
             for name, m in methods.items():
                 if "trajectory" not in m:
                     continue
                 m.update(focal_check(m, seq))
-                if seq["truth"]:
+                if moving:
+                    m["registered_frames"] = sorted(registered_frames(m))
+                    m["accuracy"] = measure_on(m, seq["truth"], registered_frames(m))
+                    if m.get("interpolated"):  # the trajectory table's interpolated frames too
+                        m["accuracy_with_interpolated"] = measure(m, seq["truth"])
+                elif seq["truth"]:
                     m["accuracy"] = measure(m, seq["truth"])
             ours, ref = methods["default"], methods["pycolmap_defaults"]
+            if moving and "trajectory" in ours and "trajectory" in ref:
+                common = registered_frames(ours) & registered_frames(ref)
+                entry["common_frames"] = len(common)
+                for m in (ours, ref):
+                    m["accuracy_common"] = measure_on(m, seq["truth"], common)
+                entry["ratio_default_over_pycolmap_common"] = ratios(ours, ref, "accuracy_common")
             if not seq["truth"] and "trajectory" in ours and "trajectory" in ref:
                 # no GT: how far ours agrees with pycolmap's (not accuracy)
                 agreement = measure(ours, truth_from_poses(ref["_poses"], ref["_records"]))
@@ -408,35 +579,66 @@ def main() -> int:
                 for k in ("_poses", "_records", "trajectory"):
                     m.pop(k, None)
             entry["methods"] = methods
+            # the COLMAP children load stages/sfm.py when they start: an edit during the run
+            # would mix versions, so each entry says which file its run ended with
+            entry["run"] = {**run, "stages_sfm_sha256_after": hashlib.sha256(
+                (ROOT / "stages" / "sfm.py").read_bytes()).hexdigest()}
             report["sequences"][seq["name"]] = entry
             print(json.dumps({seq["name"]: entry}, indent=1, default=str), flush=True)
     report["wall_s"] = round(time.perf_counter() - run_started, 1)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=1, default=str))
+    written = report if args.fresh or not out.exists() else merge_report(json.loads(out.read_text()), report)
+    out.write_text(json.dumps(written, indent=1, default=str))
     print_table(report)
     return 0
 
 
+def merge_report(old: dict, new: dict) -> dict:
+    """``new``'s sequences replace theirs in ``old``; the others are kept, each with the
+    provenance of the run that made it (``run``: an entry from before per-entry
+    provenance gets the old file's top-level command, versions and hash). The top level
+    describes the latest run."""
+    old_run = {k: old[k] for k in ("command", "pycolmap_version", "stages_sfm_sha256", "ladder", "date", "wall_s")
+               if k in old}
+    sequences = {}
+    for name, entry in old.get("sequences", {}).items():
+        sequences[name] = entry if "run" in entry else {**entry, "run": old_run}
+    sequences.update(new["sequences"])
+    return {**{k: v for k, v in new.items() if k != "sequences"},
+            "note": "top-level fields describe the latest run; each sequence's ``run`` says which run made it",
+            "sequences": sequences}
+
+
 def print_table(report: dict) -> None:
     cols = ("status", "registered", "reproj_error_px_full_res", "focal_error_pct", "cpu_s")
-    acc_cols = ("ate_mm", "rot_err_deg", "rot_err_deg_per_step", "rpe_trans_rel_median", "rpe_dir_deg_median")
-    print("\nsequence | method | " + " | ".join(cols + acc_cols))
+    acc_cols = ("ate_pct", "ate_mm", "rot_err_deg", "rot_err_deg_per_step", "rpe_trans_rel_median",
+                "rpe_dir_deg_median")
+    print("\nsequence | method | frames measured | " + " | ".join(cols + acc_cols))
     for name, entry in report["sequences"].items():
         for method, m in entry["methods"].items():
-            acc = m.get("accuracy") or {}
-            values = [str(m.get(c)) for c in cols] + [str(acc.get(c)) for c in acc_cols]
-            print(f"{name} | {method} | " + " | ".join(values))
+            for key in ("accuracy", "accuracy_common") if "accuracy_common" in m else ("accuracy",):
+                acc = m.get(key) or {}
+                which = {"accuracy": "own", "accuracy_common": "common"}[key] + f" ({acc.get('frames', '-')})"
+                values = [str(m.get(c)) for c in cols] + [str(acc.get(c)) for c in acc_cols]
+                print(f"{name} | {method} | {which} | " + " | ".join(values))
         if "motion" in entry:
             mo = entry["motion"]
             print(f"{name} | true motion | largest baseline {mo['max_baseline_mm']} mm, rotation at most "
                   f"{mo['rotation_max_from_first_deg']}° from the first frame; parallax of that baseline "
                   f"{mo['parallax_of_max_baseline']['3m']['px']} px at 3 m")
+        if "true_motion" in entry:
+            mo = entry["true_motion"]
+            print(f"{name} | true motion | path {mo['path_length_m']} m, step median {mo['step_m_median']} m, "
+                  f"{mo['rotation_per_step_deg_median']}°/step median; jumps {mo['jumps']}")
         if "agreement_default_vs_pycolmap" in entry:
             a = entry["agreement_default_vs_pycolmap"]
             print(f"{name} | default vs pycolmap (agreement, not accuracy) | ATE {a['ate_pct']} % of path, "
                   f"rotation per step {a['rot_err_deg_per_step']}°, step direction {a['rpe_dir_deg_median']}°")
         print(f"{name} | ratio default / pycolmap defaults | {json.dumps(entry['ratio_default_over_pycolmap'])}")
+        if "ratio_default_over_pycolmap_common" in entry:
+            print(f"{name} | ratio on the {entry['common_frames']} common frames | "
+                  f"{json.dumps(entry['ratio_default_over_pycolmap_common'])}")
 
 
 if __name__ == "__main__":

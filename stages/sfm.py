@@ -540,9 +540,10 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
             fixed = dict(global_(work / "sparse-fixed", fixed_intrinsics=True))
             if fixed:
                 other = max(fixed.values(), key=lambda r: r.num_reg_images())
-                check = summarise(other, db, window)
+                check = {**summarise(other, db, window), "held_focal_freed_px": freed_focal(other)}
                 result["fixed_intrinsics"] = {"first_mapper": result["mapper"], "registered": check["registered"],
                                               "focal_px": round(check["focal_px"], 2),
+                                              "freed_focal_px": round(check["held_focal_freed_px"], 2),
                                               "suspect_reasons": suspect_reasons(check)}
                 if (not suspect_reasons(check)
                         and check["registered"] >= CROSS_CHECK_MIN_REGISTERED * result["registered"]):
@@ -1045,6 +1046,30 @@ def pose_disagreement(a: dict, b: dict) -> float | None:
     return round(trajectory_error(ca, ra, cb, rb)["ate_pct"], 4)
 
 
+HELD_FOCAL_CONTRADICTED = 1.5
+"""A held focal length is contradicted when, freed, bundle adjustment moves it this many
+times away (either way) to a value inside ``FOCAL_RANGE``: the matches prefer another,
+plausible lens. (A drift out of the range is the wrong basin the lens was held against.)"""
+
+
+def freed_focal(rec) -> float:
+    """The focal length bundle adjustment gives a model mapped with its lens held
+    (``fixed_intrinsics``) once the focal length is freed (distortion and principal
+    point stay held; ``rec`` is not changed). On the Middlebury temple ring
+    (bench/sfm_real.py: a 24° lens, 2.4× the width) the prior held at 0.7× the width
+    passed every other check at 0.64 px; freed, it went from 336 to 833 px."""
+    import pycolmap
+
+    freed = pycolmap.Reconstruction(rec)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = True
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    options.print_summary = False
+    pycolmap.bundle_adjustment(freed, options)
+    return float(next(iter(freed.cameras.values())).mean_focal_length())
+
+
 def suspect_reasons(summary: dict) -> list[str]:
     reasons = []
     if summary.get("camera_model") in ("SIMPLE_RADIAL", "RADIAL") and len(summary["camera_params"]) > 3:
@@ -1062,6 +1087,13 @@ def suspect_reasons(summary: dict) -> list[str]:
     seen = summary.get("observations_per_frame")
     if seen is not None and seen < MIN_OBSERVATIONS_PER_FRAME:
         reasons.append(f"{seen:.1f} 3-D points seen per frame < {MIN_OBSERVATIONS_PER_FRAME:g}")
+    freed = summary.get("held_focal_freed_px")
+    if freed is not None:
+        held, side = summary["focal_px"], max(summary["width"], summary["height"])
+        if (max(freed / held, held / freed) > HELD_FOCAL_CONTRADICTED
+                and FOCAL_RANGE[0] <= freed / side <= FOCAL_RANGE[1]):
+            reasons.append(f"the held focal length {held:.0f} px is contradicted: freed, bundle adjustment "
+                           f"takes it to {freed:.0f} px")
     disagreement = (summary.get("rotation_disagreement") or {}).get("median_deg")
     if disagreement is not None and disagreement > consistency.MAX_ROTATION_DISAGREEMENT_DEG:
         reasons.append(f"rotations disagree with the frames' two-view geometry by {disagreement:.2f}° "
@@ -1115,7 +1147,8 @@ class Sfm(Stage):
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
                                        "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS],
                                        # what counts as suspect decides which rung a row holds
-                                       "suspect": [MAX_ABS_K1, FOCAL_RANGE, MAX_REPROJ_ERROR_PX, MIN_TRACK_LENGTH,
+                                       "suspect": [MAX_ABS_K1, FOCAL_RANGE, HELD_FOCAL_CONTRADICTED,
+                                                   MAX_REPROJ_ERROR_PX, MIN_TRACK_LENGTH,
                                                    MIN_OBSERVATIONS_PER_FRAME, CROSS_CHECK_MIN_REGISTERED,
                                                    consistency.MAX_ROTATION_DISAGREEMENT_DEG,
                                                    consistency.MIN_SHARED_POINTS,

@@ -158,6 +158,23 @@ def test_a_pan_goes_up_the_ladder_until_a_rung_is_ok_and_the_ok_rung_is_right(tm
     assert rot_err < 1.5
 
 
+def sequential_database(images, db, window: int):
+    """A COLMAP database of ``images`` as the keyframes rung makes one (its SIFT, sequential
+    matching ``window`` deep, one thread, seeded): (db, matching, verification options)."""
+    import pycolmap
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads, extraction.sift.max_num_features = 1, PRESETS["keyframes"].max_num_features
+    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    matching, verification = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    matching.num_threads, verification.ransac.random_seed = 1, 0
+    pycolmap.match_sequential(db, matching_options=matching, verification_options=verification,
+                              pairing_options=pycolmap.SequentialPairingOptions(overlap=window),
+                              device=pycolmap.Device.cpu)
+    return db, matching, verification
+
+
 def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_revisits(tmp_path):
     """The wrong `ok` model this file used to xfail on: a pan whose focal length came out a
     few per cent long turns too little at every step, every neighbouring pair agrees (read
@@ -177,17 +194,8 @@ def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_
     images.mkdir()
     for k, frame in enumerate(grey_ticks(clip.video, clip.seconds)):
         cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
-    db = tmp_path / "database.db"
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads, extraction.sift.max_num_features = 1, PRESETS["keyframes"].max_num_features
-    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE,
-                              extraction_options=extraction, device=pycolmap.Device.cpu)
-    matching, verification = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
-    matching.num_threads, verification.ransac.random_seed = 1, 0
     window = 20
-    pycolmap.match_sequential(db, matching_options=matching, verification_options=verification,
-                              pairing_options=pycolmap.SequentialPairingOptions(overlap=window),
-                              device=pycolmap.Device.cpu)
+    db, matching, verification = sequential_database(images, tmp_path / "database.db", window)
     _set_camera(db, 1.02 * clip.intrinsics.focal_px)
     options = pycolmap.GlobalPipelineOptions()
     options.num_threads = options.mapper.num_threads = 1
@@ -225,3 +233,42 @@ def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_
     assert flagged == (measured["median_deg"] > MAX_REVISIT_DISAGREEMENT_DEG)
     if true_error > MAX_REVISIT_DISAGREEMENT_DEG + 0.5:
         assert flagged, suspect_reasons(after)
+
+
+def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_path):
+    """The fixed-intrinsics fallback holds the lens at an estimate or the prior (0.7× the
+    width, a drone's). On a 24° lens (the Middlebury temple, bench/sfm_real.py) that prior
+    is 3.4× short, and the model mapped through it passed every other check. Freed, bundle
+    adjustment moves the focal length back towards what the matches say: a held lens
+    0.35× or 2× the true one is contradicted (``HELD_FOCAL_CONTRADICTED``), the true one
+    is not. Real pycolmap on a rendered orbit (parallax: the focal length is observable)."""
+    import pycolmap
+
+    from sim.stress import render_stress_clip
+    from stages.sfm import HELD_FOCAL_CONTRADICTED, _set_camera, freed_focal, summarise, suspect_reasons
+
+    clip = render_stress_clip("orbit", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
+    images = tmp_path / "images"
+    images.mkdir()
+    for k, frame in enumerate(grey_ticks(clip.video, clip.seconds)):
+        if k % 2 == 0:
+            cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
+    db, _, _ = sequential_database(images, tmp_path / "database.db", 10)
+    true_focal = clip.intrinsics.focal_px
+    for factor, wrong in ((0.35, True), (1.0, False), (2.0, True)):
+        _set_camera(db, factor * true_focal)
+        options = pycolmap.GlobalPipelineOptions()
+        options.num_threads = options.mapper.num_threads = 1
+        options.random_seed = options.mapper.random_seed = 0
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+        (tmp_path / f"sparse-{factor}").mkdir()
+        models = pycolmap.global_mapping(db, images, tmp_path / f"sparse-{factor}", options=options)
+        rec = max(models.values(), key=lambda r: r.num_reg_images())
+        freed = freed_focal(rec)
+        reasons = suspect_reasons({**summarise(rec), "held_focal_freed_px": freed})
+        print(f"held {factor}× the true focal length: freed {freed / true_focal:.2f}×; {reasons}")
+        assert rec.num_reg_images() >= 20
+        assert any("contradicted" in r for r in reasons) == wrong
+        if not wrong:
+            assert abs(freed / true_focal - 1) < HELD_FOCAL_CONTRADICTED - 1
