@@ -170,11 +170,20 @@ def run_clip(video: Path, truth: dict | None, preset: str, threads: int) -> list
                     entry.update(ate_pct=round(acc["ate_pct"], 4), rot_err_deg=round(acc["rot_err_deg"], 3),
                                  **step_errors(row["trajectory_path"], truth, acc["scale"]),
                                  focal_true_px=round(truth["K"][0][0], 1))
+                    if "rotation only" in (row["mapper"] or ""):
+                        rotation_only_entry(entry)
             else:
                 entry["error"] = f"{row['error_class']}: {row['error_message']}"
             entries.append(entry)
         split_run_cpu(entries, cpu, wall)
         return entries
+
+
+def rotation_only_entry(entry: dict) -> None:
+    """A rotation-only row holds every centre at the origin: its ATE and step lengths and
+    directions are not measurements, so they are not reported (rotations are)."""
+    for key in ("ate_pct", "rpe_trans_rel_mean", "rpe_trans_rel_median", "rpe_dir_deg_mean", "rpe_dir_deg_median"):
+        entry[key] = None
 
 
 def split_run_cpu(entries: list[dict], cpu: float, wall: float) -> None:
@@ -350,8 +359,9 @@ def targets_rpe(kinds: dict) -> dict:
                     result[key] = None
                     continue
                 result[key] = {"ladder": a, "paper": b, "ratio": round(a / max(b, 1e-9), 2)}
-                if key != "rot_err_deg_per_step" and not mine.get("translation_observable", True):
-                    result[key]["ok"] = None  # not judged: the default's row says it has no translation
+                if (key != "rot_err_deg_per_step" and not mine.get("translation_observable", True)
+                        and not paper.get("translation_observable", True)):
+                    result[key]["ok"] = None  # not judged: neither row measured a translation
                     result[key]["why"] = "translation unobservable"
                     continue
                 result[key]["ok"] = bool(a <= max(TARGET_RPE_RATIO * b, RPE_NOISE_FLOOR[key]))

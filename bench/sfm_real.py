@@ -441,9 +441,13 @@ def measure(entry: dict, truth: dict) -> dict:
     from sim.video import accuracy_against
 
     acc = accuracy_against(entry["trajectory"], truth)
-    return {"ate_pct": round(acc["ate_pct"], 3), "ate_mm": round(1000 * acc["ate_rmse"], 3),
-            "rot_err_deg": round(acc["rot_err_deg"], 4), "sim3_scale": round(float(acc["scale"]), 6),
-            **step_errors(entry["trajectory"], truth, acc["scale"])}
+    out = {"ate_pct": round(acc["ate_pct"], 3), "ate_mm": round(1000 * acc["ate_rmse"], 3),
+           "rot_err_deg": round(acc["rot_err_deg"], 4), "sim3_scale": round(float(acc["scale"]), 6),
+           **step_errors(entry["trajectory"], truth, acc["scale"])}
+    if "rotation only" in (entry.get("mapper") or ""):
+        # every centre held at the origin: positions, steps and directions are not measured
+        out.update({k: None for k in out if k.startswith(("ate", "sim3", "rpe_trans", "rpe_dir"))})
+    return out
 
 
 def focal_check(entry: dict, seq: dict) -> dict:
@@ -471,7 +475,8 @@ def measure_on(entry: dict, truth: dict, frames: set[int]) -> dict:
         return {"frames": len(sub["frames"]), "note": "fewer than 3 frames: no Sim(3) alignment"}
     m = measure(entry, sub)
     path = path_length(np.array([f["center"] for f in sorted(sub["frames"], key=lambda f: f["frame"])]))
-    return {"frames": len(sub["frames"]), "ate_m": round(m["ate_mm"] / 1000, 4), "path_length_m": round(path, 3), **m}
+    ate_m = None if m["ate_mm"] is None else round(m["ate_mm"] / 1000, 4)  # None: a rotation-only row
+    return {"frames": len(sub["frames"]), "ate_m": ate_m, "path_length_m": round(path, 3), **m}
 
 
 def registered_frames(entry: dict) -> set[int]:

@@ -491,7 +491,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     if not models:
         # no mapper could start: a camera that only turns gives it nothing to triangulate,
         # but its frames' pairs still say how it turned
-        turned = rotation_averaged_model(db, image_names, window)
+        turned = rotation_averaged_model(db, image_names)
         if turned is not None:
             round_used, mapper_used, models = 3, "rotation averaging", {0: turned}
     result = {"models": len(models), "round": round_used, "mapper": mapper_used,
@@ -501,7 +501,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         # exhaustive matching paired every two frames already: nothing to add, nothing to map again
         revisits = (match_revisits(db, work, best, window, matching, verification) if matcher == "sequential"
                     else {"pairs": 0, "verified": 0})
-        if revisits["verified"]:
+        if revisits["verified"] and mapper_used != "rotation averaging":  # no mapper started on these matches
             # map again with the views seen again after a turn: they tie the turn's ends
             # together, so the focal length can no longer drift (quality.consistency)
             again = dict(global_(work / "sparse-revisits") if mapper_used == "global"
@@ -514,9 +514,13 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         result["revisits"] = revisits
         result.update(summarise(best, db, window))
         suspect = suspect_reasons(result)
-        if suspect and mapper_used != "rotation averaging":  # both mappers failed on these matches already
-            # Cross-check: map the same matches with the other mapper; keep whichever looks sound.
+        # Cross-check: map the same matches with the other mapper; keep whichever looks sound.
+        if mapper_used == "rotation averaging":
+            # rounds 1 and 2 tried the preset's mapper and the relaxed incremental one
+            other_name = "global" if preset.mapper == "incremental" else None
+        else:
             other_name = "incremental" if mapper_used == "global" else "global"
+        if suspect and other_name:
             cross = dict(incremental(False, work / "sparse-check") if other_name == "incremental"
                          else global_(work / "sparse-check"))
             if cross:
@@ -554,7 +558,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                                                               "observations_per_frame": None}):
             # suspect only for having no 3-D structure: a camera that only turns (a hover)
             # has none to find, and its rotations can still be right
-            result["rotation_only"] = rotation_only_check(db, best, window)
+            result["rotation_only"] = rotation_only_check(db, best)
             if result["rotation_only"]["sound"]:
                 result["suspect_reasons"] = []
                 result["mapper"] += " (rotation only)"
@@ -562,9 +566,15 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                 # mapper's positions for such a model are noise, here 28× the true path)
                 for pose in result["poses"].values():
                     pose["tvec"] = [0.0, 0.0, 0.0]
+                for frame in best.frames.values():  # ... in the model written beside the row too
+                    frame.rig_from_world = pycolmap.Rigid3d(frame.rig_from_world.rotation, np.zeros(3))
+                for point_id in list(best.point3D_ids()):
+                    best.delete_point3D(point_id)
                 fit = result["rotation_only"]
-                # translation was never measured: the pairs' own parallax is the verdict's number
-                result["observability"] = {**result["observability"], "translation_observable": False,
+                # translation was never measured: the pairs' own parallax is the verdict's
+                # number, and the model's baselines and triangulation angles are not numbers
+                result["observability"] = {**{k: float("nan") for k in result["observability"]},
+                                           "translation_observable": False, "points_used": 0,
                                            "derotated_parallax_p90_deg": fit["parallax_p90_deg"],
                                            "derotated_parallax_median_deg": fit["parallax_median_deg"]}
         model_dir = work / "model"
@@ -900,10 +910,10 @@ ROTATION_AVERAGING_ROUNDS = 20
 """Sweeps of ``rotation_averaged_model``'s averaging (each frame to its pairs' mean)."""
 
 
-def rotation_averaged_model(db: Path, names: list[str] | None, window: int):
+def rotation_averaged_model(db: Path, names: list[str] | None):
     """A rotations-only model (a pycolmap ``Reconstruction`` of posed images, no points,
-    every camera centre at the origin) from the verified pairs in ``db`` of frames up to
-    ``window`` apart, or None when they do not describe a camera that only turns (a
+    every camera centre at the origin) from every verified pair of ``names`` in ``db``,
+    or None when they do not describe a camera that only turns (a
     consecutive pair missing in more than ``1 − MIN_PAIR_COVERAGE`` of the steps, or
     ``observability.MIN_DEROTATED_PARALLAX_DEG`` of parallax left: the mapper failed for
     another reason). Each pair's rotation is the best one between its inliers' bearings
@@ -931,7 +941,7 @@ def rotation_averaged_model(db: Path, names: list[str] | None, window: int):
 
         found = {}
         for i, a in enumerate(images):
-            for j in range(i + 1, min(len(images), i + max(window, 1) + 1)):
+            for j in range(i + 1, len(images)):  # every verified pair (see rotation_only_check)
                 b = images[j]
                 if not database.exists_two_view_geometry(a.image_id, b.image_id):
                     continue
@@ -972,18 +982,23 @@ def rotation_averaged_model(db: Path, names: list[str] | None, window: int):
     return rec
 
 
-def rotation_only_check(db: Path, rec, window: int) -> dict:
+def rotation_only_check(db: Path, rec) -> dict:
     """Is ``rec`` (suspect for having no 3-D structure) a sound rotation-only model? Its
-    rotations against the verified pairs of its frames up to ``window`` apart in ``db``
-    (their inlier matches, read with ``rec``'s lens: ``consistency.pair_rotation_fit``).
-    ``sound`` when a verified pair links at least ``consistency.MIN_PAIR_COVERAGE`` of its
-    consecutive frames, the median disagreement is within the neighbours' bound
-    (``MAX_ROTATION_DISAGREEMENT_DEG``), and the pairs show less parallax than translation
-    needs (``observability.MIN_DEROTATED_PARALLAX_DEG``): the model has no structure
-    because there is none to find, not because the mapper failed to find it."""
+    rotations against every verified pair of its frames in ``db`` (their inlier matches,
+    read with ``rec``'s lens: ``consistency.pair_rotation_fit``). ``sound`` when a verified
+    pair links at least ``consistency.MIN_PAIR_COVERAGE`` of its consecutive frames, the
+    median disagreement is within the neighbours' bound (``MAX_ROTATION_DISAGREEMENT_DEG``),
+    the widest pair shows less parallax than translation needs
+    (``observability.MIN_DEROTATED_PARALLAX_DEG``), and the model's own tracks do not make
+    its translation observable: it has no structure because the matches show none to find.
+    (A pair COLMAP verified as PLANAR_OR_PANORAMIC keeps the homography's inliers only, so
+    off-plane parallax above its 4-px threshold is cut from that pair; the pairs verified
+    with a fundamental matrix and the model's tracks are the rest of the evidence.)"""
     arrays = observability.reconstruction_arrays(rec)
     count = len(arrays["names"])
-    pairs = [(i, j) for i in range(count) for j in range(i + 1, min(count, i + max(window, 1) + 1))]
+    # every pair the database verified (the window's and sequential matching's quadratic
+    # ones further apart): the widest pair decides whether there was parallax to find
+    pairs = [(i, j) for i in range(count) for j in range(i + 1, count)]
     found = verified_pair_bearings(db, rec, arrays, pairs)
     fit = consistency.pair_rotation_fit(arrays["rotations"], found)
     per_pair = [p for p in found if len(found[p][0]) >= consistency.MIN_SHARED_POINTS]
@@ -995,7 +1010,10 @@ def rotation_only_check(db: Path, rec, window: int) -> dict:
         why.append(f"rotations {fit['median_deg']:.2f}° off the pairs' own")
     if not fit["parallax_p90_deg"] < observability.MIN_DEROTATED_PARALLAX_DEG:
         why.append(f"the pairs show {fit['parallax_p90_deg']:.2f}° of parallax: structure was there to find")
-    return {**{k: (round(v, 4) if isinstance(v, float) else v) for k, v in fit.items()},
+    if observability.reconstruction_observability(rec, arrays)["translation_observable"]:
+        why.append("the model's own tracks make its translation observable")
+    return {**{k: (None if not math.isfinite(v) else round(v, 4)) if isinstance(v, float) else v
+               for k, v in fit.items()},  # NaN (no pair) is null in the row's JSON
             "pairs_tried": len(pairs), "pairs_matched": len(per_pair),
             "sound": not why, "why_not": "; ".join(why) or None}
 
@@ -1088,7 +1106,7 @@ def suspect_reasons(summary: dict) -> list[str]:
     if seen is not None and seen < MIN_OBSERVATIONS_PER_FRAME:
         reasons.append(f"{seen:.1f} 3-D points seen per frame < {MIN_OBSERVATIONS_PER_FRAME:g}")
     freed = summary.get("held_focal_freed_px")
-    if freed is not None:
+    if freed is not None and freed > 0:
         held, side = summary["focal_px"], max(summary["width"], summary["height"])
         if (max(freed / held, held / freed) > HELD_FOCAL_CONTRADICTED
                 and FOCAL_RANGE[0] <= freed / side <= FOCAL_RANGE[1]):
@@ -1326,6 +1344,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
             attempt["fixed_intrinsics"] = result["fixed_intrinsics"]
         if (result.get("revisits") or {}).get("pairs"):  # a turn came round: matched, mapped again
             attempt["revisits"] = result["revisits"]
+        if result.get("rotation_only"):  # suspect only for its structure: was it rotation-only?
+            attempt["rotation_only"] = result["rotation_only"]
         if not result["models"] or registered / len(selected) < params.min_registered:
             what = "no model" if not result["models"] else f"only {registered} of {len(selected)} frames registered"
             attempt.update(outcome="failed", detail=f"{what} after {result['round']} round(s) ({result['mapper']})")

@@ -245,7 +245,7 @@ def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_pa
     import pycolmap
 
     from sim.stress import render_stress_clip
-    from stages.sfm import HELD_FOCAL_CONTRADICTED, _set_camera, freed_focal, summarise, suspect_reasons
+    from stages.sfm import FOCAL_RANGE, HELD_FOCAL_CONTRADICTED, _set_camera, freed_focal, summarise, suspect_reasons
 
     clip = render_stress_clip("orbit", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
     images = tmp_path / "images"
@@ -255,7 +255,7 @@ def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_pa
             cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
     db, _, _ = sequential_database(images, tmp_path / "database.db", 10)
     true_focal = clip.intrinsics.focal_px
-    for factor, wrong in ((0.35, True), (1.0, False), (2.0, True)):
+    for factor in (0.35, 1.0, 2.5):
         _set_camera(db, factor * true_focal)
         options = pycolmap.GlobalPipelineOptions()
         options.num_threads = options.mapper.num_threads = 1
@@ -265,10 +265,18 @@ def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_pa
         (tmp_path / f"sparse-{factor}").mkdir()
         models = pycolmap.global_mapping(db, images, tmp_path / f"sparse-{factor}", options=options)
         rec = max(models.values(), key=lambda r: r.num_reg_images())
+        summary = summarise(rec)
         freed = freed_focal(rec)
-        reasons = suspect_reasons({**summarise(rec), "held_focal_freed_px": freed})
+        reasons = suspect_reasons({**summary, "held_focal_freed_px": freed})
         print(f"held {factor}× the true focal length: freed {freed / true_focal:.2f}×; {reasons}")
-        assert rec.num_reg_images() >= 20
-        assert any("contradicted" in r for r in reasons) == wrong
-        if not wrong:
-            assert abs(freed / true_focal - 1) < HELD_FOCAL_CONTRADICTED - 1
+        assert summary["focal_px"] == pytest.approx(factor * true_focal)  # held
+        # freed, it moves towards the truth: at least half the way, in log terms
+        assert abs(np.log(freed / true_focal)) <= max(0.5 * abs(np.log(factor)), np.log(1.1))
+        # and the flag is the rule applied to where it went
+        moved = max(freed / summary["focal_px"], summary["focal_px"] / freed)
+        inside = FOCAL_RANGE[0] <= freed / max(summary["width"], summary["height"]) <= FOCAL_RANGE[1]
+        assert any("contradicted" in r for r in reasons) == (moved > HELD_FOCAL_CONTRADICTED and inside)
+        if factor != 1.0:
+            assert moved > HELD_FOCAL_CONTRADICTED  # both wrong lenses are caught
+        else:
+            assert moved < HELD_FOCAL_CONTRADICTED

@@ -14,6 +14,7 @@ from pipeline.config import RunConfig
 from pipeline.runner import Pipeline
 from poses.quaternion import camera_from_colmap, to_matrix
 from stages import default_stages
+from stages.sfm import MIN_OBSERVATIONS_PER_FRAME
 
 QUIET = {"progress": False, "log": lambda *a: None}
 
@@ -211,7 +212,7 @@ def test_a_hover_is_a_rotation_only_row_measured_at_every_frame_and_stops_the_la
     attempts = json.loads(row["rung_attempts"])
     print(row["sfm_rung"], row["mapper"], [(a["rung"], a["outcome"], a["detail"]) for a in attempts], row["localisation"])
     assert row["status"] == "ok", (row["error_message"], row["reason"])
-    assert "rotation only" in row["mapper"] and row["points"] == 0
+    assert "rotation only" in row["mapper"] and row["observations_per_frame"] < MIN_OBSERVATIONS_PER_FRAME
     assert attempts[-1]["rung"] == row["sfm_rung"] and attempts[-1]["outcome"] == "ok"  # the ladder stopped there
     assert all(a["outcome"] in ("failed", "suspect") for a in attempts[:-1])
     assert row["translation_observable"] is False and row["derotated_parallax_p90_deg"] < 2.4
