@@ -194,6 +194,41 @@ def pair_rotation_fit(rotations: np.ndarray, pair_bearings: dict,
             "parallax_median_deg": float(np.median(parallax))}
 
 
+def average_rotations(turns: dict, count: int, rounds: int = 20,
+                      max_disagreement_deg: float = MAX_ROTATION_DISAGREEMENT_DEG) -> np.ndarray | None:
+    """World→camera rotations of ``count`` frames (frame 0: the world's axes) from relative
+    ones: ``turns[(i, j)] = (R, weight)``, R taking camera i's bearings to camera j's.
+    Each frame in turn is placed where its pairs to earlier frames agree: of the rotations
+    they give it, the one most others are within ``max_disagreement_deg`` of (then the
+    heaviest such group), averaged with those. A pair off that start by more (a false match between look-alike
+    views) is dropped; then each frame is set to the weighted mean of what its remaining
+    pairs say, ``rounds`` sweeps (chordal L2 averaging; Hartley et al., "Rotation
+    averaging", IJCV 2013). None when some frame has no pair to an earlier one."""
+    def project(M):
+        U, _, Vt = np.linalg.svd(M)
+        return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+    rotations = [np.eye(3)]
+    for j in range(1, count):
+        offers = [(w, R @ rotations[i]) for (i, k), (R, w) in turns.items() if k == j]
+        if not offers:
+            return None
+        agree = [[(w, C) for w, C in offers if _angle_deg(C @ D.T) <= max_disagreement_deg] for _, D in offers]
+        best = max(agree, key=lambda group: (len(group), sum(w for w, _ in group)))  # most pairs, then weight
+        rotations.append(project(sum(w * C for w, C in best)))
+    rotations = np.array(rotations)
+    pairs_of = {k: [] for k in range(count)}  # per frame: (other frame, its turn to this one, weight)
+    for (i, j), (R, w) in turns.items():
+        if _angle_deg(R @ (rotations[j] @ rotations[i].T).T) <= max_disagreement_deg:
+            pairs_of[j].append((i, R, w))
+            pairs_of[i].append((j, R.T, w))
+    for _ in range(rounds):
+        for k in range(1, count):
+            if pairs_of[k]:
+                rotations[k] = project(sum(w * (R @ rotations[other]) for other, R, w in pairs_of[k]))
+    return rotations
+
+
 def reconstruction_rotation_disagreement(rec, arrays: dict | None = None) -> dict:
     """``rotation_disagreement`` of a pycolmap ``Reconstruction`` (registered images in
     name order, which is time order for the sfm stage's zero-padded frame names);

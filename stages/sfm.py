@@ -917,10 +917,8 @@ def rotation_averaged_model(db: Path, names: list[str] | None):
     consecutive pair missing in more than ``1 − MIN_PAIR_COVERAGE`` of the steps, or
     ``observability.MIN_DEROTATED_PARALLAX_DEG`` of parallax left: the mapper failed for
     another reason). Each pair's rotation is the best one between its inliers' bearings
-    (Kabsch, through the database's prior camera); the frames are chained along the
-    strongest pair to an earlier frame, then each frame is set to the inlier-weighted mean
-    of what its pairs say (``ROTATION_AVERAGING_ROUNDS`` sweeps; Hartley et al. 2013's
-    chordal L2 averaging)."""
+    (Kabsch, through the database's prior camera), averaged into the frames' rotations by
+    ``consistency.average_rotations`` (``ROTATION_AVERAGING_ROUNDS`` sweeps)."""
     import pycolmap
 
     database = pycolmap.Database.open(db)
@@ -951,25 +949,10 @@ def rotation_averaged_model(db: Path, names: list[str] | None):
                     found[(i, j)] = (bearings(a.image_id, inliers[:, 0]), bearings(b.image_id, inliers[:, 1]))
     finally:
         database.close()
-    turn = {pair: consistency.kabsch(*found[pair]) for pair in found}  # camera i → camera j
-    weight = {pair: len(found[pair][0]) for pair in found}
-    rotations = [np.eye(3)]
-    for j in range(1, len(images)):
-        earlier = [(weight[(i, j)], i) for i in range(j) if (i, j) in turn]
-        if not earlier:
-            return None  # a break in the chain: nothing ties the frames after it to those before
-        _, i = max(earlier)
-        rotations.append(turn[(i, j)] @ rotations[i])
-    rotations = np.array(rotations)
-    pairs_of = {k: [] for k in range(len(images))}  # per frame: (other frame, its turn to this one, weight)
-    for (i, j), R in turn.items():
-        pairs_of[j].append((i, R, weight[(i, j)]))
-        pairs_of[i].append((j, R.T, weight[(i, j)]))
-    for _ in range(ROTATION_AVERAGING_ROUNDS):
-        for k in range(1, len(images)):  # frame 0 stays the world's axes
-            total = sum(w * (R @ rotations[other]) for other, R, w in pairs_of[k])
-            U, _, Vt = np.linalg.svd(total)
-            rotations[k] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    turns = {pair: (consistency.kabsch(*found[pair]), len(found[pair][0])) for pair in found}  # camera i → j
+    rotations = consistency.average_rotations(turns, len(images), ROTATION_AVERAGING_ROUNDS)
+    if rotations is None:
+        return None  # a break in the chain: nothing ties the frames after it to those before
     fit = consistency.pair_rotation_fit(rotations, found)
     if (fit["consecutive"] < consistency.MIN_PAIR_COVERAGE * (len(images) - 1)
             or not fit["parallax_p90_deg"] < observability.MIN_DEROTATED_PARALLAX_DEG):

@@ -159,3 +159,35 @@ def test_a_hover_has_no_parallax_to_find_and_its_rotations_are_read_from_its_pai
     flight = pair_rotation_fit(R, pair_bearings(pairs, *observe(forward, R, points, rng)))
     assert flight["parallax_p90_deg"] > MIN_DEROTATED_PARALLAX_DEG
     print({k: (round(v["median_deg"], 3), round(v["parallax_p90_deg"], 3)) for k, v in (("hover", hover), ("drifted", drifted), ("flight", flight))})
+
+
+def test_rotation_averaging_recovers_a_turn_and_drops_a_false_pair():
+    """``average_rotations`` (a rotation-only model when no mapper starts): pairs of a
+    camera turning 0.3° a frame, read with 0.02° of noise, give each frame's rotation back
+    to a few hundredths of a degree; one false pair (a look-alike view matched 20° off,
+    with 4× the inliers of a true one) is outvoted by the frame's other pairs and dropped
+    instead of bending everything after it."""
+    from quality.consistency import average_rotations
+
+    rng = np.random.default_rng(5)
+    n = 16
+    truth = rotations_about_y(0.3, n)
+    truth = truth @ truth[0].T  # frame 0 is the world's axes
+
+    def noisy(R, deg):
+        return Rotation.from_rotvec(np.radians(deg) * rng.normal(size=3) / np.sqrt(3)).as_matrix() @ R
+
+    turns = {(i, j): (noisy(truth[j] @ truth[i].T, 0.02), 100)
+             for i in range(n) for j in range(i + 1, min(n, i + 4))}
+    turns[(3, 5)] = (Rotation.from_euler("x", 20, degrees=True).as_matrix() @ turns[(3, 5)][0], 400)
+
+    def errors(rotations):
+        return [np.degrees(Rotation.from_matrix(r @ t.T).magnitude()) for r, t in zip(rotations, truth)]
+
+    rotations = average_rotations(turns, n)
+    assert max(errors(rotations)) < 0.05, errors(rotations)
+    # with every pair trusted the false one bends the frames after it by degrees
+    bent = average_rotations(turns, n, max_disagreement_deg=180.0)
+    assert max(errors(bent)) > 1.0
+    # a frame no pair reaches from an earlier one: no model
+    assert average_rotations({k: v for k, v in turns.items() if k[1] != 7}, n) is None
