@@ -66,10 +66,15 @@ def _angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation closest to the 3×3 matrix ``M`` (Frobenius norm; SVD with det = +1)."""
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
 def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The rotation R minimising Σ |b − R a|² (rows of ``a``, ``b``: unit bearings)."""
-    U, _, Vt = np.linalg.svd(b.T @ a)
-    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return nearest_rotation(b.T @ a)
 
 
 def _essential_rotation(a: np.ndarray, b: np.ndarray, focal_px: float) -> np.ndarray | None:
@@ -204,10 +209,6 @@ def average_rotations(turns: dict, count: int, rounds: int = 20,
     views) is dropped; then each frame is set to the weighted mean of what its remaining
     pairs say, ``rounds`` sweeps (chordal L2 averaging; Hartley et al., "Rotation
     averaging", IJCV 2013). None when some frame has no pair to an earlier one."""
-    def project(M):
-        U, _, Vt = np.linalg.svd(M)
-        return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-
     rotations = [np.eye(3)]
     for j in range(1, count):
         offers = [(w, R @ rotations[i]) for (i, k), (R, w) in turns.items() if k == j]
@@ -215,7 +216,7 @@ def average_rotations(turns: dict, count: int, rounds: int = 20,
             return None
         agree = [[(w, C) for w, C in offers if _angle_deg(C @ D.T) <= max_disagreement_deg] for _, D in offers]
         best = max(agree, key=lambda group: (len(group), sum(w for w, _ in group)))  # most pairs, then weight
-        rotations.append(project(sum(w * C for w, C in best)))
+        rotations.append(nearest_rotation(sum(w * C for w, C in best)))
     rotations = np.array(rotations)
     pairs_of = {k: [] for k in range(count)}  # per frame: (other frame, its turn to this one, weight)
     for (i, j), (R, w) in turns.items():
@@ -225,7 +226,7 @@ def average_rotations(turns: dict, count: int, rounds: int = 20,
     for _ in range(rounds):
         for k in range(1, count):
             if pairs_of[k]:
-                rotations[k] = project(sum(w * (R @ rotations[other]) for other, R, w in pairs_of[k]))
+                rotations[k] = nearest_rotation(sum(w * (R @ rotations[other]) for other, R, w in pairs_of[k]))
     return rotations
 
 

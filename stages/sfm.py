@@ -287,8 +287,7 @@ class KeyframeSelector:
             b = np.c_[(p[:, 0] - w / 2) / f, (p[:, 1] - h / 2) / f, np.ones(len(p))]
             return b / np.linalg.norm(b, axis=1, keepdims=True)
 
-        U, _, Vt = np.linalg.svd(bearings(self._points).T @ bearings(self._origin))
-        R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        R = consistency.kabsch(bearings(self._origin), bearings(self._points))
         angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
         return {"tracks": tracked, "survival": round(survival, 4), "flow": round(flow, 4),
                 "rotation_deg": round(angle, 3)}
@@ -648,7 +647,7 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
     local_db.unlink(missing_ok=True)
     pycolmap.extract_features(local_db, image_dir, image_names=todo, camera_mode=pycolmap.CameraMode.SINGLE,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
-    camera = next(iter(rec.cameras.values()))  # one camera for the clip (CameraMode.SINGLE)
+    camera = model_camera(rec)
     keys = sorted((order[n], n) for n in mapped if n in order)
     key_index = np.array([k for k, _ in keys])
     map_features: dict[str, tuple] = {}
@@ -673,11 +672,6 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
             map_features[name] = (descriptors[index], xyz, np.array([pid for _, pid in with_point], np.int64))
         return map_features[name]
 
-    def bearings(pixels):
-        plane = np.asarray(camera.cam_from_img(pixels), float).reshape(-1, 2)
-        ray = np.c_[plane, np.ones(len(plane))]
-        return ray / np.linalg.norm(ray, axis=1, keepdims=True)
-
     def turn_from_neighbours(name, keypoints, descriptors, neighbours):
         # rotation only: each neighbour's rotation turned by the rotation between the
         # bearings of the homography's inliers
@@ -696,13 +690,12 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
             keep = np.flatnonzero(mask.ravel()) if mask is not None else []
             if len(keep) < 8:
                 continue
-            turn = consistency.kabsch(bearings(there[keep]), bearings(here[keep]))
+            turn = consistency.kabsch(camera_bearings(camera, there[keep]), camera_bearings(camera, here[keep]))
             total += len(keep) * (turn @ mapped[neighbour].cam_from_world().rotation.matrix())
             inliers += len(keep)
         if inliers < LOCALISE_MIN_INLIERS or inliers < LOCALISE_MIN_INLIER_RATIO * max(matched, 1):
             return f"{inliers} inliers of {matched} matches"
-        U, _, Vt = np.linalg.svd(total)  # the inlier-weighted mean rotation (chordal)
-        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        R = consistency.nearest_rotation(total)  # the inlier-weighted mean rotation (chordal)
         w, x, y, z = from_matrix(R)
         return {"qvec": [float(w), float(x), float(y), float(z)], "tvec": [0.0, 0.0, 0.0],  # centre at the origin
                 "inliers": int(inliers), "matches": int(matched)}
@@ -876,34 +869,39 @@ def match_revisits(db: Path, work: Path, rec, window: int, matching, verificatio
     return {"pairs": len(pairs), "verified": int(verified)}
 
 
-def verified_pair_bearings(db: Path, rec, arrays: dict, pairs: list[tuple[int, int]]) -> dict:
-    """Per pair (indices into ``arrays``' cameras) with a verified two-view geometry in the
-    database: the unit bearings of its inlier matches in each camera (with ``rec``'s lens)."""
+def camera_bearings(camera, pixels) -> np.ndarray:
+    """Unit rays in ``camera``'s frame towards pixels (N, 2), undistorted by its model."""
+    plane = np.asarray(camera.cam_from_img(np.asarray(pixels, np.float64)), float).reshape(-1, 2)
+    ray = np.c_[plane, np.ones(len(plane))]
+    return ray / np.linalg.norm(ray, axis=1, keepdims=True)
+
+
+def verified_pair_bearings(db: Path, camera, names: list[str], pairs: list[tuple[int, int]]) -> dict:
+    """Per pair (indices into ``names``) with a verified two-view geometry in the database:
+    the unit bearings of its inlier matches in each image, through ``camera``."""
     import pycolmap
-
-    camera = next(iter(rec.cameras.values()))
-
-    def bearings(keypoints):
-        plane = np.asarray(camera.cam_from_img(keypoints), float).reshape(-1, 2)
-        ray = np.c_[plane, np.ones(len(plane))]
-        return ray / np.linalg.norm(ray, axis=1, keepdims=True)
 
     found = {}
     database = pycolmap.Database.open(db)
     try:
-        ids = {name: database.read_image_with_name(name).image_id for name in arrays["names"]}
+        ids = {name: database.read_image_with_name(name).image_id for name in names}
         for i, j in pairs:
-            id_i, id_j = ids[arrays["names"][i]], ids[arrays["names"][j]]
+            id_i, id_j = ids[names[i]], ids[names[j]]
             if not database.exists_two_view_geometry(id_i, id_j):
                 continue
             inliers = np.asarray(database.read_two_view_geometry(id_i, id_j).inlier_matches, int).reshape(-1, 2)
             if not len(inliers):
                 continue
-            found[(i, j)] = (bearings(database.read_keypoints(id_i)[inliers[:, 0], :2].astype(np.float64)),
-                             bearings(database.read_keypoints(id_j)[inliers[:, 1], :2].astype(np.float64)))
+            found[(i, j)] = (camera_bearings(camera, database.read_keypoints(id_i)[inliers[:, 0], :2]),
+                             camera_bearings(camera, database.read_keypoints(id_j)[inliers[:, 1], :2]))
     finally:
         database.close()
     return found
+
+
+def model_camera(rec):
+    """The clip's one camera (``CameraMode.SINGLE``)."""
+    return next(iter(rec.cameras.values()))
 
 
 ROTATION_AVERAGING_ROUNDS = 20
@@ -927,28 +925,15 @@ def rotation_averaged_model(db: Path, names: list[str] | None):
         if names:
             wanted = set(names)
             images = [image for image in images if image.name in wanted]
-        if len(images) < 3:
-            return None
-        camera = database.read_camera(images[0].camera_id)
-
-        def bearings(image_id, rows):
-            plane = np.asarray(camera.cam_from_img(database.read_keypoints(image_id)[rows, :2].astype(np.float64)),
-                               float).reshape(-1, 2)
-            ray = np.c_[plane, np.ones(len(plane))]
-            return ray / np.linalg.norm(ray, axis=1, keepdims=True)
-
-        found = {}
-        for i, a in enumerate(images):
-            for j in range(i + 1, len(images)):  # every verified pair (see rotation_only_check)
-                b = images[j]
-                if not database.exists_two_view_geometry(a.image_id, b.image_id):
-                    continue
-                inliers = np.asarray(database.read_two_view_geometry(a.image_id, b.image_id).inlier_matches,
-                                     int).reshape(-1, 2)
-                if len(inliers) >= consistency.MIN_SHARED_POINTS:
-                    found[(i, j)] = (bearings(a.image_id, inliers[:, 0]), bearings(b.image_id, inliers[:, 1]))
+        camera = database.read_camera(images[0].camera_id) if images else None
     finally:
         database.close()
+    if len(images) < 3:
+        return None
+    found = {pair: b for pair, b in verified_pair_bearings(
+        db, camera, [image.name for image in images],
+        [(i, j) for i in range(len(images)) for j in range(i + 1, len(images))]).items()
+        if len(b[0]) >= consistency.MIN_SHARED_POINTS}
     turns = {pair: (consistency.kabsch(*found[pair]), len(found[pair][0])) for pair in found}  # camera i → j
     rotations = consistency.average_rotations(turns, len(images), ROTATION_AVERAGING_ROUNDS)
     if rotations is None:
@@ -982,9 +967,8 @@ def rotation_only_check(db: Path, rec) -> dict:
     # every pair the database verified (the window's and sequential matching's quadratic
     # ones further apart): the widest pair decides whether there was parallax to find
     pairs = [(i, j) for i in range(count) for j in range(i + 1, count)]
-    found = verified_pair_bearings(db, rec, arrays, pairs)
+    found = verified_pair_bearings(db, model_camera(rec), arrays["names"], pairs)
     fit = consistency.pair_rotation_fit(arrays["rotations"], found)
-    per_pair = [p for p in found if len(found[p][0]) >= consistency.MIN_SHARED_POINTS]
     coverage = fit["consecutive"] / max(count - 1, 1)
     why = []
     if coverage < consistency.MIN_PAIR_COVERAGE:
@@ -997,8 +981,7 @@ def rotation_only_check(db: Path, rec) -> dict:
         why.append("the model's own tracks make its translation observable")
     return {**{k: (None if not math.isfinite(v) else round(v, 4)) if isinstance(v, float) else v
                for k, v in fit.items()},  # NaN (no pair) is null in the row's JSON
-            "pairs_tried": len(pairs), "pairs_matched": len(per_pair),
-            "sound": not why, "why_not": "; ".join(why) or None}
+            "pairs_tried": len(pairs), "sound": not why, "why_not": "; ".join(why) or None}
 
 
 def summarise(rec, db: Path | None = None, window: int = 0) -> dict:
@@ -1012,7 +995,7 @@ def summarise(rec, db: Path | None = None, window: int = 0) -> dict:
         x, y, z, w = pose.rotation.quat  # pycolmap gives [x, y, z, w]
         poses[image.name] = {"qvec": [float(w), float(x), float(y), float(z)],
                              "tvec": [float(v) for v in pose.translation]}
-    camera = next(iter(rec.cameras.values()))
+    camera = model_camera(rec)
     params = [float(p) for p in camera.params]
     arrays = observability.reconstruction_arrays(rec)  # read once for both checks below
     return {"registered": len(poses), "points": rec.num_points3D(),
@@ -1026,7 +1009,7 @@ def summarise(rec, db: Path | None = None, window: int = 0) -> dict:
             "rotation_disagreement": consistency.reconstruction_rotation_disagreement(rec, arrays),
             # ... and against the views seen again after a turn (matched in ``db``)
             "revisit_disagreement": (None if db is None else consistency.revisit_disagreement(
-                arrays["rotations"], verified_pair_bearings(db, rec, arrays, consistency.revisit_pairs(
+                arrays["rotations"], verified_pair_bearings(db, model_camera(rec), arrays["names"], consistency.revisit_pairs(
                     arrays["rotations"], window, most=None)), arrays["focal_px"])),
             # parallax and baseline: is the translation of this model observable at all?
             "observability": observability.reconstruction_observability(rec, arrays)}

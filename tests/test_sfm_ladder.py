@@ -187,7 +187,8 @@ def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_
     from quality.consistency import MAX_REVISIT_DISAGREEMENT_DEG, revisit_pairs
     from quality.observability import reconstruction_arrays
     from sim.stress import render_stress_clip
-    from stages.sfm import _set_camera, match_revisits, verified_pair_bearings, summarise, suspect_reasons
+    from stages.sfm import (_set_camera, match_revisits, model_camera, summarise, suspect_reasons,
+                            verified_pair_bearings)
 
     clip = render_stress_clip("pan120", tmp_path / "clips", seconds=8.0, fps=15, size=(270, 480))
     images = tmp_path / "images"
@@ -225,7 +226,8 @@ def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_
     # pair's two frames (the mapper's floats decide how large that error is on a CPU; here
     # a median 2.5°, the same model drifting 2–3° a turn; sound models ≤ 0.8°)
     arrays = reconstruction_arrays(rec)
-    verified = verified_pair_bearings(db, rec, arrays, revisit_pairs(arrays["rotations"], window, most=None))
+    verified = verified_pair_bearings(db, model_camera(rec), arrays["names"],
+                                      revisit_pairs(arrays["rotations"], window, most=None))
     true_error = np.median([np.degrees((world[i].inv() * world[j]).magnitude()) for i, j in verified])
     measured = after["revisit_disagreement"]
     assert measured["pairs"] == len(verified) and abs(measured["median_deg"] - true_error) < 0.5, (true_error, measured)
