@@ -22,7 +22,7 @@ per kind and preset, whole-item CPU-s and paper's CPU over fast's and the ladder
 (``per_kind``, with the worst clip's RPE and interpolated share); issue 12's target on the
 forward flights (``targets_1080p``: CPU >= 10x below paper's with ATE <= 1.5x paper's, for
 fast and the ladder); issue 21's (``targets_rpe``: the ladder's per-step errors within
-1.25x of paper's, at most 5 % of the frames interpolated). The file also records
+1.25x of paper's over the steps both measured, at most 5 % of the frames interpolated). The file also records
 the command line, the run's wall time and stages/sfm.py's sha256.
 
 ``--decode``: the cost of getting the 15-fps frames of a 1080p clip to 360p the old way
@@ -87,6 +87,7 @@ def step_errors(trajectory_path: str, truth: dict, scale: float) -> dict:
     table = read_trajectory_table(trajectory_path)
     frames = {f["frame"]: f for f in truth["frames"]}
     rot, rel, direction = [], [], []
+    by_step = {}  # the step's first video frame -> [rotation, relative translation, direction]
     for k in range(len(table["t"]) - 1):
         a, b = int(table["video_frame"][k]), int(table["video_frame"][k + 1])
         if not (table["has_pose"][k] and table["has_pose"][k + 1] and a in frames and b in frames):
@@ -97,6 +98,7 @@ def step_errors(trajectory_path: str, truth: dict, scale: float) -> dict:
         true = to_matrix(q_true)
         delta = (est[0].T @ est[1]).T @ (true[0].T @ true[1])
         rot.append(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
+        by_step[str(a)] = [round(float(rot[-1]), 4), None, None]
         step_true = true[0].T @ (true_c[1] - true_c[0])
         step_est = scale * (est[0].T @ (table["centers"][k + 1] - table["centers"][k]))
         length = np.linalg.norm(step_true)
@@ -104,6 +106,7 @@ def step_errors(trajectory_path: str, truth: dict, scale: float) -> dict:
             rel.append(np.linalg.norm(step_est - step_true) / length)
             cos = step_est @ step_true / max(np.linalg.norm(step_est) * length, 1e-12)
             direction.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+            by_step[str(a)][1:] = [round(float(rel[-1]), 4), round(float(direction[-1]), 4)]
 
     def stat(values, fn):
         return round(float(fn(values)), 4) if values else None
@@ -112,7 +115,7 @@ def step_errors(trajectory_path: str, truth: dict, scale: float) -> dict:
             "rot_err_deg_per_step_max": stat(rot, np.max),
             "rpe_trans_rel_mean": stat(rel, np.mean), "rpe_trans_rel_median": stat(rel, np.median),
             "rpe_dir_deg_mean": stat(direction, np.mean), "rpe_dir_deg_median": stat(direction, np.median),
-            "rpe_steps": len(rot)}
+            "rpe_steps": len(rot), "rpe_by_step": by_step}
 
 
 def delta_v_distribution(trajectory_path: str) -> dict:
@@ -184,6 +187,8 @@ def rotation_only_entry(entry: dict) -> None:
     directions are not measurements, so they are not reported (rotations are)."""
     for key in ("ate_pct", "rpe_trans_rel_mean", "rpe_trans_rel_median", "rpe_dir_deg_mean", "rpe_dir_deg_median"):
         entry[key] = None
+    for errors in (entry.get("rpe_by_step") or {}).values():
+        errors[1:] = [None, None]
 
 
 def split_run_cpu(entries: list[dict], cpu: float, wall: float) -> None:
@@ -319,6 +324,9 @@ def per_kind(rows: list[dict]) -> dict:
                 "translation_observable": all(r.get("translation_observable") is not False for r in mine),
                 "localise_cpu_s": round(sum(r.get("localise_cpu_s") or 0 for r in mine), 2)}
         entry = {"presets": presets}
+        same = same_steps_as_paper([r for r in rows if r["kind"] == kind])
+        if same:
+            entry["same_steps_as_paper"] = same
         if "paper" in presets:
             entry["cpu_ratio_paper_over"] = {
                 p: round(presets["paper"]["cpu_s"] / max(presets[p]["cpu_s"], 1e-9), 2)
@@ -328,6 +336,32 @@ def per_kind(rows: list[dict]) -> dict:
 
 
 RPE_KEYS = ("rot_err_deg_per_step", "rpe_trans_rel_median", "rpe_dir_deg_median")
+RPE_STATS = {"rot_err_deg_per_step": (0, np.mean), "rpe_trans_rel_median": (1, np.median),
+             "rpe_dir_deg_median": (2, np.median)}
+"""Each RPE key: its column in ``rpe_by_step`` and the statistic over the steps."""
+
+
+def same_steps_as_paper(rows: list[dict]) -> dict:
+    """The ladder's and paper's RPE over the steps both measured (``rpe_by_step``), per key:
+    a preset that leaves frames out (paper registered 43 of the 60 frames of the 4-s pan)
+    is otherwise compared over fewer, other steps. Worst clip of the kind for each; {}
+    when a row has no per-step record (runs before it existed)."""
+    by = {(r["clip"], r["preset"]): r.get("rpe_by_step") for r in rows}
+    clips = [c for c in dict.fromkeys(r["clip"] for r in rows) if by.get((c, "ladder")) and by.get((c, "paper"))]
+    if not clips:
+        return {}
+    out = {}
+    for key, (column, stat) in RPE_STATS.items():
+        values = {"ladder": [], "paper": []}
+        steps = []
+        for clip in clips:
+            ladder, paper = by[(clip, "ladder")], by[(clip, "paper")]
+            both = [k for k in ladder if k in paper and ladder[k][column] is not None and paper[k][column] is not None]
+            steps.append(len(both))
+            for name, table in (("ladder", ladder), ("paper", paper)):
+                values[name].append(round(float(stat([table[k][column] for k in both])), 4) if both else None)
+        out[key] = {"ladder": _worst(values["ladder"]), "paper": _worst(values["paper"]), "steps": min(steps)}
+    return out
 TARGET_RPE_RATIO = 1.25       # issue 21: the default's per-step errors within 1.25x of paper's ...
 RPE_NOISE_FLOOR = {"rot_err_deg_per_step": 0.05, "rpe_trans_rel_median": 0.05, "rpe_dir_deg_median": 3.0}
 """... unless both are below these (a ratio of two tiny errors compares noise)."""
@@ -342,7 +376,8 @@ def _worst(values):
 def targets_rpe(kinds: dict) -> dict:
     """Issue 21's targets per kind for the ladder (the default): each per-step error within
     ``TARGET_RPE_RATIO`` of paper's (or under the noise floor), interpolated share at most
-    ``TARGET_INTERPOLATED_SHARE``."""
+    ``TARGET_INTERPOLATED_SHARE``. Compared over the steps both measured where the rows
+    record them (``same_steps_as_paper``), else over each row's own."""
     out = {}
     for kind, entry in kinds.items():
         presets = entry["presets"]
@@ -352,6 +387,7 @@ def targets_rpe(kinds: dict) -> dict:
         result = {"interpolated_share": mine["interpolated_share"],
                   "interpolated_ok": (mine["interpolated_share"] is not None
                                       and mine["interpolated_share"] <= TARGET_INTERPOLATED_SHARE)}
+        same = entry.get("same_steps_as_paper", {})
         if paper is not None:
             for key in RPE_KEYS:
                 a, b = mine.get(key), paper.get(key)
@@ -359,6 +395,12 @@ def targets_rpe(kinds: dict) -> dict:
                     result[key] = None
                     continue
                 result[key] = {"ladder": a, "paper": b, "ratio": round(a / max(b, 1e-9), 2)}
+                if same.get(key) and same[key]["ladder"] is not None and same[key]["paper"] is not None:
+                    # judged on the steps both measured; the all-steps numbers stay beside them
+                    result[key] = {"all_steps": result[key], "steps": same[key]["steps"],
+                                   "ladder": same[key]["ladder"], "paper": same[key]["paper"],
+                                   "ratio": round(same[key]["ladder"] / max(same[key]["paper"], 1e-9), 2)}
+                    a, b = same[key]["ladder"], same[key]["paper"]
                 if (key != "rot_err_deg_per_step" and not mine.get("translation_observable", True)
                         and not paper.get("translation_observable", True)):
                     result[key]["ok"] = None  # not judged: neither row measured a translation
