@@ -97,6 +97,10 @@ class Preset:
     fixed_intrinsics_fallback: bool = False
     """A result still suspect for its lens (focal, distortion) after the cross-check is
     mapped once more from the same matches with focal length and distortion held fixed."""
+    path_prior: bool = False
+    """A sound model whose translation is not observable (a pan) is bundle-adjusted once
+    more with its camera centres held near one constant-velocity line
+    (``hold_path_to_line``), so the path the mapper invented does not bend its rotations."""
 
     def step_for(self, frames: int) -> int:
         return max(1, min(self.frame_step, frames // self.min_frames))
@@ -116,11 +120,11 @@ PRESETS = {
     # 0.36–1.45° per step (README "SfM presets").
     "keyframes": Preset("keyframes", 360, 384, False, False, 0, 1, "global", 20,
                         guided_matching=False, focal_prior=0.7, frames="keyframes",
-                        calibrate_focal=True, fixed_intrinsics_fallback=True),
+                        calibrate_focal=True, fixed_intrinsics_fallback=True, path_prior=True),
     # Every 15-fps frame, 2.7x the features, guided matching, estimated focal length: for
     # clips the cheap rungs lose (large steps, little texture); same 360p frames.
     "dense": Preset("dense", 360, 1024, False, False, 0, 1, "global", 20, focal_prior=0.7,
-                    frames="all", calibrate_focal=True, fixed_intrinsics_fallback=True),
+                    frames="all", calibrate_focal=True, fixed_intrinsics_fallback=True, path_prior=True),
 }
 RungName = Literal["keyframes", "fast", "dense", "paper"]
 """A configuration the ladder can try (a key of ``PRESETS``)."""
@@ -576,6 +580,19 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                                            "translation_observable": False, "points_used": 0,
                                            "derotated_parallax_p90_deg": fit["parallax_p90_deg"],
                                            "derotated_parallax_median_deg": fit["parallax_median_deg"]}
+        if (preset.path_prior and not result["suspect_reasons"] and "rotation only" not in result["mapper"]
+                and result["observability"].get("translation_observable") is False):
+            held = hold_path_to_line(best, clip_names)
+            check = summarise(held["model"], db, window) if held["model"] is not None else None
+            held["kept"] = bool(check and not suspect_reasons(check) and check["registered"] == result["registered"]
+                                and check["reproj_error"] <= PATH_PRIOR_MAX_REPROJ_RATIO * result["reproj_error"])
+            if held["kept"]:
+                held.update(focal_before_px=round(result["focal_px"], 2), focal_px=round(check["focal_px"], 2),
+                            reproj_before_px=round(result["reproj_error"], 4), reproj_px=round(check["reproj_error"], 4))
+                best = held["model"]
+                result.update(check)
+                result["mapper"] += " (path prior)"
+            result["path_prior"] = {k: v for k, v in held.items() if k != "model"}
         model_dir = work / "model"
         shutil.rmtree(model_dir, ignore_errors=True)
         model_dir.mkdir()
@@ -1036,6 +1053,77 @@ times away (either way) to a value inside ``FOCAL_RANGE``: the matches prefer an
 plausible lens. (A drift out of the range is the wrong basin the lens was held against.)"""
 
 
+PATH_PRIOR_STD = 0.01
+"""``hold_path_to_line``: each centre's prior standard deviation, as a share of the line's
+length. On the 4-s 60°/s pan (with a plain squared loss) a prior bent 2–10 % of the path
+off the true line still gave 0.029–0.075° per map step (the mapper alone: 0.146°); a
+prior of 3 % or more was too weak to matter (0.13–0.14°)."""
+PATH_PRIOR_LOSS = "CAUCHY"
+"""``hold_path_to_line``'s loss on the reprojection errors (Ceres' Cauchy, scale 1 px)."""
+PATH_PRIOR_MAX_REPROJ_RATIO = 1.25
+"""The held model is kept only if its mean reprojection error stays within this multiple
+of the mapper's: a path the matches do see (not a straight line) costs pixels to hold."""
+
+
+def hold_path_to_line(rec, clip_names: list[str] | None = None) -> dict:
+    """``rec`` bundle-adjusted once more with each camera centre drawn towards the
+    constant-velocity line fitted to its centres over time (``clip_names`` order, else
+    the names'), a pose prior of ``PATH_PRIOR_STD`` × the line's length on each axis
+    (pycolmap's pose-prior bundle adjuster; lens and points refined as usual).
+    Why: in a pan the translation is not observable (``quality.observability``), so the
+    mapper's path is noise (on the 4-s 60°/s pan 11.7 % ATE, bent up to 34 % of its
+    length off a line), and bundle adjustment pays for that path with the rotations and
+    the lens (455.5 px and k1 0.034 against the true 426.7 px and 0). Held to the line
+    fitted to that same path, the same tracks gave 0.018° per map step instead of 0.146°
+    and 426.7 px. A drone's drift over a few seconds is close to a line; where it is not,
+    the row still says its translation was not measured. Returns ``model`` (a new
+    Reconstruction, or None for fewer than 3 frames or no motion), ``line_length`` and
+    ``path_off_line`` (the mapper's largest distance from the line, over the line's length)."""
+    import pycolmap
+
+    images = [image for image in rec.images.values() if image.has_pose]
+    order = {name: k for k, name in enumerate(clip_names or sorted(image.name for image in images))}
+    images.sort(key=lambda image: order.get(image.name, len(order)))
+    if len(images) < 3:
+        return {"model": None, "why": "fewer than 3 frames"}
+    centres = np.array([image.projection_center() for image in images])
+    times = np.array([order.get(image.name, k) for k, image in enumerate(images)], float)
+    basis = np.c_[times, np.ones_like(times)]
+    line = basis @ np.linalg.lstsq(basis, centres, rcond=None)[0]
+    length = float(np.linalg.norm(line[-1] - line[0]))
+    if not length > 0:
+        return {"model": None, "why": "no motion"}
+    # COLMAP first aligns the model to the priors by a Sim(3) RANSAC, which is degenerate
+    # for points on one line (the priors are then silently dropped): a zigzag of 1e-6 of
+    # the length across the line makes it solvable and moves no prior measurably.
+    direction = (line[-1] - line[0]) / length
+    across = np.cross(direction, np.eye(3)[np.argmin(np.abs(direction))])
+    across /= np.linalg.norm(across)
+    line = line + np.outer(1e-6 * length * (-1.0) ** np.arange(len(line)), across)
+    priors = [pycolmap.PosePrior(corr_data_id=image.data_id, position=np.ascontiguousarray(p, np.float64),
+                                 position_covariance=np.eye(3) * (PATH_PRIOR_STD * length) ** 2,
+                                 coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN)
+              for image, p in zip(images, line)]
+    held = pycolmap.Reconstruction(rec)
+    config = pycolmap.BundleAdjustmentConfig()
+    for image in images:
+        config.add_image(image.image_id)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = 1  # a COLMAP child runs on one thread
+    # robust, as the mappers' own adjustment is: with a plain squared loss the mismatched
+    # tracks pull the rotations (a revisit-tied 8-s pan: 0.049° a map step to 0.062°)
+    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, PATH_PRIOR_LOSS)
+    adjuster = pycolmap.create_pose_prior_bundle_adjuster(
+        options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, held)
+    summary = adjuster.solve()
+    out = {"line_length": round(length, 4),
+           "path_off_line": round(float(np.max(np.linalg.norm(centres - line, axis=1)) / length), 4)}
+    if summary.num_residuals <= rec.compute_num_observations() * 2:
+        return {**out, "model": None, "why": "the priors were not applied"}
+    return {**out, "model": held}
+
+
 def freed_focal(rec) -> float:
     """The focal length bundle adjustment gives a model mapped with its lens held
     (``fixed_intrinsics``) once the focal length is freed (distortion and principal
@@ -1141,7 +1229,9 @@ class Sfm(Stage):
                                                    consistency.MAX_REVISIT_PAIRS],
                                        # a model without structure may be rotation-only (a hover)
                                        "rotation_only": [consistency.MIN_PAIR_COVERAGE, ROTATION_AVERAGING_ROUNDS,
-                                                         observability.MIN_DEROTATED_PARALLAX_DEG]})[:12]
+                                                         observability.MIN_DEROTATED_PARALLAX_DEG],
+                                       # a pan's path held to a line before its rotations are used
+                                       "path_prior": [PATH_PRIOR_STD, PATH_PRIOR_LOSS, PATH_PRIOR_MAX_REPROJ_RATIO]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
@@ -1312,6 +1402,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
             attempt["revisits"] = result["revisits"]
         if result.get("rotation_only"):  # suspect only for its structure: was it rotation-only?
             attempt["rotation_only"] = result["rotation_only"]
+        if result.get("path_prior"):  # translation not observable: held to a line?
+            attempt["path_prior"] = result["path_prior"]
         if not result["models"] or registered / len(selected) < params.min_registered:
             what = "no model" if not result["models"] else f"only {registered} of {len(selected)} frames registered"
             attempt.update(outcome="failed", detail=f"{what} after {result['round']} round(s) ({result['mapper']})")

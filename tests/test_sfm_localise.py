@@ -87,6 +87,38 @@ def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(
           f"interpolating every 8th true pose: mean {missed.mean():.3f}°")
     assert errors.mean() < 0.2 and errors.max() < 1.0
     assert missed.mean() > 3 * 0.2  # the bound is far below what interpolation would give
+    # its translation is observable, so its path is measured, never held to a line
+    assert row["translation_observable"] and "path prior" not in row["mapper"]
+
+
+def test_a_pans_path_held_to_a_line_gives_back_its_lens_and_rotations(tmp_path, monkeypatch):
+    """A 60°/s pan drifting 3 m/s, 50 m up: its translation is not observable, so the
+    mapper's path is noise, and bundle adjustment pays for it with the lens and the
+    rotations. The default rung holds the centres near the constant-velocity line fitted
+    to them (``hold_path_to_line``): the lens comes back to the truth and each 15-fps
+    step's rotation gets closer to it than the same rung's without that prior (on this
+    machine: focal 319.0 against 336.0 px, true 320; 0.027° against 0.118° a step)."""
+    from dataclasses import replace
+
+    from stages import sfm
+
+    rows = {}
+    for held in (True, False):
+        monkeypatch.setitem(sfm.PRESETS, "keyframes", replace(sfm.PRESETS["keyframes"], path_prior=held))
+        clip, pipe = default_ladder_on("pan60", tmp_path / str(held), until="sfm")
+        [rows[held]] = pipe.current_view("sfm").to_pylist()
+        assert rows[held]["status"] == "ok" and rows[held]["sfm_rung"] == "keyframes", rows[held]["reason"]
+        assert rows[held]["translation_observable"] is False and rows[held]["interpolated_share"] <= 0.05
+    attempt = json.loads(rows[True]["rung_attempts"])[-1]
+    print(attempt["path_prior"], {held: round(rows[held]["focal_px"], 1) for held in rows})
+    assert attempt["path_prior"]["kept"] and rows[True]["mapper"].endswith("(path prior)")
+    assert "path_prior" not in json.loads(rows[False]["rung_attempts"])[-1]
+    true_focal = clip.intrinsics.focal_px
+    assert abs(rows[True]["focal_px"] / true_focal - 1) < 0.02
+    assert abs(rows[True]["focal_px"] - true_focal) < abs(rows[False]["focal_px"] - true_focal)
+    errors = {held: step_rotation_errors(rows[held]["trajectory_path"], clip.truth()) for held in rows}
+    print({held: (round(e.mean(), 4), round(e.max(), 4)) for held, e in errors.items()})
+    assert errors[True].mean() < 0.6 * errors[False].mean() and errors[True].max() < 0.3
 
 
 def corrupt(video, out, frames: dict):
