@@ -33,6 +33,11 @@ model registering most images is kept. Each method runs in its own child process
 CPU-s are this process's plus its children's (getrusage), measured on a loaded 2-core
 machine (wall times are not comparable).
 
+Our default maps frames scaled to its first rung's height (360 rows), pycolmap's
+defaults the images as they are: on images taller than that, pycolmap's defaults also run
+on copies scaled to it (``pycolmap_defaults_same_pixels``, area-averaged PNG), so the
+ratios separate what the method does from what the resolution does.
+
 Metrics are bench/sfm.py's (``step_errors``) and sim/video.py's (``accuracy_against``),
 fed a truth dict built from the GT (or, on TUM, from pycolmap's model).
 
@@ -84,13 +89,16 @@ import numpy as np  # noqa: E402
 
 from bench.sfm import cpu_seconds, step_errors  # noqa: E402
 from poses.quaternion import camera_from_colmap, from_matrix, to_matrix  # noqa: E402
-from stages.sfm import MAX_INTERPOLATED_RUN, ClipFrames, SfmParams, run_ladder, trajectory_table  # noqa: E402
+from stages.sfm import (MAX_INTERPOLATED_RUN, PRESETS, ClipFrames, SfmParams, run_ladder,  # noqa: E402
+                        trajectory_table)
 
 DATA = ROOT.parent / "shared" / "data" / "sfm"
 EUROC = DATA / "kimera_micro_euroc_static"
 TUM = DATA / "tum_fr3_office_superglue_frames"
 REAL_GT = ROOT.parent / "shared" / "data" / "sfm_gt"
 """Where the moving sequences with true poses are (``--realgt``; bench/real_gt.md)."""
+SAME_PIXELS = "pycolmap_defaults_same_pixels"
+"""The methods' key of pycolmap's defaults on images scaled to our first rung's height."""
 SEQUENCE_RATE = 15.0
 """Images without capture times are put this many per second (a frame per image)."""
 
@@ -381,10 +389,30 @@ def defaults_child(spec_path: str) -> int:
     return 0
 
 
-def run_defaults(seq: dict, work: Path, timeout_s: float) -> dict:
+def scaled_images(paths: list[Path], out_dir: Path, max_height: int) -> Path:
+    """Copies of ``paths`` at most ``max_height`` rows high (area-averaged, lossless PNG
+    under the same names): the pixels our default maps, for pycolmap's defaults too."""
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for path in paths:
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        height, width = image.shape[:2]
+        if height > max_height:
+            size = (round(width * max_height / height), max_height)
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(out_dir / path.name), image)
+    return out_dir
+
+
+def run_defaults(seq: dict, work: Path, timeout_s: float, max_height: int | None = None) -> dict:
+    """pycolmap's defaults on the sequence's images, or with ``max_height`` on copies
+    scaled to that height (what our default's first rung sees)."""
     work.mkdir(parents=True, exist_ok=True)
     spec, out = work / "spec.json", work / "result.json"
     image_dir = seq["paths"][0].parent
+    if max_height is not None:
+        image_dir = scaled_images(seq["paths"], work / f"images-{max_height}", max_height)
     spec.write_text(json.dumps({"work": str(work), "image_dir": str(image_dir), "out": str(out),
                                 "names": [p.name for p in seq["paths"]]}))
     cpu0, wall0 = cpu_seconds(), time.perf_counter()
@@ -396,7 +424,8 @@ def run_defaults(seq: dict, work: Path, timeout_s: float) -> dict:
         return {"method": "pycolmap defaults", "status": "timeout", "wall_s": round(time.perf_counter() - wall0, 1),
                 "detail": f"stopped after {timeout_s:.0f} s wall", "registered": 0, "frames": len(seq["paths"])}
     cpu, wall = cpu_seconds() - cpu0, time.perf_counter() - wall0
-    entry = {"method": "pycolmap defaults", "cpu_s": round(cpu, 1), "wall_s": round(wall, 1)}
+    entry = {"method": "pycolmap defaults" + (f" at {max_height}p" if max_height else ""),
+             "cpu_s": round(cpu, 1), "wall_s": round(wall, 1)}
     if proc.returncode != 0 or not out.exists():
         entry.update(status="error", detail=(proc.stderr or proc.stdout)[-500:])
         return entry
@@ -556,6 +585,11 @@ def main() -> int:
             entry["true_focal_px"] = round((seq["K"][0][0] + seq["K"][1][1]) / 2, 2)
             methods = {"default": run_default(seq, Path(tmp) / key / "default", args.timeout_s),
                        "pycolmap_defaults": run_defaults(seq, Path(tmp) / key / "defaults", args.timeout_s)}
+            first_rung_height = PRESETS[SfmParams().ladder[0]].max_height
+            if seq["height"] > first_rung_height:
+                # the same method on the pixels our first rung maps: what resolution alone costs
+                methods[SAME_PIXELS] = run_defaults(seq, Path(tmp) / key / "defaults-scaled", args.timeout_s,
+                                                    max_height=first_rung_height)
             for name, m in methods.items():
                 if "trajectory" not in m:
                     continue
@@ -580,6 +614,15 @@ def main() -> int:
                 agreement.pop("ate_mm")  # pycolmap's model has no metric scale: ate_pct only
                 entry["agreement_default_vs_pycolmap"] = agreement
             entry["ratio_default_over_pycolmap"] = ratios(ours, ref)
+            scaled = methods.get(SAME_PIXELS)
+            if scaled is not None:
+                entry["ratio_default_over_pycolmap_same_pixels"] = ratios(ours, scaled)
+                if moving and "trajectory" in ours and "trajectory" in scaled:
+                    common = registered_frames(ours) & registered_frames(scaled)
+                    entry["common_frames_same_pixels"] = len(common)
+                    entry["ratio_default_over_pycolmap_same_pixels_common"] = ratios(
+                        {**ours, "accuracy_common": measure_on(ours, seq["truth"], common)},
+                        {**scaled, "accuracy_common": measure_on(scaled, seq["truth"], common)}, "accuracy_common")
             for m in methods.values():
                 for k in ("_poses", "_records", "trajectory"):
                     m.pop(k, None)
@@ -644,6 +687,9 @@ def print_table(report: dict) -> None:
         if "ratio_default_over_pycolmap_common" in entry:
             print(f"{name} | ratio on the {entry['common_frames']} common frames | "
                   f"{json.dumps(entry['ratio_default_over_pycolmap_common'])}")
+        if "ratio_default_over_pycolmap_same_pixels" in entry:
+            print(f"{name} | ratio default / pycolmap defaults on the same (scaled) pixels | "
+                  f"{json.dumps(entry['ratio_default_over_pycolmap_same_pixels'])}")
 
 
 if __name__ == "__main__":
