@@ -97,10 +97,13 @@ class Preset:
     fixed_intrinsics_fallback: bool = False
     """A result still suspect for its lens (focal, distortion) after the cross-check is
     mapped once more from the same matches with focal length and distortion held fixed."""
+    refine: bool = False
+    """A sound model is bundle-adjusted once more with a robust loss (``refine_model``) and
+    kept so if it stays sound."""
     path_prior: bool = False
-    """A sound model whose translation is not observable (a pan) is bundle-adjusted once
-    more with its camera centres held near one constant-velocity line
-    (``hold_path_to_line``), so the path the mapper invented does not bend its rotations."""
+    """In that refinement a model whose translation is not observable (a pan) has its
+    camera centres held near one constant-velocity line (``path_line_priors``), so the
+    path the mapper invented does not bend its rotations."""
 
     def step_for(self, frames: int) -> int:
         return max(1, min(self.frame_step, frames // self.min_frames))
@@ -120,11 +123,13 @@ PRESETS = {
     # 0.36–1.45° per step (README "SfM presets").
     "keyframes": Preset("keyframes", 360, 384, False, False, 0, 1, "global", 20,
                         guided_matching=False, focal_prior=0.7, frames="keyframes",
-                        calibrate_focal=True, fixed_intrinsics_fallback=True, path_prior=True),
+                        calibrate_focal=True, fixed_intrinsics_fallback=True, refine=True,
+                        path_prior=True),
     # Every 15-fps frame, 2.7x the features, guided matching, estimated focal length: for
     # clips the cheap rungs lose (large steps, little texture); same 360p frames.
     "dense": Preset("dense", 360, 1024, False, False, 0, 1, "global", 20, focal_prior=0.7,
-                    frames="all", calibrate_focal=True, fixed_intrinsics_fallback=True, path_prior=True),
+                    frames="all", calibrate_focal=True, fixed_intrinsics_fallback=True, refine=True,
+                    path_prior=True),
 }
 RungName = Literal["keyframes", "fast", "dense", "paper"]
 """A configuration the ladder can try (a key of ``PRESETS``)."""
@@ -580,19 +585,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                                            "translation_observable": False, "points_used": 0,
                                            "derotated_parallax_p90_deg": fit["parallax_p90_deg"],
                                            "derotated_parallax_median_deg": fit["parallax_median_deg"]}
-        if (preset.path_prior and not result["suspect_reasons"] and "rotation only" not in result["mapper"]
-                and result["observability"].get("translation_observable") is False):
-            held = hold_path_to_line(best, clip_names)
-            check = summarise(held["model"], db, window) if held["model"] is not None else None
-            held["kept"] = bool(check and not suspect_reasons(check) and check["registered"] == result["registered"]
-                                and check["reproj_error"] <= PATH_PRIOR_MAX_REPROJ_RATIO * result["reproj_error"])
-            if held["kept"]:
-                held.update(focal_before_px=round(result["focal_px"], 2), focal_px=round(check["focal_px"], 2),
-                            reproj_before_px=round(result["reproj_error"], 4), reproj_px=round(check["reproj_error"], 4))
-                best = held["model"]
-                result.update(check)
-                result["mapper"] += " (path prior)"
-            result["path_prior"] = {k: v for k, v in held.items() if k != "model"}
+        if preset.refine and not result["suspect_reasons"] and "rotation only" not in result["mapper"]:
+            best = keep_refined(best, result, db, window, clip_names, path_prior=preset.path_prior)
         model_dir = work / "model"
         shutil.rmtree(model_dir, ignore_errors=True)
         model_dir.mkdir()
@@ -1053,46 +1047,69 @@ times away (either way) to a value inside ``FOCAL_RANGE``: the matches prefer an
 plausible lens. (A drift out of the range is the wrong basin the lens was held against.)"""
 
 
+REFINE_LOSS_SCALE_PX = 0.5
+"""``refine_model``'s Cauchy loss scale on the reprojection errors (pixels of the mapped
+frames). Over the keyframe maps of the 4-s stress clips and the Strecha sets, 0.5 px
+bettered the per-step rotation of every one (0.25 px made the gimbal-jitter map worse,
+1 px did less): README "A final robust adjustment"."""
 PATH_PRIOR_STD = 0.01
-"""``hold_path_to_line``: each centre's prior standard deviation, as a share of the line's
-length. On the 4-s 60°/s pan (with a plain squared loss) a prior bent 2–10 % of the path
-off the true line still gave 0.029–0.075° per map step (the mapper alone: 0.146°); a
-prior of 3 % or more was too weak to matter (0.13–0.14°)."""
-PATH_PRIOR_LOSS = "CAUCHY"
-"""``hold_path_to_line``'s loss on the reprojection errors (Ceres' Cauchy, scale 1 px)."""
-PATH_PRIOR_MAX_REPROJ_RATIO = 1.25
-"""The held model is kept only if its mean reprojection error stays within this multiple
-of the mapper's: a path the matches do see (not a straight line) costs pixels to hold."""
+"""``refine_model(hold_path=True)``: each centre's prior standard deviation, as a share of
+the line's length. On the 4-s 60°/s pan (with a plain squared loss) a prior bent 2–10 % of
+the path off the true line still gave 0.029–0.075° per map step (the mapper alone:
+0.146°); a prior of 3 % or more was too weak to matter (0.13–0.14°)."""
+REFINE_MAX_REPROJ_RATIO = 1.25
+"""The refined model is kept only if its mean reprojection error stays within this
+multiple of the mapper's: a path the matches do see (not a straight line) costs pixels to
+hold, and a robust loss should not trade the bulk of the matches for a few."""
 
 
-def hold_path_to_line(rec, clip_names: list[str] | None = None) -> dict:
-    """``rec`` bundle-adjusted once more with each camera centre drawn towards the
-    constant-velocity line fitted to its centres over time (``clip_names`` order, else
-    the names'), a pose prior of ``PATH_PRIOR_STD`` × the line's length on each axis
-    (pycolmap's pose-prior bundle adjuster; lens and points refined as usual).
-    Why: in a pan the translation is not observable (``quality.observability``), so the
-    mapper's path is noise (on the 4-s 60°/s pan 11.7 % ATE, bent up to 34 % of its
-    length off a line), and bundle adjustment pays for that path with the rotations and
-    the lens (455.5 px and k1 0.034 against the true 426.7 px and 0). Held to the line
-    fitted to that same path, the same tracks gave 0.018° per map step instead of 0.146°
-    and 426.7 px. A drone's drift over a few seconds is close to a line; where it is not,
-    the row still says its translation was not measured. Returns ``model`` (a new
-    Reconstruction, or None for fewer than 3 frames or no motion), ``line_length`` and
-    ``path_off_line`` (the mapper's largest distance from the line, over the line's length)."""
+def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str] | None,
+                 path_prior: bool):
+    """``rec`` (sound, summarised in ``result``) refined by ``refine_model``, with its path
+    held to a line when ``path_prior`` and its translation is not observable, and the lens
+    held when the fixed-intrinsics fallback mapped it. The refined model is returned, and
+    ``result`` updated to it, only if it is still sound, registers the same frames and
+    stays within ``REFINE_MAX_REPROJ_RATIO`` of the mean reprojection error; else ``rec``.
+    ``result["refinement"]`` says what was tried and found."""
+    hold = path_prior and result["observability"].get("translation_observable") is False
+    refined = refine_model(rec, clip_names, hold_path=hold, hold_lens=result["mapper"].endswith("(fixed intrinsics)"))
+    check = summarise(refined["model"], db, window) if refined["model"] is not None else None
+    refined.update(path_prior=hold, focal_before_px=round(result["focal_px"], 2),
+                   reproj_before_px=round(result["reproj_error"], 4),
+                   kept=bool(check and not suspect_reasons(check) and check["registered"] == result["registered"]
+                             and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
+    if check:
+        refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
+    model = refined.pop("model")
+    mapper = result["mapper"]
+    if refined["kept"]:
+        result.update(check)
+        mapper += " (path prior)" if hold else " (refined)"
+    result.update(mapper=mapper, refinement=refined)
+    return model if refined["kept"] else rec
+
+
+def path_line_priors(images: list, clip_names: list[str] | None = None) -> tuple[list | None, dict]:
+    """Pose priors drawing each of ``images`` (posed, of one model) towards the
+    constant-velocity line fitted to their centres over time (``clip_names`` order, else
+    the names'), ``PATH_PRIOR_STD`` × the line's length on each axis; and ``line_length``
+    and ``path_off_line`` (the centres' largest distance from the line, over its length).
+    None (with ``why``) for fewer than 3 frames or no motion."""
     import pycolmap
 
-    images = [image for image in rec.images.values() if image.has_pose]
     order = {name: k for k, name in enumerate(clip_names or sorted(image.name for image in images))}
-    images.sort(key=lambda image: order.get(image.name, len(order)))
+    images = sorted(images, key=lambda image: order.get(image.name, len(order)))
     if len(images) < 3:
-        return {"model": None, "why": "fewer than 3 frames"}
+        return None, {"why": "fewer than 3 frames"}
     centres = np.array([image.projection_center() for image in images])
     times = np.array([order.get(image.name, k) for k, image in enumerate(images)], float)
     basis = np.c_[times, np.ones_like(times)]
     line = basis @ np.linalg.lstsq(basis, centres, rcond=None)[0]
     length = float(np.linalg.norm(line[-1] - line[0]))
     if not length > 0:
-        return {"model": None, "why": "no motion"}
+        return None, {"why": "no motion"}
+    info = {"line_length": round(length, 4),
+            "path_off_line": round(float(np.max(np.linalg.norm(centres - line, axis=1)) / length), 4)}
     # COLMAP first aligns the model to the priors by a Sim(3) RANSAC, which is degenerate
     # for points on one line (the priors are then silently dropped): a zigzag of 1e-6 of
     # the length across the line makes it solvable and moves no prior measurably.
@@ -1104,24 +1121,52 @@ def hold_path_to_line(rec, clip_names: list[str] | None = None) -> dict:
                                  position_covariance=np.eye(3) * (PATH_PRIOR_STD * length) ** 2,
                                  coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN)
               for image, p in zip(images, line)]
-    held = pycolmap.Reconstruction(rec)
-    config = pycolmap.BundleAdjustmentConfig()
-    for image in images:
-        config.add_image(image.image_id)
+    return priors, info
+
+
+def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = False,
+                 hold_lens: bool = False) -> dict:
+    """``rec`` bundle-adjusted once more (a new Reconstruction; lens, poses and points)
+    with a Cauchy loss of ``REFINE_LOSS_SCALE_PX`` on the reprojection errors. Why: the
+    mappers' models are not at the robust optimum of their own tracks; on the 4-s forward
+    flight's keyframe map this took the focal length from 344 to 398 px (true 426.7) and the
+    rotation error from 0.036° to 0.018° a map step (README "A final robust adjustment").
+    ``hold_path``: for a model whose translation is not observable (a pan), each centre is
+    also drawn towards the constant-velocity line through its centres
+    (``path_line_priors``, pycolmap's pose-prior bundle adjuster). In a pan the mapper's
+    path is noise (on the 4-s 60°/s pan 11.7 % ATE, bent up to 34 % of its length off a
+    line), and bundle adjustment pays for it with the rotations and the lens (455.5 px
+    and k1 0.034 against the true 426.7 px and 0); held to the line fitted to that same
+    path, the same tracks gave 0.018° per map step instead of 0.146°, and 426.7 px. A
+    drone's drift over a few seconds is close to a line; where it is not, the row still
+    says its translation was not measured. ``hold_lens``: focal length and distortion stay
+    as they are (a model the fixed-intrinsics fallback mapped: freeing them would undo
+    it). Returns ``model`` (None when the priors could not be set or were not applied,
+    with ``why``), and with ``hold_path`` the line's ``line_length`` and ``path_off_line``."""
+    import pycolmap
+
     options = pycolmap.BundleAdjustmentOptions()
     options.print_summary = False
     options.ceres.solver_options.num_threads = 1  # a COLMAP child runs on one thread
-    # robust, as the mappers' own adjustment is: with a plain squared loss the mismatched
-    # tracks pull the rotations (a revisit-tied 8-s pan: 0.049° a map step to 0.062°)
-    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, PATH_PRIOR_LOSS)
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
+    options.refine_focal_length = options.refine_extra_params = not hold_lens
+    refined = pycolmap.Reconstruction(rec)
+    if not hold_path:
+        pycolmap.bundle_adjustment(refined, options)
+        return {"model": refined}
+    images = [image for image in rec.images.values() if image.has_pose]
+    priors, info = path_line_priors(images, clip_names)
+    if priors is None:
+        return {**info, "model": None}
+    config = pycolmap.BundleAdjustmentConfig()
+    for image in images:
+        config.add_image(image.image_id)
     adjuster = pycolmap.create_pose_prior_bundle_adjuster(
-        options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, held)
-    summary = adjuster.solve()
-    out = {"line_length": round(length, 4),
-           "path_off_line": round(float(np.max(np.linalg.norm(centres - line, axis=1)) / length), 4)}
-    if summary.num_residuals <= rec.compute_num_observations() * 2:
-        return {**out, "model": None, "why": "the priors were not applied"}
-    return {**out, "model": held}
+        options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, refined)
+    if adjuster.solve().num_residuals <= rec.compute_num_observations() * 2:
+        return {**info, "model": None, "why": "the priors were not applied"}
+    return {**info, "model": refined}
 
 
 def freed_focal(rec) -> float:
@@ -1230,8 +1275,8 @@ class Sfm(Stage):
                                        # a model without structure may be rotation-only (a hover)
                                        "rotation_only": [consistency.MIN_PAIR_COVERAGE, ROTATION_AVERAGING_ROUNDS,
                                                          observability.MIN_DEROTATED_PARALLAX_DEG],
-                                       # a pan's path held to a line before its rotations are used
-                                       "path_prior": [PATH_PRIOR_STD, PATH_PRIOR_LOSS, PATH_PRIOR_MAX_REPROJ_RATIO]})[:12]
+                                       # the final robust adjustment, and a pan's path held to a line
+                                       "refine": [REFINE_LOSS_SCALE_PX, PATH_PRIOR_STD, REFINE_MAX_REPROJ_RATIO]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
@@ -1402,8 +1447,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
             attempt["revisits"] = result["revisits"]
         if result.get("rotation_only"):  # suspect only for its structure: was it rotation-only?
             attempt["rotation_only"] = result["rotation_only"]
-        if result.get("path_prior"):  # translation not observable: held to a line?
-            attempt["path_prior"] = result["path_prior"]
+        if result.get("refinement"):  # the final robust adjustment (and the pan's line)
+            attempt["refinement"] = result["refinement"]
         if not result["models"] or registered / len(selected) < params.min_registered:
             what = "no model" if not result["models"] else f"only {registered} of {len(selected)} frames registered"
             attempt.update(outcome="failed", detail=f"{what} after {result['round']} round(s) ({result['mapper']})")

@@ -88,16 +88,19 @@ def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(
     assert errors.mean() < 0.2 and errors.max() < 1.0
     assert missed.mean() > 3 * 0.2  # the bound is far below what interpolation would give
     # its translation is observable, so its path is measured, never held to a line
+    refinement = json.loads(row["rung_attempts"])[-1].get("refinement")
     assert row["translation_observable"] and "path prior" not in row["mapper"]
+    assert refinement is None or not refinement["path_prior"]
 
 
 def test_a_pans_path_held_to_a_line_gives_back_its_lens_and_rotations(tmp_path, monkeypatch):
     """A 60°/s pan drifting 3 m/s, 50 m up: its translation is not observable, so the
     mapper's path is noise, and bundle adjustment pays for it with the lens and the
-    rotations. The default rung holds the centres near the constant-velocity line fitted
-    to them (``hold_path_to_line``): the lens comes back to the truth and each 15-fps
-    step's rotation gets closer to it than the same rung's without that prior (on this
-    machine: focal 319.0 against 336.0 px, true 320; 0.027° against 0.118° a step)."""
+    rotations. The default rung's final robust adjustment holds the centres near the
+    constant-velocity line fitted to them (``refine_model(hold_path=True)``): the lens comes
+    back to the truth and each 15-fps step's rotation gets closer to it than the same
+    rung's with the robust adjustment alone (on this machine: focal 319.4 against 335.5 px,
+    true 320; 0.024° against 0.114° a step)."""
     from dataclasses import replace
 
     from stages import sfm
@@ -109,10 +112,10 @@ def test_a_pans_path_held_to_a_line_gives_back_its_lens_and_rotations(tmp_path, 
         [rows[held]] = pipe.current_view("sfm").to_pylist()
         assert rows[held]["status"] == "ok" and rows[held]["sfm_rung"] == "keyframes", rows[held]["reason"]
         assert rows[held]["translation_observable"] is False and rows[held]["interpolated_share"] <= 0.05
-    attempt = json.loads(rows[True]["rung_attempts"])[-1]
-    print(attempt["path_prior"], {held: round(rows[held]["focal_px"], 1) for held in rows})
-    assert attempt["path_prior"]["kept"] and rows[True]["mapper"].endswith("(path prior)")
-    assert "path_prior" not in json.loads(rows[False]["rung_attempts"])[-1]
+    refinement = {held: json.loads(rows[held]["rung_attempts"])[-1]["refinement"] for held in rows}
+    print(refinement, {held: round(rows[held]["focal_px"], 1) for held in rows})
+    assert refinement[True]["path_prior"] and refinement[True]["kept"] and rows[True]["mapper"].endswith("(path prior)")
+    assert not refinement[False]["path_prior"] and "path prior" not in rows[False]["mapper"]
     true_focal = clip.intrinsics.focal_px
     assert abs(rows[True]["focal_px"] / true_focal - 1) < 0.02
     assert abs(rows[True]["focal_px"] - true_focal) < abs(rows[False]["focal_px"] - true_focal)
