@@ -1072,7 +1072,11 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     stays within ``REFINE_MAX_REPROJ_RATIO`` of the mean reprojection error; else ``rec``.
     ``result["refinement"]`` says what was tried and found."""
     hold = path_prior and result["observability"].get("translation_observable") is False
-    refined = refine_model(rec, clip_names, hold_path=hold, hold_lens=result["mapper"].endswith("(fixed intrinsics)"))
+    try:
+        refined = refine_model(rec, clip_names, hold_path=hold,
+                               hold_lens=result["mapper"].endswith("(fixed intrinsics)"))
+    except (RuntimeError, ValueError) as exc:  # the mapper's model stands; the row says why
+        refined = {"model": None, "why": f"{type(exc).__name__}: {exc}"[:300]}
     check = summarise(refined["model"], db, window) if refined["model"] is not None else None
     refined.update(path_prior=hold, focal_before_px=round(result["focal_px"], 2),
                    reproj_before_px=round(result["reproj_error"], 4),

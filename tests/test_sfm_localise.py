@@ -269,3 +269,40 @@ def step_rotation_errors_of_truth(truth) -> np.ndarray:
     frames = truth["frames"]
     R = to_matrix(camera_from_colmap([f["qvec"] for f in frames], [f["tvec"] for f in frames])[1])
     return np.array([np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))) for a, b in zip(R, R[1:])])
+
+
+def test_the_line_priors_follow_time_and_survive_colmaps_alignment():
+    """``path_line_priors`` on a model whose 6 centres wander about a straight
+    constant-velocity drift: the priors lie on the line fitted over time (within the
+    1e-6 zigzag that keeps COLMAP's Sim(3) alignment from being degenerate), in time
+    order whatever the model's image order, with the prior's spread and the path's
+    distance from the line said; fewer than 3 frames give no priors."""
+    import pycolmap
+
+    from stages.sfm import PATH_PRIOR_STD, path_line_priors
+
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="PINHOLE", width=640, height=360, params=[400.0, 400.0, 320.0, 180.0])
+    camera.camera_id = 1
+    rec.add_camera_with_trivial_rig(camera)
+    names = [f"{k:05d}.jpg" for k in range(6)]
+    wobble = np.array([0.0, 0.3, -0.2, 0.25, -0.3, 0.0])  # metres across a 1 m/frame drift
+    for image_id, k in enumerate([3, 0, 5, 1, 4, 2], start=1):  # not in time order
+        centre = np.array([float(k), wobble[k], 10.0])
+        image = pycolmap.Image(name=names[k], camera_id=1, image_id=image_id)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), -centre))
+    images = [image for image in rec.images.values()]
+    priors, info = path_line_priors(images, names)
+    assert len(priors) == 6 and info["line_length"] == pytest.approx(5.0, abs=0.05)
+    assert info["path_off_line"] == pytest.approx(0.3 / 5.0, abs=0.02)
+    by_name = {rec.images[p.corr_data_id.id].name: np.asarray(p.position) for p in priors}
+    positions = np.array([by_name[n] for n in names])
+    steps = np.diff(positions, axis=0)
+    assert np.allclose(steps, steps.mean(axis=0), atol=1e-4)  # constant velocity along the line
+    assert np.allclose(steps.mean(axis=0), [1.0, 0.0, 0.0], atol=0.05)
+    across = positions - positions[0] - np.outer(np.arange(6), steps.mean(axis=0))
+    assert 0 < np.abs(across).max() < 1e-4  # the zigzag: off the line, by nothing that matters
+    cov = np.asarray(priors[0].position_covariance)
+    assert np.allclose(cov, np.eye(3) * (PATH_PRIOR_STD * info["line_length"]) ** 2)
+    none, why = path_line_priors(images[:2], names)
+    assert none is None and why == {"why": "fewer than 3 frames"}
