@@ -344,8 +344,12 @@ RPE_STATS = {"rot_err_deg_per_step": (0, np.mean), "rpe_trans_rel_median": (1, n
 def same_steps_as_paper(rows: list[dict]) -> dict:
     """The ladder's and paper's RPE over the steps both measured (``rpe_by_step``), per key:
     a preset that leaves frames out (paper registered 43 of the 60 frames of the 4-s pan)
-    is otherwise compared over fewer, other steps. Worst clip of the kind for each; {}
-    when a row has no per-step record (runs before it existed)."""
+    is otherwise compared over fewer, other steps. Worst clip of the kind for each, as the
+    all-steps numbers are (so with several clips the two worst may be different clips;
+    ``steps`` is the fewest over the clips); only clips both rows recorded per step count,
+    and {} when none did (runs before the record existed). A step counts where both of its
+    frames have a pose, measured or interpolated (``step_errors``; the stress clips have
+    0 % interpolated)."""
     by = {(r["clip"], r["preset"]): r.get("rpe_by_step") for r in rows}
     clips = [c for c in dict.fromkeys(r["clip"] for r in rows) if by.get((c, "ladder")) and by.get((c, "paper"))]
     if not clips:

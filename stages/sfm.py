@@ -586,7 +586,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                                            "derotated_parallax_p90_deg": fit["parallax_p90_deg"],
                                            "derotated_parallax_median_deg": fit["parallax_median_deg"]}
         if preset.refine and not result["suspect_reasons"] and "rotation only" not in result["mapper"]:
-            best = keep_refined(best, result, db, window, clip_names, path_prior=preset.path_prior)
+            best = keep_refined(best, result, db, window, clip_names, path_prior=preset.path_prior,
+                                threads=threads)
         model_dir = work / "model"
         shutil.rmtree(model_dir, ignore_errors=True)
         model_dir.mkdir()
@@ -1064,31 +1065,40 @@ hold, and a robust loss should not trade the bulk of the matches for a few."""
 
 
 def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str] | None,
-                 path_prior: bool):
+                 path_prior: bool, threads: int = 1):
     """``rec`` (sound, summarised in ``result``) refined by ``refine_model``, with its path
     held to a line when ``path_prior`` and its translation is not observable, and the lens
     held when the fixed-intrinsics fallback mapped it. The refined model is returned, and
-    ``result`` updated to it, only if it is still sound, registers the same frames and
-    stays within ``REFINE_MAX_REPROJ_RATIO`` of the mean reprojection error; else ``rec``.
-    ``result["refinement"]`` says what was tried and found."""
+    ``result`` updated to it, only if it is finite, still sound, registers the same frames
+    and stays within ``REFINE_MAX_REPROJ_RATIO`` of the mean reprojection error; else
+    ``rec``, and a refinement that raises leaves ``rec`` standing too. A model held to the
+    line keeps the mapper's observability verdict (translation not observable): the line
+    is an assumption, not a measurement. ``result["refinement"]`` says what was tried and found."""
     hold = path_prior and result["observability"].get("translation_observable") is False
+    refined, check = {"model": None, "held": False}, None
     try:
-        refined = refine_model(rec, clip_names, hold_path=hold,
+        refined = refine_model(rec, clip_names, hold_path=hold, threads=threads,
                                hold_lens=result["mapper"].endswith("(fixed intrinsics)"))
-    except (RuntimeError, ValueError) as exc:  # the mapper's model stands; the row says why
-        refined = {"model": None, "why": f"{type(exc).__name__}: {exc}"[:300]}
-    check = summarise(refined["model"], db, window) if refined["model"] is not None else None
+        arrays = observability.reconstruction_arrays(refined["model"])
+        if not (np.isfinite(arrays["centers"]).all() and np.isfinite(arrays["points"]).all()):
+            refined["why"] = "the adjustment diverged (non-finite poses or points)"
+        else:
+            check = summarise(refined["model"], db, window)
+    except Exception as exc:  # noqa: BLE001 - a failed refinement must not lose the mapper's model
+        refined["why"] = f"{type(exc).__name__}: {exc}"[:300]
+    model = refined.pop("model")
     refined.update(path_prior=hold, focal_before_px=round(result["focal_px"], 2),
                    reproj_before_px=round(result["reproj_error"], 4),
                    kept=bool(check and not suspect_reasons(check) and check["registered"] == result["registered"]
                              and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
     if check:
         refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
-    model = refined.pop("model")
-    mapper = result["mapper"]
+    mapper, verdict = result["mapper"], result["observability"]
     if refined["kept"]:
         result.update(check)
-        mapper += " (path prior)" if hold else " (refined)"
+        mapper += " (path prior)" if refined["held"] else " (refined)"
+        if refined["held"]:
+            result["observability"] = verdict
     result.update(mapper=mapper, refinement=refined)
     return model if refined["kept"] else rec
 
@@ -1129,7 +1139,7 @@ def path_line_priors(images: list, clip_names: list[str] | None = None) -> tuple
 
 
 def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = False,
-                 hold_lens: bool = False) -> dict:
+                 hold_lens: bool = False, threads: int = 1) -> dict:
     """``rec`` bundle-adjusted once more (a new Reconstruction; lens, poses and points)
     with a Cauchy loss of ``REFINE_LOSS_SCALE_PX`` on the reprojection errors. Why: the
     mappers' models are not at the robust optimum of their own tracks; on the 4-s forward
@@ -1143,34 +1153,57 @@ def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = Fal
     and k1 0.034 against the true 426.7 px and 0); held to the line fitted to that same
     path, the same tracks gave 0.018° per map step instead of 0.146°, and 426.7 px. A
     drone's drift over a few seconds is close to a line; where it is not, the row still
-    says its translation was not measured. ``hold_lens``: focal length and distortion stay
-    as they are (a model the fixed-intrinsics fallback mapped: freeing them would undo
-    it). Returns ``model`` (None when the priors could not be set or were not applied,
-    with ``why``), and with ``hold_path`` the line's ``line_length`` and ``path_off_line``."""
+    says its translation was not measured. Where the priors cannot be set or are not
+    applied (COLMAP could not align the model to them), the plain robust adjustment is
+    done instead and ``why`` says so. ``hold_lens``: focal length and distortion stay as
+    they are (a model the fixed-intrinsics fallback mapped: freeing them would undo it).
+    Returns ``model``, ``held`` (the path prior was applied) and, with ``hold_path``, the
+    line's ``line_length`` and ``path_off_line``."""
     import pycolmap
 
     options = pycolmap.BundleAdjustmentOptions()
     options.print_summary = False
-    options.ceres.solver_options.num_threads = 1  # a COLMAP child runs on one thread
+    options.ceres.solver_options.num_threads = threads
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
     options.refine_focal_length = options.refine_extra_params = not hold_lens
+    info: dict = {}
+    if hold_path:
+        images = [image for image in rec.images.values() if image.has_pose]
+        priors, info = path_line_priors(images, clip_names)
+        if priors is not None:
+            held = pycolmap.Reconstruction(rec)
+            config = pycolmap.BundleAdjustmentConfig()
+            for image in images:
+                config.add_image(image.image_id)
+            adjuster = pycolmap.create_pose_prior_bundle_adjuster(
+                options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, held)
+            if adjuster.solve().num_residuals > rec.compute_num_observations() * 2:
+                return {**info, "model": _filtered(held), "held": True}
+            info["why"] = "the priors were not applied (COLMAP could not align the model to them)"
     refined = pycolmap.Reconstruction(rec)
-    if not hold_path:
-        pycolmap.bundle_adjustment(refined, options)
-        return {"model": refined}
-    images = [image for image in rec.images.values() if image.has_pose]
-    priors, info = path_line_priors(images, clip_names)
-    if priors is None:
-        return {**info, "model": None}
-    config = pycolmap.BundleAdjustmentConfig()
-    for image in images:
-        config.add_image(image.image_id)
-    adjuster = pycolmap.create_pose_prior_bundle_adjuster(
-        options, pycolmap.PosePriorBundleAdjustmentOptions(), config, priors, refined)
-    if adjuster.solve().num_residuals <= rec.compute_num_observations() * 2:
-        return {**info, "model": None, "why": "the priors were not applied"}
-    return {**info, "model": refined}
+    pycolmap.bundle_adjustment(refined, options)
+    return {**info, "model": _filtered(refined), "held": False}
+
+
+REFINE_FILTER_MAX_ERROR_PX = 4.0
+"""After the refinement, observations reprojecting further than this are dropped, as
+COLMAP's mappers do after each adjustment (their ``filter_max_reproj_error``)."""
+
+
+def _filtered(rec):
+    """``rec`` with fresh reprojection errors (the pose-prior adjuster leaves them stale)
+    and without the observations an adjustment left behind a camera or more than
+    ``REFINE_FILTER_MAX_ERROR_PX`` off: on a 3-s pan held to its line 2 of 896 points went
+    behind a camera, which made the mean reprojection error 3e151 px."""
+    import pycolmap
+
+    rec.update_point_3d_errors()
+    manager = pycolmap.ObservationManager(rec)
+    manager.filter_observations_with_negative_depth()
+    manager.filter_points3D_with_large_reprojection_error(REFINE_FILTER_MAX_ERROR_PX, set(rec.point3D_ids()))
+    rec.update_point_3d_errors()
+    return rec
 
 
 def freed_focal(rec) -> float:
@@ -1280,7 +1313,8 @@ class Sfm(Stage):
                                        "rotation_only": [consistency.MIN_PAIR_COVERAGE, ROTATION_AVERAGING_ROUNDS,
                                                          observability.MIN_DEROTATED_PARALLAX_DEG],
                                        # the final robust adjustment, and a pan's path held to a line
-                                       "refine": [REFINE_LOSS_SCALE_PX, PATH_PRIOR_STD, REFINE_MAX_REPROJ_RATIO]})[:12]
+                                       "refine": [REFINE_LOSS_SCALE_PX, PATH_PRIOR_STD, REFINE_MAX_REPROJ_RATIO,
+                                                  REFINE_FILTER_MAX_ERROR_PX]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}

@@ -90,7 +90,7 @@ def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(
     # its translation is observable, so its path is measured, never held to a line
     refinement = json.loads(row["rung_attempts"])[-1].get("refinement")
     assert row["translation_observable"] and "path prior" not in row["mapper"]
-    assert refinement is None or not refinement["path_prior"]
+    assert refinement is None or not (refinement["path_prior"] or refinement["held"])
 
 
 def test_a_pans_path_held_to_a_line_gives_back_its_lens_and_rotations(tmp_path, monkeypatch):
@@ -114,8 +114,9 @@ def test_a_pans_path_held_to_a_line_gives_back_its_lens_and_rotations(tmp_path, 
         assert rows[held]["translation_observable"] is False and rows[held]["interpolated_share"] <= 0.05
     refinement = {held: json.loads(rows[held]["rung_attempts"])[-1]["refinement"] for held in rows}
     print(refinement, {held: round(rows[held]["focal_px"], 1) for held in rows})
-    assert refinement[True]["path_prior"] and refinement[True]["kept"] and rows[True]["mapper"].endswith("(path prior)")
-    assert not refinement[False]["path_prior"] and "path prior" not in rows[False]["mapper"]
+    assert refinement[True]["held"] and refinement[True]["kept"] and rows[True]["mapper"].endswith("(path prior)")
+    assert refinement[True]["reproj_px"] <= 1.25 * refinement[True]["reproj_before_px"]
+    assert not refinement[False]["held"] and "path prior" not in rows[False]["mapper"]
     true_focal = clip.intrinsics.focal_px
     assert abs(rows[True]["focal_px"] / true_focal - 1) < 0.02
     assert abs(rows[True]["focal_px"] - true_focal) < abs(rows[False]["focal_px"] - true_focal)
@@ -306,3 +307,23 @@ def test_the_line_priors_follow_time_and_survive_colmaps_alignment():
     assert np.allclose(cov, np.eye(3) * (PATH_PRIOR_STD * info["line_length"]) ** 2)
     none, why = path_line_priors(images[:2], names)
     assert none is None and why == {"why": "fewer than 3 frames"}
+
+
+def test_a_refinement_that_fails_leaves_the_mappers_model_standing(monkeypatch):
+    """``keep_refined`` when the adjustment raises (Ceres can fail to factorise a diverged
+    problem): the mapper's model and its summary stand, and the record says why."""
+    import pycolmap
+
+    from stages import sfm
+
+    def diverged(*args, **kwargs):
+        raise RuntimeError("Unable to perform dense Cholesky")
+
+    monkeypatch.setattr(sfm, "refine_model", diverged)
+    rec = pycolmap.Reconstruction()
+    result = {"mapper": "global", "focal_px": 400.0, "reproj_error": 0.4, "registered": 6,
+              "observability": {"translation_observable": False}}
+    kept = sfm.keep_refined(rec, result, db=None, window=0, clip_names=None, path_prior=True)
+    assert kept is rec and result["mapper"] == "global" and result["focal_px"] == 400.0
+    assert result["refinement"]["kept"] is False and result["refinement"]["path_prior"] is True
+    assert "RuntimeError: Unable to perform dense Cholesky" in result["refinement"]["why"]
