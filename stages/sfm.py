@@ -1069,8 +1069,9 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     """``rec`` (sound, summarised in ``result``) refined by ``refine_model``, with its path
     held to a line when ``path_prior`` and its translation is not observable, and the lens
     held when the fixed-intrinsics fallback mapped it. The refined model is returned, and
-    ``result`` updated to it, only if it is finite, still sound, registers the same frames
-    and stays within ``REFINE_MAX_REPROJ_RATIO`` of the mean reprojection error; else
+    ``result`` updated to it, only if it is finite, still sound and stays within
+    ``REFINE_MAX_REPROJ_RATIO`` of the mean reprojection error (an adjustment keeps every
+    frame registered; it only drops observations, ``_filtered``); else
     ``rec``, and a refinement that raises leaves ``rec`` standing too. A model held to the
     line keeps the mapper's observability verdict (translation not observable): the line
     is an assumption, not a measurement. ``result["refinement"]`` says what was tried and found."""
@@ -1079,8 +1080,9 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     try:
         refined = refine_model(rec, clip_names, hold_path=hold, threads=threads,
                                hold_lens=result["mapper"].endswith("(fixed intrinsics)"))
-        arrays = observability.reconstruction_arrays(refined["model"])
-        if not (np.isfinite(arrays["centers"]).all() and np.isfinite(arrays["points"]).all()):
+        model = refined["model"]
+        centres = [image.projection_center() for image in model.images.values() if image.has_pose]
+        if not (np.isfinite(centres).all() and np.isfinite([p.xyz for p in model.points3D.values()]).all()):
             refined["why"] = "the adjustment diverged (non-finite poses or points)"
         else:
             check = summarise(refined["model"], db, window)
@@ -1089,7 +1091,7 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     model = refined.pop("model")
     refined.update(path_prior=hold, focal_before_px=round(result["focal_px"], 2),
                    reproj_before_px=round(result["reproj_error"], 4),
-                   kept=bool(check and not suspect_reasons(check) and check["registered"] == result["registered"]
+                   kept=bool(check and not suspect_reasons(check)
                              and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
     if check:
         refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
