@@ -184,7 +184,7 @@ def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_
     import pycolmap
     from scipy.spatial.transform import Rotation
 
-    from quality.consistency import MAX_REVISIT_DISAGREEMENT_DEG, revisit_pairs
+    from quality.consistency import MAX_REVISIT_DISAGREEMENT_DEG, MIN_SHARED_POINTS, revisit_pairs
     from quality.observability import reconstruction_arrays
     from sim.stress import render_stress_clip
     from stages.sfm import (_set_camera, match_revisits, model_camera, summarise, suspect_reasons,
@@ -228,8 +228,9 @@ def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_
     # the pairs' own noise: 0.5°, or a quarter of a larger error (a fresh-clone run whose
     # render came out a ray tie apart read 3.15° of a true 3.90°)
     arrays = reconstruction_arrays(rec)
-    verified = verified_pair_bearings(db, model_camera(rec), arrays["names"],
-                                      revisit_pairs(arrays["rotations"], window, most=None))
+    verified = {pair: bearings for pair, bearings in verified_pair_bearings(
+        db, model_camera(rec), arrays["names"], revisit_pairs(arrays["rotations"], window, most=None)).items()
+        if len(bearings[0]) >= MIN_SHARED_POINTS}  # the pairs the check reads (a fresh-clone run had one below)
     true_error = np.median([np.degrees((world[i].inv() * world[j]).magnitude()) for i, j in verified])
     measured = after["revisit_disagreement"]
     assert measured["pairs"] == len(verified), (len(verified), measured)
