@@ -321,7 +321,7 @@ def run_default(seq: dict, work: Path, timeout_s: float = 1800.0) -> dict:
            "attempts": [{k: v for k, v in a.items() if k in ("rung", "outcome", "detail", "mapped", "map_registered",
                                                               "localised", "registered", "mapper", "matcher",
                                                               "focal_calibration", "fixed_intrinsics", "revisits",
-                                                              "refinement")}
+                                                              "refinement", "sift", "upsampled")}
                         for a in attempts]}
     for a in out["attempts"]:
         db = work / "scratch" / f"colmap-{a['rung']}" / "database.db"
@@ -536,6 +536,32 @@ def ratios(mine: dict, ref: dict, key: str = "accuracy") -> dict:
     return out
 
 
+PAIRED_KEYS = ("rot_err_deg_per_step", "rpe_trans_rel_mean", "rpe_dir_deg_mean")
+
+
+def paired_steps(mine: dict, ref: dict, rounds: int = 4000, seed: int = 0) -> dict:
+    """Our default against pycolmap's defaults step by step, over the steps both measured
+    (``rpe_by_step``): per measure (rotation, relative translation, direction) the ratio of
+    the means, its 95 % interval by a paired bootstrap over the steps, and how many steps
+    ours has the smaller error. An interval that holds 1 means the two cannot be told apart
+    on these steps."""
+    a, b = mine.get("rpe_by_step") or {}, ref.get("rpe_by_step") or {}
+    steps = sorted(set(a) & set(b), key=int)
+    out = {"steps": len(steps)}
+    rng = np.random.default_rng(seed)
+    for i, key in enumerate(PAIRED_KEYS):
+        pairs = np.array([(a[k][i], b[k][i]) for k in steps if a[k][i] is not None and b[k][i] is not None])
+        if len(pairs) < 3 or not pairs[:, 1].mean() > 0:
+            continue
+        draws = rng.integers(0, len(pairs), (rounds, len(pairs)))
+        ratio = pairs[draws, 0].mean(axis=1) / np.maximum(pairs[draws, 1].mean(axis=1), 1e-12)
+        low, high = np.percentile(ratio, [2.5, 97.5])
+        out[key] = {"steps": len(pairs), "ratio_of_means": round(float(pairs[:, 0].mean() / pairs[:, 1].mean()), 3),
+                    "ratio_ci95": [round(float(low), 3), round(float(high), 3)],
+                    "steps_ours_smaller": int(np.sum(pairs[:, 0] < pairs[:, 1]))}
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "sfm_real.json"))
@@ -586,7 +612,8 @@ def main() -> int:
             entry["true_focal_px"] = round((seq["K"][0][0] + seq["K"][1][1]) / 2, 2)
             methods = {"default": run_default(seq, Path(tmp) / key / "default", args.timeout_s),
                        "pycolmap_defaults": run_defaults(seq, Path(tmp) / key / "defaults", args.timeout_s)}
-            first_rung_height = PRESETS[SfmParams().ladder[0]].max_height
+            # a short sequence's frames are larger (Preset.for_clip): the height our first rung maps here
+            first_rung_height = PRESETS[SfmParams().ladder[0]].for_clip(len(seq["paths"])).max_height
             if seq["height"] > first_rung_height:
                 # the same method on the pixels our first rung maps: what resolution alone costs
                 methods[SAME_PIXELS] = run_defaults(seq, Path(tmp) / key / "defaults-scaled", args.timeout_s,
@@ -609,6 +636,14 @@ def main() -> int:
                 for m in (ours, ref):
                     m["accuracy_common"] = measure_on(m, seq["truth"], common)
                 entry["ratio_default_over_pycolmap_common"] = ratios(ours, ref, "accuracy_common")
+                entry["paired_steps"] = paired_steps(ours["accuracy"], ref["accuracy"])
+                # how far the two methods' steps differ from each other, beside how far each is
+                # from the truth: where the first is much the smaller, the truth's own error
+                # is most of what both are measured to have
+                between = measure(ours, truth_from_poses(ref["_poses"], ref["_records"]))
+                entry["agreement_default_vs_pycolmap"] = {
+                    k: between[k] for k in ("ate_pct", "rot_err_deg", "rot_err_deg_per_step", "rot_err_deg_per_step_median",
+                                            "rpe_trans_rel_median", "rpe_dir_deg_median")}
             if not seq["truth"] and "trajectory" in ours and "trajectory" in ref:
                 # no GT: how far ours agrees with pycolmap's (not accuracy)
                 agreement = measure(ours, truth_from_poses(ref["_poses"], ref["_records"]))
@@ -691,6 +726,8 @@ def print_table(report: dict) -> None:
         if "ratio_default_over_pycolmap_same_pixels" in entry:
             print(f"{name} | ratio default / pycolmap defaults on the same (scaled) pixels | "
                   f"{json.dumps(entry['ratio_default_over_pycolmap_same_pixels'])}")
+        if "paired_steps" in entry:
+            print(f"{name} | step by step, ratio of means [95 % interval] | {json.dumps(entry['paired_steps'])}")
 
 
 if __name__ == "__main__":

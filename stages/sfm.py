@@ -37,7 +37,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -55,6 +55,17 @@ from poses.path import interpolate
 from poses.quaternion import camera_from_colmap, colmap_from_camera, from_matrix, to_matrix
 from poses.video import CorruptVideo, frame_to_array, iter_frames_at
 from quality import consistency, observability
+
+
+SHORT_CLIP_FRAMES = 75
+"""15-fps frames of a 5-s clip: what a shorter clip's frames share (``Preset.for_clip``).
+The 1080p cost target (forward flights of 5 s) is measured at this length, unchanged."""
+MAX_SHORT_CLIP_SCALE = 3.0
+"""At most this many times the features (and √ of it the height) for a short clip."""
+FEW_FEATURES_SHARE = 0.75
+"""Fewer SIFT features per frame than this share of the cap, on average: too little
+texture at the first octave (``Preset.upsample_few_features``). The Middlebury temple's
+plaster gave 0.67 of its cap; textured frames reach the cap."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +116,25 @@ class Preset:
     camera centres held near one constant-velocity line (``path_line_priors``), so the
     path the mapper invented does not bend its rotations."""
 
+    upsample_few_features: bool = False
+    """Frames that yield fewer than ``FEW_FEATURES_SHARE`` of ``max_num_features`` on average
+    (little texture: plaster, water, snow) are extracted once more from the doubled image
+    (``first_octave`` -1, COLMAP's default), which finds the finer-scale features."""
+    short_clip_budget: bool = False
+    """A clip shorter than ``SHORT_CLIP_FRAMES`` gets larger frames and more features in
+    proportion (``for_clip``), so that it costs about what a 5-s clip costs."""
+
+    def for_clip(self, frames: int) -> "Preset":
+        """This preset for a clip of ``frames`` 15-fps frames (``short_clip_budget``): fewer
+        frames than ``SHORT_CLIP_FRAMES`` share the same budget, each with ``scale`` = that
+        count / ``frames`` (at most ``MAX_SHORT_CLIP_SCALE``) times the features and
+        √scale times the height (so frames × pixels and frames × features stay)."""
+        if not self.short_clip_budget or not 0 < frames < SHORT_CLIP_FRAMES:
+            return self
+        scale = min(MAX_SHORT_CLIP_SCALE, SHORT_CLIP_FRAMES / frames)
+        return replace(self, max_height=2 * round(self.max_height * math.sqrt(scale) / 2),
+                       max_num_features=round(self.max_num_features * scale))
+
     def step_for(self, frames: int) -> int:
         return max(1, min(self.frame_step, frames // self.min_frames))
 
@@ -124,12 +154,12 @@ PRESETS = {
     "keyframes": Preset("keyframes", 360, 384, False, False, 0, 1, "global", 20,
                         guided_matching=False, focal_prior=0.7, frames="keyframes",
                         calibrate_focal=True, fixed_intrinsics_fallback=True, refine=True,
-                        path_prior=True),
+                        path_prior=True, short_clip_budget=True, upsample_few_features=True),
     # Every 15-fps frame, 2.7x the features, guided matching, estimated focal length: for
     # clips the cheap rungs lose (large steps, little texture); same 360p frames.
     "dense": Preset("dense", 360, 1024, False, False, 0, 1, "global", 20, focal_prior=0.7,
                     frames="all", calibrate_focal=True, fixed_intrinsics_fallback=True, refine=True,
-                    path_prior=True),
+                    path_prior=True, short_clip_budget=True, upsample_few_features=True),
 }
 RungName = Literal["keyframes", "fast", "dense", "paper"]
 """A configuration the ladder can try (a key of ``PRESETS``)."""
@@ -443,6 +473,17 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     pycolmap.extract_features(db, image_dir, image_names=image_names or [],
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
+    features, upsampled = mean_keypoints(db), None
+    if (preset.upsample_few_features and extraction.sift.first_octave >= 0
+            and features < FEW_FEATURES_SHARE * preset.max_num_features):
+        # on the temple's plaster (0.67 of the cap) the doubled image took the per-step
+        # rotation error from 0.37° to 0.24° (bench/sfm_real.py)
+        extraction.sift.first_octave = -1  # also for the frames localised later
+        db.unlink()
+        pycolmap.extract_features(db, image_dir, image_names=image_names or [],
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        upsampled = {"features_before": round(features, 1), "features_after": round(mean_keypoints(db), 1)}
     timings["extract_cpu_s"] = time.process_time() - started
 
     matching = pycolmap.FeatureMatchingOptions()
@@ -476,7 +517,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                 setattr(options.mapper, key, value)
         return pycolmap.incremental_mapping(db, image_dir, out, options=options)
 
-    def global_(out: Path, fixed_intrinsics: bool = False):
+    def global_(out: Path, fixed_intrinsics: bool = False, hold_distortion: bool = False):
         options = pycolmap.GlobalPipelineOptions()
         options.num_threads = threads
         options.mapper.num_threads = threads
@@ -485,6 +526,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         options.mapper.skip_retriangulation = not preset.global_retriangulate
         if fixed_intrinsics:
             options.mapper.bundle_adjustment.refine_focal_length = False
+            options.mapper.bundle_adjustment.refine_extra_params = False
+        if hold_distortion:
             options.mapper.bundle_adjustment.refine_extra_params = False
         return pycolmap.global_mapping(db, image_dir, out, options=options)
 
@@ -503,7 +546,9 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         if turned is not None:
             round_used, mapper_used, models = 3, "rotation averaging", {0: turned}
     result = {"models": len(models), "round": round_used, "mapper": mapper_used,
-              "matcher": matcher, "focal_calibration": focal}
+              "matcher": matcher, "focal_calibration": focal, "upsampled": upsampled,
+              "sift": {"max_height": preset.max_height, "max_num_features": preset.max_num_features,
+                       "first_octave": extraction.sift.first_octave}}
     if models:
         best = max(models.values(), key=lambda r: r.num_reg_images())
         # exhaustive matching paired every two frames already: nothing to add, nothing to map again
@@ -561,6 +606,24 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                         and check["registered"] >= CROSS_CHECK_MIN_REGISTERED * result["registered"]):
                     best, result["mapper"] = other, "global (fixed intrinsics)"
                     result.update(check)
+                elif any("is contradicted" in r for r in suspect_reasons(check)):
+                    # the held focal length was wrong (a long lens), not the freed one:
+                    # map once more from the focal length the held model's own adjustment
+                    # gives, free, with the distortion held at none (drone lenses are
+                    # rectified or nearly so, MAX_ABS_K1)
+                    _set_camera(db, check["held_focal_freed_px"])
+                    freed_models = dict(global_(work / "sparse-freed", hold_distortion=True))
+                    if freed_models:
+                        other = max(freed_models.values(), key=lambda r: r.num_reg_images())
+                        again = summarise(other, db, window)
+                        result["fixed_intrinsics"]["distortion_held"] = {
+                            "start_focal_px": round(check["held_focal_freed_px"], 2),
+                            "registered": again["registered"], "focal_px": round(again["focal_px"], 2),
+                            "suspect_reasons": suspect_reasons(again)}
+                        if (not suspect_reasons(again)
+                                and again["registered"] >= CROSS_CHECK_MIN_REGISTERED * result["registered"]):
+                            best, result["mapper"] = other, "global (distortion held)"
+                            result.update(again)
         result["suspect_reasons"] = suspect_reasons(result)
         if result["suspect_reasons"] and not suspect_reasons({**result, "track_length": math.inf,
                                                               "observations_per_frame": None}):
@@ -801,6 +864,18 @@ def focal_from_fundamentals(fundamentals, width: int, height: int) -> dict:
     sharp = 0 < best < count - 1 and contrast >= FOCAL_SHARPNESS
     return {"estimate_px": round(f, 2), "sharp": bool(sharp), "pairs": len(fundamentals),
             "contrast": round(float(contrast), 2)}
+
+
+def mean_keypoints(db: Path) -> float:
+    """SIFT keypoints per image in the database, on average."""
+    import pycolmap
+
+    database = pycolmap.Database.open(db)
+    try:
+        counts = [database.num_keypoints_for_image(image.image_id) for image in database.read_all_images()]
+    finally:
+        database.close()
+    return float(np.mean(counts)) if counts else 0.0
 
 
 def _intrinsics_suspect(reasons: list[str]) -> bool:
@@ -1076,25 +1151,37 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     line keeps the mapper's observability verdict (translation not observable): the line
     is an assumption, not a measurement. ``result["refinement"]`` says what was tried and found."""
     hold = path_prior and result["observability"].get("translation_observable") is False
-    refined, check = {"model": None, "held": False}, None
-    try:
-        refined = refine_model(rec, clip_names, hold_path=hold, threads=threads,
-                               hold_lens=result["mapper"].endswith("(fixed intrinsics)"))
-        model = refined["model"]
-        centres = [image.projection_center() for image in model.images.values() if image.has_pose]
-        if not (np.isfinite(centres).all() and np.isfinite([p.xyz for p in model.points3D.values()]).all()):
-            refined["why"] = "the adjustment diverged (non-finite poses or points)"
-        else:
-            check = summarise(refined["model"], db, window)
-    except Exception as exc:  # noqa: BLE001 - a failed refinement must not lose the mapper's model
-        refined["why"] = f"{type(exc).__name__}: {exc}"[:300]
-    model = refined.pop("model")
-    refined.update(path_prior=hold, focal_before_px=round(result["focal_px"], 2),
-                   reproj_before_px=round(result["reproj_error"], 4),
-                   kept=bool(check and not suspect_reasons(check)
-                             and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
-    if check:
-        refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
+
+    def attempt(hold_path: bool):
+        refined, check = {"model": None, "held": False}, None
+        try:
+            refined = refine_model(rec, clip_names, hold_path=hold_path, threads=threads,
+                                   hold_lens=result["mapper"].endswith("(fixed intrinsics)"),
+                                   hold_distortion=result["mapper"].endswith("(distortion held)"))
+            model = refined["model"]
+            centres = [image.projection_center() for image in model.images.values() if image.has_pose]
+            if not (np.isfinite(centres).all() and np.isfinite([p.xyz for p in model.points3D.values()]).all()):
+                refined["why"] = "the adjustment diverged (non-finite poses or points)"
+            else:
+                check = summarise(refined["model"], db, window)
+        except Exception as exc:  # noqa: BLE001 - a failed refinement must not lose the mapper's model
+            refined["why"] = f"{type(exc).__name__}: {exc}"[:300]
+        model = refined.pop("model")
+        refined.update(path_prior=hold_path, focal_before_px=round(result["focal_px"], 2),
+                       reproj_before_px=round(result["reproj_error"], 4),
+                       kept=bool(check and not suspect_reasons(check)
+                                 and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
+        if check:
+            refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
+        return refined, check, model
+
+    refined, check, model = attempt(hold)
+    if refined["held"] and not refined["kept"]:
+        # the line did not fit this path (a ring around an object is no line): the plain
+        # robust adjustment instead, the line's attempt kept in the record
+        line = {k: v for k, v in refined.items() if k not in ("focal_before_px", "reproj_before_px")}
+        refined, check, model = attempt(False)
+        refined["path_prior_refused"] = line
     mapper, verdict = result["mapper"], result["observability"]
     if refined["kept"]:
         result.update(check)
@@ -1141,7 +1228,7 @@ def path_line_priors(images: list, clip_names: list[str] | None = None) -> tuple
 
 
 def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = False,
-                 hold_lens: bool = False, threads: int = 1) -> dict:
+                 hold_lens: bool = False, threads: int = 1, hold_distortion: bool = False) -> dict:
     """``rec`` bundle-adjusted once more (a new Reconstruction; lens, poses and points)
     with a Cauchy loss of ``REFINE_LOSS_SCALE_PX`` on the reprojection errors. Why: the
     mappers' models are not at the robust optimum of their own tracks; on the 4-s forward
@@ -1158,7 +1245,8 @@ def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = Fal
     says its translation was not measured. Where the priors cannot be set or are not
     applied (COLMAP could not align the model to them), the plain robust adjustment is
     done instead and ``why`` says so. ``hold_lens``: focal length and distortion stay as
-    they are (a model the fixed-intrinsics fallback mapped: freeing them would undo it).
+    they are (a model the fixed-intrinsics fallback mapped: freeing them would undo it);
+    ``hold_distortion``: the distortion alone stays (a model mapped with it held).
     Returns ``model``, ``held`` (the path prior was applied) and, with ``hold_path``, the
     line's ``line_length`` and ``path_off_line``."""
     import pycolmap
@@ -1168,7 +1256,8 @@ def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = Fal
     options.ceres.solver_options.num_threads = threads
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
-    options.refine_focal_length = options.refine_extra_params = not hold_lens
+    options.refine_focal_length = not hold_lens
+    options.refine_extra_params = not (hold_lens or hold_distortion)
     info: dict = {}
     if hold_path:
         images = [image for image in rec.images.values() if image.has_pose]
@@ -1316,7 +1405,9 @@ class Sfm(Stage):
                                                          observability.MIN_DEROTATED_PARALLAX_DEG],
                                        # the final robust adjustment, and a pan's path held to a line
                                        "refine": [REFINE_LOSS_SCALE_PX, PATH_PRIOR_STD, REFINE_MAX_REPROJ_RATIO,
-                                                  REFINE_FILTER_MAX_ERROR_PX]})[:12]
+                                                  REFINE_FILTER_MAX_ERROR_PX],
+                                       # short clips' larger frames, the doubled octave of few features
+                                       "frames": [SHORT_CLIP_FRAMES, MAX_SHORT_CLIP_SCALE, FEW_FEATURES_SHARE]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
@@ -1445,7 +1536,7 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
     never which result it holds, so it stays out of the item key."""
     attempts, candidates = [], []
     for rung in rungs:
-        preset = PRESETS[rung]
+        preset = PRESETS[rung].for_clip(len(frames.ticks))
         attempt = {"rung": rung}
         attempts.append(attempt)
         try:
@@ -1489,6 +1580,9 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
             attempt["rotation_only"] = result["rotation_only"]
         if result.get("refinement"):  # the final robust adjustment (and the pan's line)
             attempt["refinement"] = result["refinement"]
+        attempt["sift"] = result.get("sift")  # a short clip's size and features (Preset.for_clip)
+        if result.get("upsampled"):  # too few features: the doubled image's
+            attempt["upsampled"] = result["upsampled"]
         if not result["models"] or registered / len(selected) < params.min_registered:
             what = "no model" if not result["models"] else f"only {registered} of {len(selected)} frames registered"
             attempt.update(outcome="failed", detail=f"{what} after {result['round']} round(s) ({result['mapper']})")

@@ -121,6 +121,52 @@ def test_ladder_and_preset_are_in_the_item_key_threads_are_not(tmp_path):
         build_params(SfmParams, {"ladder": ["fast", "slow"]}, "sfm")
 
 
+def test_a_short_clip_shares_a_5_s_clips_budget_in_larger_frames_and_more_features():
+    """``Preset.for_clip``: a clip of n < 75 frames gets 75/n (at most 3) times the
+    features and the square root of that times the height, so frames × features and
+    frames × pixels stay those of a 5-s clip; 5 s and longer (the 1080p cost target's
+    clips) and the rungs kept as they are (``fast``, ``paper``) do not change."""
+    from stages.sfm import MAX_SHORT_CLIP_SCALE, SHORT_CLIP_FRAMES
+
+    keyframes = PRESETS["keyframes"]
+    for n in (SHORT_CLIP_FRAMES, 150):
+        assert keyframes.for_clip(n) == keyframes
+    for name in ("fast", "paper"):
+        assert PRESETS[name].for_clip(20) == PRESETS[name]
+    for n in (60, 45, 30, 25):
+        short = keyframes.for_clip(n)
+        assert short.max_num_features * n == pytest.approx(keyframes.max_num_features * SHORT_CLIP_FRAMES, rel=0.01)
+        assert n * short.max_height ** 2 == pytest.approx(SHORT_CLIP_FRAMES * keyframes.max_height ** 2, rel=0.01)
+        assert short.max_height % 2 == 0
+    assert keyframes.for_clip(10) == keyframes.for_clip(SHORT_CLIP_FRAMES // MAX_SHORT_CLIP_SCALE)  # capped
+    assert keyframes.for_clip(25).max_num_features == 3 * keyframes.max_num_features
+    # dense keeps its own 2.7× on top
+    assert PRESETS["dense"].for_clip(25).max_num_features == 3 * PRESETS["dense"].max_num_features
+
+
+def test_frames_with_few_features_are_extracted_again_from_the_doubled_image(tmp_path):
+    """``upsample_few_features``: the real TUM office frames give fewer SIFT features at
+    the first octave than a cap of 4096 asks for, so they are extracted once more from the
+    doubled image (COLMAP's default first octave), which finds more; the model is still
+    the 17 frames, sound. With the default cap (384) they reach it and nothing is redone."""
+    import dataclasses
+
+    from stages.sfm import FEW_FEATURES_SHARE, reconstruct_images
+    from tests.conftest import shared
+
+    folder = shared("sfm", "tum_fr3_office_superglue_frames", "rgb")
+    rich = dataclasses.replace(PRESETS["keyframes"], max_num_features=4096, max_height=480, calibrate_focal=False)
+    result = reconstruct_images(folder, tmp_path / "rich", rich, threads=1, timeout_s=600)
+    up = result["upsampled"]
+    print(up, result["sift"], result["mapper"], result["suspect_reasons"])
+    assert up["features_before"] < FEW_FEATURES_SHARE * 4096 and up["features_after"] > up["features_before"]
+    assert result["sift"]["first_octave"] == -1
+    assert result["registered"] == 17 and result["suspect_reasons"] == []
+    plain = reconstruct_images(folder, tmp_path / "plain", dataclasses.replace(rich, max_num_features=384),
+                               threads=1, timeout_s=600)
+    assert plain["upsampled"] is None and plain["sift"]["first_octave"] == 0
+
+
 def test_a_pan_goes_up_the_ladder_until_a_rung_is_ok_and_the_ok_rung_is_right(tmp_path):
     from sim.stress import render_stress_clip
     from sim.video import accuracy_against
@@ -286,3 +332,23 @@ def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_pa
             assert moved > HELD_FOCAL_CONTRADICTED  # both wrong lenses are caught
         else:
             assert moved < HELD_FOCAL_CONTRADICTED
+        if factor == 0.35:
+            freed_from_short = freed
+    # What the stage does next with a contradicted lens (run_colmap, "distortion held"): map
+    # once more from the freed focal length, free, with the distortion held at none. The
+    # orbit's lens comes back, and the model is sound.
+    _set_camera(db, freed_from_short)
+    options = pycolmap.GlobalPipelineOptions()
+    options.num_threads = options.mapper.num_threads = 1
+    options.random_seed = options.mapper.random_seed = 0
+    options.mapper.ba_num_iterations = PRESETS["keyframes"].global_ba_rounds
+    options.mapper.bundle_adjustment.refine_extra_params = False
+    (tmp_path / "sparse-freed").mkdir()
+    models = pycolmap.global_mapping(db, images, tmp_path / "sparse-freed", options=options)
+    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    summary = summarise(rec)
+    print(f"from the freed {freed_from_short / true_focal:.2f}×, distortion held: "
+          f"{summary['focal_px'] / true_focal:.3f}×, {suspect_reasons(summary)}")
+    assert summary["camera_params"][3] == 0.0  # held
+    assert summary["focal_px"] == pytest.approx(true_focal, rel=0.1)  # 1.048× here, from 0.35× held
+    assert suspect_reasons(summary) == []
