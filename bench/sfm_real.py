@@ -33,7 +33,8 @@ model registering most images is kept. Each method runs in its own child process
 CPU-s are this process's plus its children's (getrusage), measured on a loaded 2-core
 machine (wall times are not comparable).
 
-Our default maps frames scaled to its first rung's height (360 rows), pycolmap's
+Our default maps frames scaled to its first rung's height (360 rows; a sequence shorter
+than 75 images up to 624, ``Preset.for_clip``), pycolmap's
 defaults the images as they are: on images taller than that, pycolmap's defaults also run
 on copies scaled to it (``pycolmap_defaults_same_pixels``, area-averaged PNG), so the
 ratios separate what the method does from what the resolution does.
@@ -76,6 +77,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -477,13 +479,14 @@ def measure(entry: dict, truth: dict) -> dict:
     if "rotation only" in (entry.get("mapper") or ""):
         # every centre held at the origin: positions, steps and directions are not measured
         out.update({k: None for k in out if k.startswith(("ate", "sim3", "rpe_trans", "rpe_dir"))})
+        out["rpe_by_step"] = {k: [v[0], None, None] for k, v in out["rpe_by_step"].items()}
     return out
 
 
 def focal_check(entry: dict, seq: dict) -> dict:
     """The one truth the TUM frames have: the calibrated focal length. Each method's focal
     length (and mean reprojection error) in pixels of the original image size (ours maps
-    frames scaled to 360 rows), and its error against the calibration."""
+    frames scaled to its first rung's height), and its error against the calibration."""
     true = (seq["K"][0][0] + seq["K"][1][1]) / 2
     scale = seq["height"] / entry["image_height"]
     focals = np.atleast_1d(np.asarray(entry["focal_px"], float)) * scale
@@ -537,27 +540,35 @@ def ratios(mine: dict, ref: dict, key: str = "accuracy") -> dict:
 
 
 PAIRED_KEYS = ("rot_err_deg_per_step", "rpe_trans_rel_mean", "rpe_dir_deg_mean")
+PAIRED_BLOCK = 4
+"""Steps per block in the paired bootstrap: neighbouring steps share a frame (and a
+localised frame's error), so they are drawn together."""
 
 
 def paired_steps(mine: dict, ref: dict, rounds: int = 4000, seed: int = 0) -> dict:
     """Our default against pycolmap's defaults step by step, over the steps both measured
-    (``rpe_by_step``): per measure (rotation, relative translation, direction) the ratio of
-    the means, its 95 % interval by a paired bootstrap over the steps, and how many steps
-    ours has the smaller error. An interval that holds 1 means the two cannot be told apart
-    on these steps."""
+    (``rpe_by_step`` of each one's ``accuracy_common``: both aligned on the frames both
+    register): per measure (rotation, relative translation, direction) the ratio of the
+    means and its 95 % interval by a paired moving-block bootstrap over the steps
+    (``PAIRED_BLOCK``), the ratio of the medians, and how many steps ours has the smaller
+    error. An interval that holds 1: the two cannot be told apart on these steps. Not
+    resampled: each method's one Sim(3) scale, which every translation step shares."""
     a, b = mine.get("rpe_by_step") or {}, ref.get("rpe_by_step") or {}
     steps = sorted(set(a) & set(b), key=int)
-    out = {"steps": len(steps)}
+    out = {"steps": len(steps), "block": PAIRED_BLOCK}
     rng = np.random.default_rng(seed)
     for i, key in enumerate(PAIRED_KEYS):
         pairs = np.array([(a[k][i], b[k][i]) for k in steps if a[k][i] is not None and b[k][i] is not None])
-        if len(pairs) < 3 or not pairs[:, 1].mean() > 0:
+        if len(pairs) < 2 * PAIRED_BLOCK or not pairs[:, 1].mean() > 0:
             continue
-        draws = rng.integers(0, len(pairs), (rounds, len(pairs)))
+        n = len(pairs)
+        starts = rng.integers(0, n - PAIRED_BLOCK + 1, (rounds, math.ceil(n / PAIRED_BLOCK)))
+        draws = (starts[:, :, None] + np.arange(PAIRED_BLOCK)).reshape(rounds, -1)[:, :n]
         ratio = pairs[draws, 0].mean(axis=1) / np.maximum(pairs[draws, 1].mean(axis=1), 1e-12)
         low, high = np.percentile(ratio, [2.5, 97.5])
-        out[key] = {"steps": len(pairs), "ratio_of_means": round(float(pairs[:, 0].mean() / pairs[:, 1].mean()), 3),
+        out[key] = {"steps": n, "ratio_of_means": round(float(pairs[:, 0].mean() / pairs[:, 1].mean()), 3),
                     "ratio_ci95": [round(float(low), 3), round(float(high), 3)],
+                    "ratio_of_medians": round(float(np.median(pairs[:, 0]) / max(np.median(pairs[:, 1]), 1e-12)), 3),
                     "steps_ours_smaller": int(np.sum(pairs[:, 0] < pairs[:, 1]))}
     return out
 
@@ -636,11 +647,12 @@ def main() -> int:
                 for m in (ours, ref):
                     m["accuracy_common"] = measure_on(m, seq["truth"], common)
                 entry["ratio_default_over_pycolmap_common"] = ratios(ours, ref, "accuracy_common")
-                entry["paired_steps"] = paired_steps(ours["accuracy"], ref["accuracy"])
-                # how far the two methods' steps differ from each other, beside how far each is
-                # from the truth: where the first is much the smaller, the truth's own error
-                # is most of what both are measured to have
-                between = measure(ours, truth_from_poses(ref["_poses"], ref["_records"]))
+                entry["paired_steps"] = paired_steps(ours["accuracy_common"], ref["accuracy_common"])
+                # how far the two methods' steps differ from each other (on the frames both
+                # register), beside how far each is from the truth. Much the smaller: the two
+                # share most of their error against the truth, which is the truth's own or
+                # one both methods make (same images, SIFT, COLMAP's adjustment)
+                between = measure_on(ours, truth_from_poses(ref["_poses"], ref["_records"]), common)
                 entry["agreement_default_vs_pycolmap"] = {
                     k: between[k] for k in ("ate_pct", "rot_err_deg", "rot_err_deg_per_step", "rot_err_deg_per_step_median",
                                             "rpe_trans_rel_median", "rpe_dir_deg_median")}
@@ -666,7 +678,8 @@ def main() -> int:
             # the COLMAP children load stages/sfm.py when they start: an edit during the run
             # would mix versions, so each entry says which file its run ended with
             entry["run"] = {**run, "stages_sfm_sha256_after": hashlib.sha256(
-                (ROOT / "stages" / "sfm.py").read_bytes()).hexdigest()}
+                (ROOT / "stages" / "sfm.py").read_bytes()).hexdigest(),
+                "bench_sfm_real_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest()}
             report["sequences"][seq["name"]] = entry
             print(json.dumps({seq["name"]: entry}, indent=1, default=str), flush=True)
     report["wall_s"] = round(time.perf_counter() - run_started, 1)

@@ -63,9 +63,11 @@ The 1080p cost target (forward flights of 5 s) is measured at this length, uncha
 MAX_SHORT_CLIP_SCALE = 3.0
 """At most this many times the features (and √ of it the height) for a short clip."""
 FEW_FEATURES_SHARE = 0.75
-"""Fewer SIFT features per frame than this share of the cap, on average: too little
-texture at the first octave (``Preset.upsample_few_features``). The Middlebury temple's
-plaster gave 0.67 of its cap; textured frames reach the cap."""
+"""Fewer SIFT keypoints per frame than this share of the cap (the median frame): too
+little texture at the first octave (``Preset.upsample_few_features``). The Middlebury
+temple's plaster gave 0.67 of its cap; textured frames reach it. COLMAP counts a keypoint
+per orientation (up to 2 per detection) and keeps whole DoG levels up to the one that
+crosses the cap, so a frame at the cap may hold somewhat fewer detections."""
 
 
 @dataclass(frozen=True)
@@ -121,19 +123,28 @@ class Preset:
     (little texture: plaster, water, snow) are extracted once more from the doubled image
     (``first_octave`` -1, COLMAP's default), which finds the finer-scale features."""
     short_clip_budget: bool = False
-    """A clip shorter than ``SHORT_CLIP_FRAMES`` gets larger frames and more features in
-    proportion (``for_clip``), so that it costs about what a 5-s clip costs."""
+    """A clip shorter than ``SHORT_CLIP_FRAMES`` may map larger frames, with the features
+    in proportion to their pixels (``for_clip``)."""
 
-    def for_clip(self, frames: int) -> "Preset":
-        """This preset for a clip of ``frames`` 15-fps frames (``short_clip_budget``): fewer
-        frames than ``SHORT_CLIP_FRAMES`` share the same budget, each with ``scale`` = that
-        count / ``frames`` (at most ``MAX_SHORT_CLIP_SCALE``) times the features and
-        √scale times the height (so frames × pixels and frames × features stay)."""
+    def for_clip(self, frames: int, frame_height: int | None = None) -> "Preset":
+        """This preset for a clip of ``frames`` frames (``short_clip_budget``). Fewer than
+        ``SHORT_CLIP_FRAMES`` share that many frames' pixels: with scale = that count /
+        ``frames`` (at most ``MAX_SHORT_CLIP_SCALE``), frames up to √scale times
+        ``max_height``. The feature cap follows the pixels there are: ``frame_height``, the
+        height the frames were decoded to (never enlarged: a 360-row source stays 360), gives
+        (frame_height / max_height)² times ``max_num_features``, the same features per
+        pixel. Not more features on the same pixels: on the rendered FPV roll (2-s clips at
+        360 rows) a cap of 640 or more, where 384 and 480 keep the coarser scales, gave
+        wrong models that passed every check (1.04° per step off, not 0.03°). Frames ×
+        pixels and frames × features stay those of a 5-s clip; matching grows with the
+        features per frame (the 25-image Strecha set: 2.4× the CPU-s)."""
         if not self.short_clip_budget or not 0 < frames < SHORT_CLIP_FRAMES:
             return self
         scale = min(MAX_SHORT_CLIP_SCALE, SHORT_CLIP_FRAMES / frames)
-        return replace(self, max_height=2 * round(self.max_height * math.sqrt(scale) / 2),
-                       max_num_features=round(self.max_num_features * scale))
+        height = 2 * round(self.max_height * math.sqrt(scale) / 2)
+        used = height if frame_height is None else min(height, frame_height)
+        features = round(self.max_num_features * max(1.0, used / self.max_height) ** 2)
+        return replace(self, max_height=height, max_num_features=features)
 
     def step_for(self, frames: int) -> int:
         return max(1, min(self.frame_step, frames // self.min_frames))
@@ -396,11 +407,23 @@ class ClipFrames:
         self.overlaps: list[dict] = []
         self.decode_s = self.decode_cpu_s = 0.0
         self._dirs: dict[int, Path] = {}
+        self._heights: dict[int, int] = {}
 
     def images(self, max_height: int) -> Path:
         if max_height not in self._dirs:
             self._decode(max_height)
         return self._dirs[max_height]
+
+    def frame_height(self, max_height: int) -> int:
+        """The height of the frames decoded for ``max_height`` (a smaller source stays its
+        size: frames are never enlarged)."""
+        import cv2
+
+        if max_height not in self._heights:
+            first = min(self.images(max_height).glob("*.jpg"), default=None)
+            image = cv2.imread(str(first)) if first else None
+            self._heights[max_height] = image.shape[0] if image is not None else max_height
+        return self._heights[max_height]
 
     def _decode(self, max_height: int) -> None:
         import cv2
@@ -473,7 +496,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     pycolmap.extract_features(db, image_dir, image_names=image_names or [],
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
-    features, upsampled = mean_keypoints(db), None
+    features, upsampled = median_keypoints(db), None
     if (preset.upsample_few_features and extraction.sift.first_octave >= 0
             and features < FEW_FEATURES_SHARE * preset.max_num_features):
         # on the temple's plaster (0.67 of the cap) the doubled image took the per-step
@@ -483,7 +506,7 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         pycolmap.extract_features(db, image_dir, image_names=image_names or [],
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
-        upsampled = {"features_before": round(features, 1), "features_after": round(mean_keypoints(db), 1)}
+        upsampled = {"features_before": round(features, 1), "features_after": round(median_keypoints(db), 1)}
     timings["extract_cpu_s"] = time.process_time() - started
 
     matching = pycolmap.FeatureMatchingOptions()
@@ -620,7 +643,14 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                             "start_focal_px": round(check["held_focal_freed_px"], 2),
                             "registered": again["registered"], "focal_px": round(again["focal_px"], 2),
                             "suspect_reasons": suspect_reasons(again)}
-                        if (not suspect_reasons(again)
+                        # the mapping must go on the way the freed adjustment pointed, at
+                        # least as far in log terms as that did half-way (temple: held 424,
+                        # freed 1166, mapped 1424 px; rendered orbit: 0.35×, 0.70×, 1.05×)
+                        pointed = math.log(check["held_focal_freed_px"] / check["focal_px"])
+                        went = math.log(again["focal_px"] / check["focal_px"])
+                        confirms = pointed * went > 0 and abs(went) >= 0.5 * abs(pointed)
+                        result["fixed_intrinsics"]["distortion_held"]["confirms_freed_focal"] = confirms
+                        if (confirms and not suspect_reasons(again)
                                 and again["registered"] >= CROSS_CHECK_MIN_REGISTERED * result["registered"]):
                             best, result["mapper"] = other, "global (distortion held)"
                             result.update(again)
@@ -676,8 +706,8 @@ LOCALISE_NEIGHBOURS = 2
 LOCALISE_RATIO = 0.8
 """Lowe's ratio test on SIFT descriptors (COLMAP's own matcher: 0.8)."""
 LOCALISE_MAX_ERROR_PX = 4.0
-"""RANSAC inlier threshold for the absolute pose (frames are ≤ 360p here; COLMAP's mapper
-uses 12 px at any size)."""
+"""RANSAC inlier threshold for the absolute pose (frames are ≤ 360 rows here, ≤ 624 for a
+short clip, ``Preset.for_clip``; COLMAP's mapper uses 12 px at any size)."""
 LOCALISE_MIN_INLIERS = 30
 LOCALISE_MIN_INLIER_RATIO = 0.25
 """A frame is localised only with at least this many PnP inliers and this share of its
@@ -866,8 +896,9 @@ def focal_from_fundamentals(fundamentals, width: int, height: int) -> dict:
             "contrast": round(float(contrast), 2)}
 
 
-def mean_keypoints(db: Path) -> float:
-    """SIFT keypoints per image in the database, on average."""
+def median_keypoints(db: Path) -> float:
+    """SIFT keypoints per image in the database, the median image's (a few black or faded
+    frames do not move it)."""
     import pycolmap
 
     database = pycolmap.Database.open(db)
@@ -875,7 +906,7 @@ def mean_keypoints(db: Path) -> float:
         counts = [database.num_keypoints_for_image(image.image_id) for image in database.read_all_images()]
     finally:
         database.close()
-    return float(np.mean(counts)) if counts else 0.0
+    return float(np.median(counts)) if counts else 0.0
 
 
 def _intrinsics_suspect(reasons: list[str]) -> bool:
@@ -1186,8 +1217,8 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     if refined["kept"]:
         result.update(check)
         mapper += " (path prior)" if refined["held"] else " (refined)"
-        if refined["held"]:
-            result["observability"] = verdict
+        if refined["held"] or "path_prior_refused" in refined:
+            result["observability"] = verdict  # the mapper's: the adjustment is no new measurement
     result.update(mapper=mapper, refinement=refined)
     return model if refined["kept"] else rec
 
@@ -1541,6 +1572,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
         attempts.append(attempt)
         try:
             image_dir = frames.images(preset.max_height)
+            # the features follow the pixels the frames have (a short clip's, Preset.for_clip)
+            preset = PRESETS[rung].for_clip(len(frames.ticks), frames.frame_height(preset.max_height))
         except CorruptVideo as exc:
             return {"corrupt": str(exc), "attempts": attempts, "chosen": None}
         selected = frames.select(preset)
@@ -1580,7 +1613,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
             attempt["rotation_only"] = result["rotation_only"]
         if result.get("refinement"):  # the final robust adjustment (and the pan's line)
             attempt["refinement"] = result["refinement"]
-        attempt["sift"] = result.get("sift")  # a short clip's size and features (Preset.for_clip)
+        # a short clip's size and features (Preset.for_clip), and the height the frames have
+        attempt["sift"] = {**(result.get("sift") or {}), "frame_height": frames.frame_height(preset.max_height)}
         if result.get("upsampled"):  # too few features: the doubled image's
             attempt["upsampled"] = result["upsampled"]
         if not result["models"] or registered / len(selected) < params.min_registered:

@@ -121,27 +121,31 @@ def test_ladder_and_preset_are_in_the_item_key_threads_are_not(tmp_path):
         build_params(SfmParams, {"ladder": ["fast", "slow"]}, "sfm")
 
 
-def test_a_short_clip_shares_a_5_s_clips_budget_in_larger_frames_and_more_features():
-    """``Preset.for_clip``: a clip of n < 75 frames gets 75/n (at most 3) times the
-    features and the square root of that times the height, so frames × features and
-    frames × pixels stay those of a 5-s clip; 5 s and longer (the 1080p cost target's
-    clips) and the rungs kept as they are (``fast``, ``paper``) do not change."""
+def test_a_short_clip_shares_a_5_s_clips_pixels_and_its_features_follow_them():
+    """``Preset.for_clip``: a clip of n < 75 frames may map frames √(75/n) (at most √3)
+    times as tall, so frames × pixels stay those of a 5-s clip, and its feature cap
+    follows the pixels the frames have: a source no taller than 360 rows keeps 384 (more
+    features on the same pixels gave wrong FPV-roll models). 5 s and longer (the 1080p
+    cost target's clips) and the rungs kept as they are (``fast``, ``paper``) do not change."""
     from stages.sfm import MAX_SHORT_CLIP_SCALE, SHORT_CLIP_FRAMES
 
     keyframes = PRESETS["keyframes"]
     for n in (SHORT_CLIP_FRAMES, 150):
-        assert keyframes.for_clip(n) == keyframes
+        assert keyframes.for_clip(n) == keyframes and keyframes.for_clip(n, 1080) == keyframes
     for name in ("fast", "paper"):
-        assert PRESETS[name].for_clip(20) == PRESETS[name]
+        assert PRESETS[name].for_clip(20, 1080) == PRESETS[name]
     for n in (60, 45, 30, 25):
-        short = keyframes.for_clip(n)
-        assert short.max_num_features * n == pytest.approx(keyframes.max_num_features * SHORT_CLIP_FRAMES, rel=0.01)
-        assert n * short.max_height ** 2 == pytest.approx(SHORT_CLIP_FRAMES * keyframes.max_height ** 2, rel=0.01)
-        assert short.max_height % 2 == 0
-    assert keyframes.for_clip(10) == keyframes.for_clip(SHORT_CLIP_FRAMES // MAX_SHORT_CLIP_SCALE)  # capped
-    assert keyframes.for_clip(25).max_num_features == 3 * keyframes.max_num_features
-    # dense keeps its own 2.7× on top
-    assert PRESETS["dense"].for_clip(25).max_num_features == 3 * PRESETS["dense"].max_num_features
+        tall = keyframes.for_clip(n, 1080)  # a 1080p source: frames as tall as the budget allows
+        assert n * tall.max_height ** 2 == pytest.approx(SHORT_CLIP_FRAMES * keyframes.max_height ** 2, rel=0.01)
+        assert tall.max_height % 2 == 0
+        assert n * tall.max_num_features == pytest.approx(SHORT_CLIP_FRAMES * keyframes.max_num_features, rel=0.01)
+        low = keyframes.for_clip(n, 360)  # a 360-row source: same pixels, same features
+        assert low.max_height == tall.max_height and low.max_num_features == keyframes.max_num_features
+    between = keyframes.for_clip(25, 480)  # features per pixel as at 360 rows
+    assert between.max_num_features == round(keyframes.max_num_features * (480 / 360) ** 2)
+    assert keyframes.for_clip(10, 1080) == keyframes.for_clip(25, 1080)  # at most 3× the pixels
+    assert PRESETS["dense"].for_clip(25, 1080).max_num_features == pytest.approx(
+        MAX_SHORT_CLIP_SCALE * PRESETS["dense"].max_num_features, rel=0.01)
 
 
 def test_frames_with_few_features_are_extracted_again_from_the_doubled_image(tmp_path):
