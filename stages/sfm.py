@@ -1168,6 +1168,13 @@ REFINE_MAX_REPROJ_RATIO = 1.25
 """The refined model is kept only if its mean reprojection error stays within this
 multiple of the mapper's: a path the matches do see (not a straight line) costs pixels to
 hold, and a robust loss should not trade the bulk of the matches for a few."""
+PATH_PRIOR_MAX_STEP_TURN_DEG = 0.5
+"""A model held to a line is kept only if its rotation from one frame to the next (time
+order, the median step) moved by at most this from the mapper's: holding a drift's path
+corrects what its noise bent (the 4-s 60°/s pan: tenths of a degree a step), it does not
+turn the cameras. On the Middlebury temple's ring around an object, a path no line fits,
+the held model passed the reprojection bound (1.21×) with every camera turned (63° off
+the truth after alignment)."""
 
 
 def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str] | None,
@@ -1198,9 +1205,13 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
         except Exception as exc:  # noqa: BLE001 - a failed refinement must not lose the mapper's model
             refined["why"] = f"{type(exc).__name__}: {exc}"[:300]
         model = refined.pop("model")
+        turned_ok = True
+        if check and refined.get("held"):
+            refined["step_turn_deg"] = round(step_turn(rec, model, clip_names), 4)
+            turned_ok = refined["step_turn_deg"] <= PATH_PRIOR_MAX_STEP_TURN_DEG
         refined.update(path_prior=hold_path, focal_before_px=round(result["focal_px"], 2),
                        reproj_before_px=round(result["reproj_error"], 4),
-                       kept=bool(check and not suspect_reasons(check)
+                       kept=bool(check and turned_ok and not suspect_reasons(check)
                                  and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
         if check:
             refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
@@ -1221,6 +1232,23 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
             result["observability"] = verdict  # the mapper's: the adjustment is no new measurement
     result.update(mapper=mapper, refinement=refined)
     return model if refined["kept"] else rec
+
+
+def step_turn(before, after, clip_names: list[str] | None = None) -> float:
+    """How far the rotation from each frame to the next (in ``clip_names`` order, else by
+    name) moved between two models of the same frames: the median step's angle, degrees."""
+    def rotations(rec):
+        return {image.name: image.cam_from_world().rotation.matrix() for image in rec.images.values()
+                if image.has_pose}
+
+    a, b = rotations(before), rotations(after)
+    order = {name: k for k, name in enumerate(clip_names or sorted(a))}
+    names = sorted((n for n in a if n in b), key=lambda n: order.get(n, len(order)))
+    angles = []
+    for first, second in zip(names, names[1:]):
+        change = (a[first] @ a[second].T).T @ (b[first] @ b[second].T)
+        angles.append(math.degrees(math.acos(np.clip((np.trace(change) - 1) / 2, -1.0, 1.0))))
+    return float(np.median(angles)) if angles else 0.0
 
 
 def path_line_priors(images: list, clip_names: list[str] | None = None) -> tuple[list | None, dict]:
@@ -1436,7 +1464,7 @@ class Sfm(Stage):
                                                          observability.MIN_DEROTATED_PARALLAX_DEG],
                                        # the final robust adjustment, and a pan's path held to a line
                                        "refine": [REFINE_LOSS_SCALE_PX, PATH_PRIOR_STD, REFINE_MAX_REPROJ_RATIO,
-                                                  REFINE_FILTER_MAX_ERROR_PX],
+                                                  REFINE_FILTER_MAX_ERROR_PX, PATH_PRIOR_MAX_STEP_TURN_DEG],
                                        # short clips' larger frames, the doubled octave of few features
                                        "frames": [SHORT_CLIP_FRAMES, MAX_SHORT_CLIP_SCALE, FEW_FEATURES_SHARE]})[:12]
     Params = SfmParams

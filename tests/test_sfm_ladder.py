@@ -336,7 +336,7 @@ def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_pa
             assert moved > HELD_FOCAL_CONTRADICTED  # both wrong lenses are caught
         else:
             assert moved < HELD_FOCAL_CONTRADICTED
-        if factor == 0.35:
+        if factor < 1:
             freed_from_short = freed
     # What the stage does next with a contradicted lens (run_colmap, "distortion held"): map
     # once more from the freed focal length, free, with the distortion held at none. The
@@ -356,3 +356,38 @@ def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_pa
     assert summary["camera_params"][3] == 0.0  # held
     assert summary["focal_px"] == pytest.approx(true_focal, rel=0.1)  # 1.048× here, from 0.35× held
     assert suspect_reasons(summary) == []
+
+
+def test_the_stage_maps_a_contradicted_lens_again_from_the_freed_focal_length(tmp_path, monkeypatch):
+    """``run_colmap``'s branch for a lens held at a contradicted focal length, end to end in
+    this process with real pycolmap. The orbit's free models are made suspect for their
+    distortion (the k1 bound at 0, so any k1 is too much: on the Middlebury temple's 24°
+    lens k1 came out −0.41), and the prior is 0.35× the true focal length, so the
+    fixed-intrinsics fallback holds a wrong lens; freed, it points back towards the truth,
+    so the stage maps once more from there with the distortion held: that model comes back
+    to the lens, confirms the freed direction, is sound, and its final adjustment keeps the
+    distortion held."""
+    from dataclasses import replace
+
+    from sim.stress import render_stress_clip
+    from stages import sfm
+
+    clip = render_stress_clip("orbit", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
+    images = tmp_path / "images"
+    images.mkdir()
+    for k, frame in enumerate(grey_ticks(clip.video, clip.seconds)):
+        if k % 2 == 0:
+            cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
+    true_focal = clip.intrinsics.focal_px
+    monkeypatch.setattr(sfm, "MAX_ABS_K1", 0.0)
+    preset = replace(PRESETS["keyframes"], frames="all", calibrate_focal=False, path_prior=False,
+                     focal_prior=0.35 * true_focal / 480)
+    result = sfm.run_colmap(images, tmp_path / "work", preset, threads=1)
+    fixed = result["fixed_intrinsics"]
+    print(result["mapper"], round(result["focal_px"] / true_focal, 3), json.dumps(fixed))
+    assert any("contradicted" in r for r in fixed["suspect_reasons"])  # the held lens
+    held = fixed["distortion_held"]
+    assert held["confirms_freed_focal"] and held["suspect_reasons"] == []
+    assert result["mapper"].startswith("global (distortion held)") and result["suspect_reasons"] == []
+    assert result["camera_params"][3] == 0.0  # held, through the final adjustment too
+    assert result["focal_px"] == pytest.approx(true_focal, rel=0.1)

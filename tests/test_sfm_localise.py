@@ -327,3 +327,39 @@ def test_a_refinement_that_fails_leaves_the_mappers_model_standing(monkeypatch):
     assert kept is rec and result["mapper"] == "global" and result["focal_px"] == 400.0
     assert result["refinement"]["kept"] is False and result["refinement"]["path_prior"] is True
     assert "RuntimeError: Unable to perform dense Cholesky" in result["refinement"]["why"]
+
+
+def test_a_path_line_the_adjustment_refuses_falls_back_to_the_plain_one(monkeypatch):
+    """``keep_refined`` on a model whose translation is not observable: when the held
+    adjustment (centres drawn to a line) is refused, here for a reprojection error 2× the
+    mapper's (past ``REFINE_MAX_REPROJ_RATIO``; the temple's ring around an object is no
+    line), the plain robust adjustment is tried and kept, the line's attempt stays in the
+    record, and the row keeps the mapper's observability verdict."""
+    import pycolmap
+
+    from stages import sfm
+
+    held_model, plain_model = pycolmap.Reconstruction(), pycolmap.Reconstruction()
+
+    def refine(rec, clip_names=None, hold_path=False, **kwargs):
+        if hold_path:
+            return {"model": held_model, "held": True, "line_length": 7.0, "path_off_line": 0.67}
+        return {"model": plain_model, "held": False}
+
+    def summary(model, db=None, window=0):
+        sound = {"camera_model": "SIMPLE_RADIAL", "camera_params": [400.0, 320.0, 180.0, 0.0],
+                 "focal_px": 400.0, "width": 640, "height": 360, "track_length": 5.0,
+                 "observations_per_frame": 100.0, "observability": {"translation_observable": True}}
+        return {**sound, "reproj_error": 0.8 if model is held_model else 0.38}
+
+    monkeypatch.setattr(sfm, "refine_model", refine)
+    monkeypatch.setattr(sfm, "summarise", summary)
+    result = {"mapper": "global", "focal_px": 400.0, "reproj_error": 0.4, "registered": 6,
+              "observability": {"translation_observable": False}}
+    kept = sfm.keep_refined(pycolmap.Reconstruction(), result, db=None, window=0, clip_names=None,
+                            path_prior=True)
+    assert kept is plain_model and result["mapper"] == "global (refined)"
+    refused = result["refinement"]["path_prior_refused"]
+    assert refused["held"] and refused["kept"] is False and refused["reproj_px"] == 0.8
+    assert result["refinement"]["kept"] and not result["refinement"]["held"]
+    assert result["observability"] == {"translation_observable": False}  # the mapper's verdict
