@@ -291,6 +291,20 @@ def test_a_pan_mapped_through_a_lens_too_long_passes_its_neighbours_but_not_its_
         assert flagged, suspect_reasons(after)
 
 
+def orbit_frames(tmp_path):
+    """A rendered 3-s orbit (parallax: the focal length is observable) and every second
+    15-fps frame of it as grey JPEGs in ``tmp_path/images``."""
+    from sim.stress import render_stress_clip
+
+    clip = render_stress_clip("orbit", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
+    images = tmp_path / "images"
+    images.mkdir()
+    for k, frame in enumerate(grey_ticks(clip.video, clip.seconds)):
+        if k % 2 == 0:
+            cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
+    return clip, images
+
+
 def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_path):
     """The fixed-intrinsics fallback holds the lens at an estimate or the prior (0.7× the
     width, a drone's). On a 24° lens (the Middlebury temple, bench/sfm_real.py) that prior
@@ -300,15 +314,9 @@ def test_a_lens_held_at_the_wrong_focal_length_is_contradicted_once_freed(tmp_pa
     is not. Real pycolmap on a rendered orbit (parallax: the focal length is observable)."""
     import pycolmap
 
-    from sim.stress import render_stress_clip
     from stages.sfm import FOCAL_RANGE, HELD_FOCAL_CONTRADICTED, _set_camera, freed_focal, summarise, suspect_reasons
 
-    clip = render_stress_clip("orbit", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
-    images = tmp_path / "images"
-    images.mkdir()
-    for k, frame in enumerate(grey_ticks(clip.video, clip.seconds)):
-        if k % 2 == 0:
-            cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
+    clip, images = orbit_frames(tmp_path)
     db, _, _ = sequential_database(images, tmp_path / "database.db", 10)
     true_focal = clip.intrinsics.focal_px
     for factor in (0.35, 1.0, 2.5):
@@ -369,15 +377,9 @@ def test_the_stage_maps_a_contradicted_lens_again_from_the_freed_focal_length(tm
     distortion held."""
     from dataclasses import replace
 
-    from sim.stress import render_stress_clip
     from stages import sfm
 
-    clip = render_stress_clip("orbit", tmp_path / "clips", seconds=3.0, fps=15, size=(270, 480))
-    images = tmp_path / "images"
-    images.mkdir()
-    for k, frame in enumerate(grey_ticks(clip.video, clip.seconds)):
-        if k % 2 == 0:
-            cv2.imwrite(str(images / f"{k:05d}.jpg"), frame)
+    clip, images = orbit_frames(tmp_path)
     true_focal = clip.intrinsics.focal_px
     monkeypatch.setattr(sfm, "MAX_ABS_K1", 0.0)
     preset = replace(PRESETS["keyframes"], frames="all", calibrate_focal=False, path_prior=False,

@@ -363,3 +363,32 @@ def test_a_path_line_the_adjustment_refuses_falls_back_to_the_plain_one(monkeypa
     assert refused["held"] and refused["kept"] is False and refused["reproj_px"] == 0.8
     assert result["refinement"]["kept"] and not result["refinement"]["held"]
     assert result["observability"] == {"translation_observable": False}  # the mapper's verdict
+
+
+def test_step_turn_is_how_far_each_frame_to_frame_rotation_moved():
+    """``step_turn`` (the held-line guard's measure): two models of 5 frames in time order,
+    the second with frame 2 turned 2° about its optical axis: the two steps into and out of
+    it moved 2°, the other two not at all, so the median step moved 1°; a model against
+    itself, 0°; and a common turn of every camera (a new world frame) moves no step."""
+    import pycolmap
+
+    from stages.sfm import step_turn
+
+    def model(turn_deg: float, common_deg: float = 0.0):
+        rec = pycolmap.Reconstruction()
+        camera = pycolmap.Camera(model="PINHOLE", width=640, height=360, params=[400.0, 400.0, 320.0, 180.0])
+        camera.camera_id = 1
+        rec.add_camera_with_trivial_rig(camera)
+        for k in range(5):
+            yaw = np.radians(3.0 * k + common_deg)  # a pan, 3° a frame
+            roll = np.radians(turn_deg if k == 2 else 0.0)
+            R = (np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
+                 @ np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]))
+            image = pycolmap.Image(name=f"{k:05d}.jpg", camera_id=1, image_id=k + 1)
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), np.zeros(3)))
+        return rec
+
+    names = [f"{k:05d}.jpg" for k in range(5)]
+    assert step_turn(model(0.0), model(0.0), names) == pytest.approx(0.0, abs=1e-6)
+    assert step_turn(model(0.0), model(2.0), names) == pytest.approx(1.0, abs=1e-3)
+    assert step_turn(model(0.0), model(0.0, common_deg=20.0), names) == pytest.approx(0.0, abs=1e-6)
