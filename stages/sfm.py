@@ -65,7 +65,9 @@ MAX_SHORT_CLIP_SCALE = 3.0
 FEW_FEATURES_SHARE = 0.75
 """Fewer SIFT keypoints per frame than this share of the cap (the median frame): too
 little texture at the first octave (``Preset.upsample_few_features``). The Middlebury
-temple's plaster gave 0.67 of its cap; textured frames reach it. COLMAP counts a keypoint
+temple's plaster gave 0.69 of its cap (422 of 611); the stress clips reach it. Only the
+``keyframes`` rung: ``dense``'s cap (1024 at 360 rows) is more than ordinary footage gives,
+and on the real clip its doubled images cost 355 CPU-s instead of 100 for the same result. COLMAP counts a keypoint
 per orientation (up to 2 per detection) and keeps whole DoG levels up to the one that
 crosses the cap, so a frame at the cap may hold somewhat fewer detections."""
 
@@ -170,7 +172,7 @@ PRESETS = {
     # clips the cheap rungs lose (large steps, little texture); same 360p frames.
     "dense": Preset("dense", 360, 1024, False, False, 0, 1, "global", 20, focal_prior=0.7,
                     frames="all", calibrate_focal=True, fixed_intrinsics_fallback=True, refine=True,
-                    path_prior=True, short_clip_budget=True, upsample_few_features=True),
+                    path_prior=True, short_clip_budget=True),
 }
 RungName = Literal["keyframes", "fast", "dense", "paper"]
 """A configuration the ladder can try (a key of ``PRESETS``)."""
@@ -499,8 +501,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
     features, upsampled = median_keypoints(db), None
     if (preset.upsample_few_features and extraction.sift.first_octave >= 0
             and features < FEW_FEATURES_SHARE * preset.max_num_features):
-        # on the temple's plaster (0.67 of the cap) the doubled image took the per-step
-        # rotation error from 0.37° to 0.24° (bench/sfm_real.py)
+        # on the temple's plaster (0.69 of the cap) the doubled image took the per-step
+        # rotation error from 0.37° to 0.24° (research runs of bench/sfm_real.py's sequence)
         extraction.sift.first_octave = -1  # also for the frames localised later
         db.unlink()
         pycolmap.extract_features(db, image_dir, image_names=image_names or [],
