@@ -61,15 +61,16 @@ SHORT_CLIP_FRAMES = 75
 """15-fps frames of a 5-s clip: what a shorter clip's frames share (``Preset.for_clip``).
 The 1080p cost target (forward flights of 5 s) is measured at this length, unchanged."""
 MAX_SHORT_CLIP_SCALE = 3.0
-"""At most this many times the features (and √ of it the height) for a short clip."""
+"""At most this many times the pixels per frame (√ of it the height) for a short clip."""
 FEW_FEATURES_SHARE = 0.75
 """Fewer SIFT keypoints per frame than this share of the cap (the median frame): too
 little texture at the first octave (``Preset.upsample_few_features``). The Middlebury
-temple's plaster gave 0.69 of its cap (422 of 611); the stress clips reach it. Only the
-``keyframes`` rung: ``dense``'s cap (1024 at 360 rows) is more than ordinary footage gives,
-and on the real clip its doubled images cost 355 CPU-s instead of 100 for the same result. COLMAP counts a keypoint
-per orientation (up to 2 per detection) and keeps whole DoG levels up to the one that
-crosses the cap, so a frame at the cap may hold somewhat fewer detections."""
+temple's plaster gave 0.69 of its cap (422 of 611); the stress clips reach it. COLMAP
+counts a keypoint per orientation (up to 2 per detection) and keeps whole DoG levels up
+to the one that crosses the cap, so a frame at the cap may hold somewhat fewer
+detections. Only the ``keyframes`` rung: ``dense``'s cap (1024 at 360 rows) is more than
+ordinary footage gives, and on the real clip its doubled images cost 355 CPU-s instead of
+100 for the same result."""
 
 
 @dataclass(frozen=True)
@@ -121,8 +122,8 @@ class Preset:
     path the mapper invented does not bend its rotations."""
 
     upsample_few_features: bool = False
-    """Frames that yield fewer than ``FEW_FEATURES_SHARE`` of ``max_num_features`` on average
-    (little texture: plaster, water, snow) are extracted once more from the doubled image
+    """Frames that yield fewer than ``FEW_FEATURES_SHARE`` of ``max_num_features`` (the
+    median frame; little texture: plaster, water, snow) are extracted once more from the doubled image
     (``first_octave`` -1, COLMAP's default), which finds the finer-scale features."""
     short_clip_budget: bool = False
     """A clip shorter than ``SHORT_CLIP_FRAMES`` may map larger frames, with the features
@@ -419,13 +420,8 @@ class ClipFrames:
     def frame_height(self, max_height: int) -> int:
         """The height of the frames decoded for ``max_height`` (a smaller source stays its
         size: frames are never enlarged)."""
-        import cv2
-
-        if max_height not in self._heights:
-            first = min(self.images(max_height).glob("*.jpg"), default=None)
-            image = cv2.imread(str(first)) if first else None
-            self._heights[max_height] = image.shape[0] if image is not None else max_height
-        return self._heights[max_height]
+        self.images(max_height)
+        return self._heights.get(max_height, max_height)  # no frame decoded: as asked
 
     def _decode(self, max_height: int) -> None:
         import cv2
@@ -439,6 +435,7 @@ class ClipFrames:
                                                 skip_unneeded=True):
             name = f"{k:05d}.jpg"
             image = frame_to_array(frame, max_height)
+            self._heights.setdefault(max_height, image.shape[0])
             cv2.imwrite(str(out / name), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
             if selector is not None:
                 grey = (cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.shape[0] <= TRACK_HEIGHT
@@ -549,11 +546,8 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         options.random_seed = options.mapper.random_seed = 0
         options.mapper.ba_num_iterations = preset.global_ba_rounds
         options.mapper.skip_retriangulation = not preset.global_retriangulate
-        if fixed_intrinsics:
-            options.mapper.bundle_adjustment.refine_focal_length = False
-            options.mapper.bundle_adjustment.refine_extra_params = False
-        if hold_distortion:
-            options.mapper.bundle_adjustment.refine_extra_params = False
+        options.mapper.bundle_adjustment.refine_focal_length = not fixed_intrinsics
+        options.mapper.bundle_adjustment.refine_extra_params = not (fixed_intrinsics or hold_distortion)
         return pycolmap.global_mapping(db, image_dir, out, options=options)
 
     out = work / "sparse"
@@ -1183,13 +1177,17 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
                  path_prior: bool, threads: int = 1):
     """``rec`` (sound, summarised in ``result``) refined by ``refine_model``, with its path
     held to a line when ``path_prior`` and its translation is not observable, and the lens
-    held when the fixed-intrinsics fallback mapped it. The refined model is returned, and
-    ``result`` updated to it, only if it is finite, still sound and stays within
+    held when the fixed-intrinsics fallback mapped it (the distortion alone when it was
+    mapped with the distortion held). The refined model is returned, and ``result``
+    updated to it, only if it is finite, still sound and stays within
     ``REFINE_MAX_REPROJ_RATIO`` of the mean reprojection error (an adjustment keeps every
-    frame registered; it only drops observations, ``_filtered``); else
-    ``rec``, and a refinement that raises leaves ``rec`` standing too. A model held to the
-    line keeps the mapper's observability verdict (translation not observable): the line
-    is an assumption, not a measurement. ``result["refinement"]`` says what was tried and found."""
+    frame registered; it only drops observations, ``_filtered``), and, held to the line,
+    if its per-step rotations moved at most ``PATH_PRIOR_MAX_STEP_TURN_DEG`` (``step_turn``);
+    else ``rec``, and a refinement that raises leaves ``rec`` standing too. A refused line
+    is followed by the plain robust adjustment (``refinement.path_prior_refused`` keeps the
+    line's attempt). A model held to the line, or refined after a refused one, keeps the
+    mapper's observability verdict (translation not observable): the adjustment is no new
+    measurement. ``result["refinement"]`` says what was tried and found."""
     hold = path_prior and result["observability"].get("translation_observable") is False
 
     def attempt(hold_path: bool):
