@@ -164,6 +164,7 @@ def run_clip(video: Path, truth: dict | None, preset: str, threads: int) -> list
                              mapped=row.get("mapped"), localised=row.get("localised"),
                              interpolated_share=row.get("interpolated_share"),
                              localise_cpu_s=timings.get("localise_cpu_s"),
+                             joint_cpu_s=timings.get("joint_cpu_s"),
                              focal_px=round(row["focal_px"], 1), suspect=json.loads(row["suspect_reasons"]),
                              delta_v_over_speed=delta_v_distribution(row["trajectory_path"]))
                 if "translation_observable" in row:
@@ -322,7 +323,8 @@ def per_kind(rows: list[dict]) -> dict:
                 # false: some clip's translation was not observable, so its step lengths and
                 # directions are not measurements (a pan's, a rotation-only hover's)
                 "translation_observable": all(r.get("translation_observable") is not False for r in mine),
-                "localise_cpu_s": round(sum(r.get("localise_cpu_s") or 0 for r in mine), 2)}
+                "localise_cpu_s": round(sum(r.get("localise_cpu_s") or 0 for r in mine), 2),
+                "joint_cpu_s": round(sum(r.get("joint_cpu_s") or 0 for r in mine), 2)}
         entry = {"presets": presets}
         same = same_steps_as_paper([r for r in rows if r["kind"] == kind])
         if same:
@@ -515,7 +517,7 @@ def main() -> int:
                 print(json.dumps({k: entry.get(k) for k in (
                     "kind", "preset", "status", "rung", "registered_fraction", "interpolated_share", "ate_pct",
                     "rot_err_deg_per_step", "rpe_trans_rel_median", "rpe_dir_deg_median", "translation_observable",
-                    "cpu_s", "localise_cpu_s")}), flush=True)
+                    "cpu_s", "localise_cpu_s", "joint_cpu_s")}), flush=True)
 
     summary = {"size": args.size, "seconds": args.seconds, "fps": args.fps, "threads": args.threads,
                "command": [Path(sys.executable).name, *sys.argv],

@@ -323,7 +323,8 @@ def run_default(seq: dict, work: Path, timeout_s: float = 1800.0) -> dict:
            "attempts": [{k: v for k, v in a.items() if k in ("rung", "outcome", "detail", "mapped", "map_registered",
                                                               "localised", "registered", "mapper", "matcher",
                                                               "focal_calibration", "fixed_intrinsics", "revisits",
-                                                              "refinement", "sift", "upsampled")}
+                                                              "refinement", "sift", "upsampled",
+                                                              "joint_adjustment")}
                         for a in attempts]}
     for a in out["attempts"]:
         db = work / "scratch" / f"colmap-{a['rung']}" / "database.db"

@@ -687,10 +687,22 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
         # a suspect map is not localised into: the ladder moves on or drops the row, and on
         # the rendered hover localising into paper's suspect map cost 26 CPU-s for nothing
         localise_started = time.process_time()
+        rotation_only = bool((result.get("rotation_only") or {}).get("sound"))
+        correspondences: dict = {}
         result["localised"], result["localisation"] = localise_frames(
-            db, image_dir, work, best, extraction, clip_names,
-            rotation_only=bool((result.get("rotation_only") or {}).get("sound")))
+            db, image_dir, work, best, extraction, clip_names, rotation_only=rotation_only,
+            correspondences=correspondences)
         timings["localise_cpu_s"] = time.process_time() - localise_started
+        # a map held to its line keeps the line: adjusted again without it, the path would
+        # drift back (the priors are not part of the model)
+        if (preset.refine and result["localised"] and not rotation_only
+                and "(path prior)" not in result["mapper"]):
+            joint_started = time.process_time()
+            joint, result["joint_adjustment"] = adjust_with_localised(best, result, correspondences,
+                                                                      clip_names, threads)
+            if joint is not None:
+                joint.write(model_dir)  # the model beside the row: the map and its localised frames
+            timings["joint_cpu_s"] = time.process_time() - joint_started
     timings["wall_s"] = time.perf_counter() - wall
     result["timings"] = timings
     return result
@@ -714,7 +726,7 @@ interpolation (0.2 s: at most what ``fast``'s stride of 4 leaves between its fra
 
 
 def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip_names: list[str],
-                    rotation_only: bool = False) -> tuple[dict, dict]:
+                    rotation_only: bool = False, correspondences: dict | None = None) -> tuple[dict, dict]:
     """Register each frame of ``clip_names`` that the model ``rec`` has no pose for into
     the model, which stays fixed: its SIFT features (``extraction``, as the map's) are
     matched against the keypoints with a 3-D point of the ``LOCALISE_NEIGHBOURS`` nearest
@@ -822,14 +834,14 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
                 continue
             best: dict[int, tuple] = {}  # query keypoint -> (distance, xyz): each keypoint once
             for neighbour in neighbours if len(descriptors) else []:
-                map_desc, xyz, _ = map_frame(neighbour)
+                map_desc, xyz, point_ids = map_frame(neighbour)
                 if len(map_desc) < 2:
                     continue
                 for pair in matcher.knnMatch(descriptors, map_desc, k=2):
                     if len(pair) == 2 and pair[0].distance < LOCALISE_RATIO * pair[1].distance:
                         m = pair[0]
                         if m.queryIdx not in best or m.distance < best[m.queryIdx][0]:
-                            best[m.queryIdx] = (m.distance, xyz[m.trainIdx])
+                            best[m.queryIdx] = (m.distance, xyz[m.trainIdx], point_ids[m.trainIdx])
             if len(best) < LOCALISE_MIN_INLIERS:
                 failures[name] = f"{len(best)} matches"
                 continue
@@ -840,6 +852,11 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
             if inliers < LOCALISE_MIN_INLIERS or inliers < LOCALISE_MIN_INLIER_RATIO * len(query):
                 failures[name] = f"{inliers} inliers of {len(query)} matches"
                 continue
+            if correspondences is not None:  # the inliers, each 3-D point once (adjust_with_localised)
+                mask = np.asarray(found["inlier_mask"], bool)
+                ids = np.array([best[q][2] for q in query])[mask]
+                _, first = np.unique(ids, return_index=True)
+                correspondences[name] = (keypoints[query][mask][first], ids[first])
             pose = found["cam_from_world"]
             x, y, z, w = pose.rotation.quat  # [x, y, z, w]
             poses[name] = {"qvec": [float(w), float(x), float(y), float(z)],
@@ -1234,6 +1251,95 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     return model if refined["kept"] else rec
 
 
+JOINT_MIN_OBSERVATIONS = 30
+"""A localised frame joins the joint adjustment with at least this many PnP inliers on
+points the map still has (``LOCALISE_MIN_INLIERS`` alike)."""
+JOINT_MAX_ITERATIONS = 3
+"""Ceres iterations of the joint adjustment (its default: 100). The map is at its robust
+optimum already and each localised frame at its PnP one, so few are needed: on the
+Middlebury temple 3, 5, 10 and 100 gave 0.2044°, 0.2049°, 0.2047° and 0.2044° a step
+(0.2151° without the adjustment); on the 1080p 20 m/s forward flight 0.0076° with 3 and
+0.0079° with 100 (0.0099° without), at 0.35 CPU-s against 7 (research runs, 2026-12-24)."""
+
+
+def adjust_with_localised(rec, result: dict, correspondences: dict, clip_names: list[str],
+                          threads: int = 1) -> tuple:
+    """The map ``rec`` and the frames localised in it bundle-adjusted together: each
+    localised frame's PnP inliers (``correspondences``: keypoints and the map's 3-D point
+    ids) become observations of those points, and one robust adjustment
+    (``refine_model``'s loss and lens rules, ``JOINT_MAX_ITERATIONS``) moves every pose and
+    point. Why: a localised frame was posed against a map held fixed, so its own matches
+    never corrected the map, and its pose carries the map's error near it; COLMAP's
+    incremental mapper adjusts every image it registers. Kept (``result``'s poses, localised
+    poses and lens replaced) only if finite, within ``REFINE_MAX_REPROJ_RATIO`` of the map's
+    reprojection error, and if the map frames' rotation from one to the next moved by at
+    most ``PATH_PRIOR_MAX_STEP_TURN_DEG`` (it refines, it does not turn). Returns (the
+    joint model or None, a record)."""
+    import pycolmap
+
+    joint = pycolmap.Reconstruction(rec)
+    camera_id = next(iter(joint.cameras))
+    next_id = max(joint.images) + 1
+    added = {}
+    for name in result["localised"]:
+        xy, point_ids = correspondences.get(name, (np.zeros((0, 2)), np.zeros(0, np.int64)))
+        keep = [j for j, pid in enumerate(point_ids) if joint.exists_point3D(int(pid))]
+        if len(keep) < JOINT_MIN_OBSERVATIONS:
+            continue
+        image = pycolmap.Image(name=name, keypoints=np.ascontiguousarray(xy[keep], np.float64),
+                               camera_id=camera_id, image_id=next_id)
+        w, x, y, z = result["localised"][name]["qvec"]
+        joint.add_image_with_trivial_frame(image, pycolmap.Rigid3d(
+            pycolmap.Rotation3d(np.array([x, y, z, w], float)), np.asarray(result["localised"][name]["tvec"], float)))
+        for j, pid in enumerate(point_ids[keep]):
+            joint.add_observation(int(pid), pycolmap.TrackElement(next_id, j))
+        added[name] = next_id
+        next_id += 1
+    record = {"frames_added": len(added),
+              "observations_added": int(sum(joint.images[i].num_points3D for i in added.values())),
+              "reproj_before_px": round(result["reproj_error"], 4)}
+    if not added:
+        return None, {**record, "kept": False, "why": "no localised frame with enough inliers"}
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = threads
+    options.ceres.solver_options.max_num_iterations = JOINT_MAX_ITERATIONS
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
+    mapper = result["mapper"]
+    options.refine_focal_length = "(fixed intrinsics)" not in mapper
+    options.refine_extra_params = not ("(fixed intrinsics)" in mapper or "(distortion held)" in mapper)
+    try:
+        pycolmap.bundle_adjustment(joint, options)
+        joint = _filtered(joint)
+    except Exception as exc:  # noqa: BLE001 - a failed adjustment must not lose the localised poses
+        return None, {**record, "kept": False, "why": f"{type(exc).__name__}: {exc}"[:300]}
+    posed = [image for image in joint.images.values() if image.has_pose]
+    if not np.isfinite([image.projection_center() for image in posed]).all():
+        return None, {**record, "kept": False, "why": "the adjustment diverged"}
+    reproj = float(joint.compute_mean_reprojection_error())
+    turn = step_turn(rec, joint, clip_names)
+    record.update(reproj_px=round(reproj, 4), map_step_turn_deg=round(turn, 4),
+                  kept=bool(reproj <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]
+                            and turn <= PATH_PRIOR_MAX_STEP_TURN_DEG))
+    if not record["kept"]:
+        return None, record
+
+    def pose_of(image):
+        pose = image.cam_from_world()
+        x, y, z, w = pose.rotation.quat
+        return {"qvec": [float(w), float(x), float(y), float(z)], "tvec": [float(v) for v in pose.translation]}
+
+    by_name = {image.name: image for image in posed}
+    for poses in (result["poses"], result["localised"]):
+        for name in poses:
+            if name in by_name:
+                poses[name].update(pose_of(by_name[name]))
+    camera = model_camera(joint)
+    result.update(focal_px=float(camera.mean_focal_length()), camera_params=[float(p) for p in camera.params])
+    return joint, record
+
+
 def step_turn(before, after, clip_names: list[str] | None = None) -> float:
     """How far the rotation from each frame to the next (in ``clip_names`` order, else by
     name) moved between two models of the same frames: the median step's angle, degrees."""
@@ -1466,7 +1572,9 @@ class Sfm(Stage):
                                        "refine": [REFINE_LOSS_SCALE_PX, PATH_PRIOR_STD, REFINE_MAX_REPROJ_RATIO,
                                                   REFINE_FILTER_MAX_ERROR_PX, PATH_PRIOR_MAX_STEP_TURN_DEG],
                                        # short clips' larger frames, the doubled octave of few features
-                                       "frames": [SHORT_CLIP_FRAMES, MAX_SHORT_CLIP_SCALE, FEW_FEATURES_SHARE]})[:12]
+                                       "frames": [SHORT_CLIP_FRAMES, MAX_SHORT_CLIP_SCALE, FEW_FEATURES_SHARE],
+                                       # the localised frames adjusted with their map
+                                       "joint": [JOINT_MIN_OBSERVATIONS, JOINT_MAX_ITERATIONS]})[:12]
     Params = SfmParams
     libraries = ("pycolmap", "av", "opencv-python-headless")
     resources = {"sfm": 1}
@@ -1645,6 +1753,8 @@ def run_ladder(rungs: list[str], frames: ClipFrames, scratch: Path, params: SfmP
         attempt["sift"] = {**(result.get("sift") or {}), "frame_height": frames.frame_height(preset.max_height)}
         if result.get("upsampled"):  # too few features: the doubled image's
             attempt["upsampled"] = result["upsampled"]
+        if result.get("joint_adjustment"):  # the localised frames adjusted with the map
+            attempt["joint_adjustment"] = result["joint_adjustment"]
         if not result["models"] or registered / len(selected) < params.min_registered:
             what = "no model" if not result["models"] else f"only {registered} of {len(selected)} frames registered"
             attempt.update(outcome="failed", detail=f"{what} after {result['round']} round(s) ({result['mapper']})")

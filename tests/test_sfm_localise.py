@@ -87,8 +87,14 @@ def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(
           f"interpolating every 8th true pose: mean {missed.mean():.3f}°")
     assert errors.mean() < 0.2 and errors.max() < 1.0
     assert missed.mean() > 3 * 0.2  # the bound is far below what interpolation would give
+    # the localised frames were adjusted with the map (adjust_with_localised)
+    attempt = json.loads(row["rung_attempts"])[-1]
+    if row["localised"]:
+        joint = attempt["joint_adjustment"]
+        assert joint["kept"] and joint["frames_added"] >= 0.9 * row["localised"], joint
+        assert joint["map_step_turn_deg"] <= 0.5 and joint["observations_added"] >= 30 * joint["frames_added"]
     # its translation is observable, so its path is measured, never held to a line
-    refinement = json.loads(row["rung_attempts"])[-1].get("refinement")
+    refinement = attempt.get("refinement")
     assert row["translation_observable"] and "path prior" not in row["mapper"]
     assert refinement is None or not (refinement["path_prior"] or refinement["held"])
 
@@ -392,3 +398,71 @@ def test_step_turn_is_how_far_each_frame_to_frame_rotation_moved():
     assert step_turn(model(0.0), model(0.0), names) == pytest.approx(0.0, abs=1e-6)
     assert step_turn(model(0.0), model(2.0), names) == pytest.approx(1.0, abs=1e-3)
     assert step_turn(model(0.0), model(0.0, common_deg=20.0), names) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_localised_frame_adjusted_with_its_map_comes_to_its_true_pose():
+    """``adjust_with_localised`` on a forward flight's map (6 frames, 300 points seen with
+    0.3 px of noise) and two frames localised in it: one posed 0.3° off (a PnP pose that
+    carries the map's error near it) whose 300 inliers are the true points' projections,
+    and one with 20 inliers (below ``JOINT_MIN_OBSERVATIONS``). The first joins the
+    adjustment and comes back to within 0.05° of its true rotation; the second is left as
+    it was; the map frames' steps do not turn; the record says what was added."""
+    import pycolmap
+
+    from poses.quaternion import from_matrix
+    from stages.sfm import JOINT_MIN_OBSERVATIONS, adjust_with_localised
+
+    rng = np.random.default_rng(0)
+    f, w, h = 400.0, 640, 360
+    points = np.column_stack([rng.uniform(-8, 8, 300), rng.uniform(-4, 4, 300), rng.uniform(10, 30, 300)])
+
+    def turn(deg):  # about the vertical axis
+        a = np.radians(deg)
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+    def project(R, t, xyz, noise):
+        cam = xyz @ R.T + t
+        return f * cam[:, :2] / cam[:, 2:] + [w / 2, h / 2] + rng.normal(0, noise, (len(xyz), 2))
+
+    true = {f"{k:05d}": (turn(0.5 * k), -turn(0.5 * k) @ np.array([0.0, 0.0, 0.4 * k])) for k in range(8)}
+    mapped, localised = ["00000", "00002", "00003", "00004", "00006", "00007"], ["00001", "00005"]
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
+    camera.camera_id = 1
+    rec.add_camera_with_trivial_rig(camera)
+    for image_id, name in enumerate(mapped, start=1):
+        R, t = true[name]
+        image = pycolmap.Image(name=name, keypoints=project(R, t, points, 0.3), camera_id=1, image_id=image_id)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+    point_ids = []
+    for j, xyz in enumerate(points):
+        track = pycolmap.Track()
+        for image_id in range(1, len(mapped) + 1):
+            track.add_element(image_id, j)
+        point_ids.append(rec.add_point3D(xyz, track))
+    point_ids = np.array(point_ids)
+    rec.update_point_3d_errors()
+
+    def pose(R, t):
+        return {"qvec": [float(v) for v in from_matrix(R[None])[0]], "tvec": [float(v) for v in t]}
+
+    R1, t1 = true["00001"]
+    R5, t5 = true["00005"]
+    result = {"mapper": "global (refined)", "reproj_error": float(rec.compute_mean_reprojection_error()),
+              "poses": {name: pose(*true[name]) for name in mapped},
+              "localised": {"00001": pose(turn(0.3) @ R1, t1), "00005": pose(R5, t5)}}
+    few = JOINT_MIN_OBSERVATIONS - 10
+    correspondences = {"00001": (project(R1, t1, points, 0.3), point_ids),
+                       "00005": (project(R5, t5, points[:few], 0.3), point_ids[:few])}
+    before_5 = dict(result["localised"]["00005"])
+    joint, record = adjust_with_localised(rec, result, correspondences, sorted(true))
+    assert joint is not None and record["kept"], record
+    assert record["frames_added"] == 1 and record["observations_added"] == len(points)
+    assert record["map_step_turn_deg"] < 0.05 and record["reproj_px"] < 1.25 * result["reproj_error"]
+    q = result["localised"]["00001"]["qvec"]
+    R = to_matrix(np.array([q]))[0]  # world→camera, as COLMAP's
+    off = np.degrees(np.arccos(np.clip((np.trace(R @ R1.T) - 1) / 2, -1, 1)))
+    print(f"localised frame: {off:.4f}° off its true rotation after, 0.3° before; map steps turned "
+          f"{record['map_step_turn_deg']:.4f}°")
+    assert off < 0.05, off
+    assert result["localised"]["00005"] == before_5
