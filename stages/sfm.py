@@ -699,9 +699,14 @@ def run_colmap(image_dir: Path, work: Path, preset: Preset, threads: int,
                 and "(path prior)" not in result["mapper"]):
             joint_started = time.process_time()
             joint, result["joint_adjustment"] = adjust_with_localised(best, result, correspondences,
-                                                                      clip_names, threads)
-            if joint is not None:
-                joint.write(model_dir)  # the model beside the row: the map and its localised frames
+                                                                      clip_names, threads=threads)
+            if joint is not None:  # the model beside the row: the map and its localised frames
+                written = work / "model.joint"
+                shutil.rmtree(written, ignore_errors=True)
+                written.mkdir()
+                joint.write(written)
+                shutil.rmtree(model_dir)
+                written.rename(model_dir)
             timings["joint_cpu_s"] = time.process_time() - joint_started
     timings["wall_s"] = time.perf_counter() - wall
     result["timings"] = timings
@@ -1268,75 +1273,80 @@ def adjust_with_localised(rec, result: dict, correspondences: dict, clip_names: 
     localised frame's PnP inliers (``correspondences``: keypoints and the map's 3-D point
     ids) become observations of those points, and one robust adjustment
     (``refine_model``'s loss and lens rules, ``JOINT_MAX_ITERATIONS``) moves every pose and
-    point. Why: a localised frame was posed against a map held fixed, so its own matches
-    never corrected the map, and its pose carries the map's error near it; COLMAP's
-    incremental mapper adjusts every image it registers. Kept (``result``'s poses, localised
-    poses and lens replaced) only if finite, within ``REFINE_MAX_REPROJ_RATIO`` of the map's
-    reprojection error, and if the map frames' rotation from one to the next moved by at
-    most ``PATH_PRIOR_MAX_STEP_TURN_DEG`` (it refines, it does not turn). Returns (the
-    joint model or None, a record)."""
+    point; COLMAP holds the gauge at the first map frames, so a localised frame left out
+    (fewer than ``JOINT_MIN_OBSERVATIONS`` inliers, or a name the model already has) keeps
+    its PnP pose in the same frame. Why: a localised frame was posed against a map held
+    fixed, so its own matches never corrected the map, and its pose carries the map's error
+    near it; COLMAP's incremental mapper adjusts every image it registers. Kept only if
+    finite, still sound (``suspect_reasons`` of the joint model, ``summarise``d), within
+    ``REFINE_MAX_REPROJ_RATIO`` of the map's reprojection error, and if the map frames'
+    rotation from one to the next moved by at most ``PATH_PRIOR_MAX_STEP_TURN_DEG`` (it
+    refines, it does not turn). Then ``result``'s map and localised poses, lens, points,
+    reprojection error and track statistics are the joint model's; its observability
+    verdict stays the map's (the frames added see the same scene from between the map's).
+    Anything that raises leaves ``result`` as it was. Returns (the joint model or None, a
+    record: what was added, ``kept``, and ``why`` not)."""
     import pycolmap
 
-    joint = pycolmap.Reconstruction(rec)
-    camera_id = next(iter(joint.cameras))
-    next_id = max(joint.images) + 1
-    added = {}
-    for name in result["localised"]:
-        xy, point_ids = correspondences.get(name, (np.zeros((0, 2)), np.zeros(0, np.int64)))
-        keep = [j for j, pid in enumerate(point_ids) if joint.exists_point3D(int(pid))]
-        if len(keep) < JOINT_MIN_OBSERVATIONS:
-            continue
-        image = pycolmap.Image(name=name, keypoints=np.ascontiguousarray(xy[keep], np.float64),
-                               camera_id=camera_id, image_id=next_id)
-        w, x, y, z = result["localised"][name]["qvec"]
-        joint.add_image_with_trivial_frame(image, pycolmap.Rigid3d(
-            pycolmap.Rotation3d(np.array([x, y, z, w], float)), np.asarray(result["localised"][name]["tvec"], float)))
-        for j, pid in enumerate(point_ids[keep]):
-            joint.add_observation(int(pid), pycolmap.TrackElement(next_id, j))
-        added[name] = next_id
-        next_id += 1
-    record = {"frames_added": len(added),
-              "observations_added": int(sum(joint.images[i].num_points3D for i in added.values())),
-              "reproj_before_px": round(result["reproj_error"], 4)}
-    if not added:
-        return None, {**record, "kept": False, "why": "no localised frame with enough inliers"}
-    options = pycolmap.BundleAdjustmentOptions()
-    options.print_summary = False
-    options.ceres.solver_options.num_threads = threads
-    options.ceres.solver_options.max_num_iterations = JOINT_MAX_ITERATIONS
-    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
-    mapper = result["mapper"]
-    options.refine_focal_length = "(fixed intrinsics)" not in mapper
-    options.refine_extra_params = not ("(fixed intrinsics)" in mapper or "(distortion held)" in mapper)
+    record: dict = {"frames_added": 0, "observations_added": 0, "reproj_before_px": round(result["reproj_error"], 4)}
     try:
+        joint = pycolmap.Reconstruction(rec)
+        camera_id = next(iter(joint.cameras))
+        next_id = max(joint.images) + 1
+        names = {image.name for image in joint.images.values()}
+        added = {}
+        for name in result["localised"]:
+            xy, point_ids = correspondences.get(name, (np.zeros((0, 2)), np.zeros(0, np.int64)))
+            keep = [j for j, pid in enumerate(point_ids) if joint.exists_point3D(int(pid))]
+            if len(keep) < JOINT_MIN_OBSERVATIONS or name in names:
+                continue
+            image = pycolmap.Image(name=name, keypoints=np.ascontiguousarray(xy[keep], np.float64),
+                                   camera_id=camera_id, image_id=next_id)
+            w, x, y, z = result["localised"][name]["qvec"]
+            joint.add_image_with_trivial_frame(image, pycolmap.Rigid3d(
+                pycolmap.Rotation3d(np.array([x, y, z, w], float)), np.asarray(result["localised"][name]["tvec"], float)))
+            for j, pid in enumerate(point_ids[keep]):
+                joint.add_observation(int(pid), pycolmap.TrackElement(next_id, j))
+            added[name] = next_id
+            next_id += 1
+        record.update(frames_added=len(added),
+                      observations_added=int(sum(joint.images[i].num_points3D for i in added.values())))
+        if not added:
+            return None, {**record, "kept": False, "why": "no localised frame with enough inliers"}
+        options = pycolmap.BundleAdjustmentOptions()
+        options.print_summary = False
+        options.ceres.solver_options.num_threads = threads
+        options.ceres.solver_options.max_num_iterations = JOINT_MAX_ITERATIONS
+        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
+        mapper = result["mapper"]
+        options.refine_focal_length = "(fixed intrinsics)" not in mapper
+        options.refine_extra_params = not ("(fixed intrinsics)" in mapper or "(distortion held)" in mapper)
         pycolmap.bundle_adjustment(joint, options)
         joint = _filtered(joint)
-    except Exception as exc:  # noqa: BLE001 - a failed adjustment must not lose the localised poses
+        posed = [image for image in joint.images.values() if image.has_pose]
+        if not (np.isfinite([image.projection_center() for image in posed]).all()
+                and np.isfinite([p.xyz for p in joint.points3D.values()]).all()):
+            return None, {**record, "kept": False, "why": "the adjustment diverged (non-finite poses or points)"}
+        check = summarise(joint)  # no revisit check: the localised frames are not in ``db``
+        turn = step_turn(rec, joint, clip_names)
+        reasons = suspect_reasons(check)
+        record.update(reproj_px=round(check["reproj_error"], 4), focal_px=round(check["focal_px"], 2),
+                      map_step_turn_deg=round(turn, 4),
+                      kept=bool(not reasons and turn <= PATH_PRIOR_MAX_STEP_TURN_DEG
+                                and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
+        if reasons:
+            record["why"] = "; ".join(reasons)
+        if not record["kept"]:
+            return None, record
+    except Exception as exc:  # noqa: BLE001 - a failed adjustment must not lose the map or its localised poses
         return None, {**record, "kept": False, "why": f"{type(exc).__name__}: {exc}"[:300]}
-    posed = [image for image in joint.images.values() if image.has_pose]
-    if not np.isfinite([image.projection_center() for image in posed]).all():
-        return None, {**record, "kept": False, "why": "the adjustment diverged"}
-    reproj = float(joint.compute_mean_reprojection_error())
-    turn = step_turn(rec, joint, clip_names)
-    record.update(reproj_px=round(reproj, 4), map_step_turn_deg=round(turn, 4),
-                  kept=bool(reproj <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]
-                            and turn <= PATH_PRIOR_MAX_STEP_TURN_DEG))
-    if not record["kept"]:
-        return None, record
-
-    def pose_of(image):
-        pose = image.cam_from_world()
-        x, y, z, w = pose.rotation.quat
-        return {"qvec": [float(w), float(x), float(y), float(z)], "tvec": [float(v) for v in pose.translation]}
-
-    by_name = {image.name: image for image in posed}
     for poses in (result["poses"], result["localised"]):
         for name in poses:
-            if name in by_name:
-                poses[name].update(pose_of(by_name[name]))
-    camera = model_camera(joint)
-    result.update(focal_px=float(camera.mean_focal_length()), camera_params=[float(p) for p in camera.params])
+            if name in check["poses"]:
+                poses[name].update(check["poses"][name])
+    result.update({k: check[k] for k in ("points", "reproj_error", "track_length", "camera_params", "focal_px",
+                                         "observations_per_frame")})
     return joint, record
 
 

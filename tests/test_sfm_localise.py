@@ -400,13 +400,16 @@ def test_step_turn_is_how_far_each_frame_to_frame_rotation_moved():
     assert step_turn(model(0.0), model(0.0, common_deg=20.0), names) == pytest.approx(0.0, abs=1e-6)
 
 
-def test_a_localised_frame_adjusted_with_its_map_comes_to_its_true_pose():
+def test_a_localised_frame_adjusted_with_its_map_comes_to_its_true_pose(monkeypatch):
     """``adjust_with_localised`` on a forward flight's map (6 frames, 300 points seen with
-    0.3 px of noise) and two frames localised in it: one posed 0.3° off (a PnP pose that
-    carries the map's error near it) whose 300 inliers are the true points' projections,
-    and one with 20 inliers (below ``JOINT_MIN_OBSERVATIONS``). The first joins the
-    adjustment and comes back to within 0.05° of its true rotation; the second is left as
-    it was; the map frames' steps do not turn; the record says what was added."""
+    0.3 px of noise) and two frames localised in it: one starting 0.3° off its true
+    rotation, whose 300 inliers are the true points' projections (0.3 px of noise), and one
+    with 20 inliers (below ``JOINT_MIN_OBSERVATIONS``). The first joins the adjustment and
+    comes back to within 0.05° of its true rotation, its centre to within 1 cm; the second
+    is left as it was; the map frames' steps turn by no more than their noise allows
+    (< 0.05°); ``result``'s map poses are the joint model's; the record says what was
+    added. When the adjustment raises (Ceres failing to factorise), ``result`` is left as
+    it was and the record says why."""
     import pycolmap
 
     from poses.quaternion import from_matrix
@@ -465,4 +468,19 @@ def test_a_localised_frame_adjusted_with_its_map_comes_to_its_true_pose():
     print(f"localised frame: {off:.4f}° off its true rotation after, 0.3° before; map steps turned "
           f"{record['map_step_turn_deg']:.4f}°")
     assert off < 0.05, off
+    centre = -R.T @ np.array(result["localised"]["00001"]["tvec"])
+    assert np.linalg.norm(centre - (-R1.T @ t1)) < 0.01
     assert result["localised"]["00005"] == before_5
+    by_name = {image.name: image for image in joint.images.values()}
+    assert set(by_name) == set(mapped) | {"00001"}
+    for name in mapped:
+        assert np.allclose(result["poses"][name]["tvec"], by_name[name].cam_from_world().translation)
+
+    def diverged(*args, **kwargs):
+        raise RuntimeError("Unable to perform dense Cholesky")
+
+    monkeypatch.setattr(pycolmap, "bundle_adjustment", diverged)
+    untouched = json.loads(json.dumps(result))
+    joint, record = adjust_with_localised(rec, result, correspondences, sorted(true))
+    assert joint is None and record["kept"] is False and "Unable to perform dense Cholesky" in record["why"]
+    assert result == untouched
