@@ -1313,15 +1313,10 @@ def adjust_with_localised(rec, result: dict, correspondences: dict, clip_names: 
                       observations_added=int(sum(joint.images[i].num_points3D for i in added.values())))
         if not added:
             return None, {**record, "kept": False, "why": "no localised frame with enough inliers"}
-        options = pycolmap.BundleAdjustmentOptions()
-        options.print_summary = False
-        options.ceres.solver_options.num_threads = threads
+        # the mapper label has gained " (refined)" since the lens was held: "in", not endswith
+        options = robust_adjustment_options(threads, hold_lens="(fixed intrinsics)" in result["mapper"],
+                                            hold_distortion="(distortion held)" in result["mapper"])
         options.ceres.solver_options.max_num_iterations = JOINT_MAX_ITERATIONS
-        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-        options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
-        mapper = result["mapper"]
-        options.refine_focal_length = "(fixed intrinsics)" not in mapper
-        options.refine_extra_params = not ("(fixed intrinsics)" in mapper or "(distortion held)" in mapper)
         pycolmap.bundle_adjustment(joint, options)
         joint = _filtered(joint)
         posed = [image for image in joint.images.values() if image.has_pose]
@@ -1335,9 +1330,11 @@ def adjust_with_localised(rec, result: dict, correspondences: dict, clip_names: 
                       map_step_turn_deg=round(turn, 4),
                       kept=bool(not reasons and turn <= PATH_PRIOR_MAX_STEP_TURN_DEG
                                 and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
-        if reasons:
-            record["why"] = "; ".join(reasons)
         if not record["kept"]:
+            record["why"] = "; ".join(reasons) or (
+                f"reprojection error {check['reproj_error']:.3f} px past {REFINE_MAX_REPROJ_RATIO}x the map's"
+                if turn <= PATH_PRIOR_MAX_STEP_TURN_DEG else
+                f"the map frames' steps turned {turn:.3f} deg > {PATH_PRIOR_MAX_STEP_TURN_DEG}")
             return None, record
     except Exception as exc:  # noqa: BLE001 - a failed adjustment must not lose the map or its localised poses
         return None, {**record, "kept": False, "why": f"{type(exc).__name__}: {exc}"[:300]}
@@ -1402,6 +1399,22 @@ def path_line_priors(images: list, clip_names: list[str] | None = None) -> tuple
     return priors, info
 
 
+def robust_adjustment_options(threads: int, hold_lens: bool = False, hold_distortion: bool = False):
+    """Bundle-adjustment options of the final robust adjustments (``refine_model``,
+    ``adjust_with_localised``): a Cauchy loss of ``REFINE_LOSS_SCALE_PX``; the focal length
+    and distortion held with ``hold_lens``, the distortion alone with ``hold_distortion``."""
+    import pycolmap
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = threads
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
+    options.refine_focal_length = not hold_lens
+    options.refine_extra_params = not (hold_lens or hold_distortion)
+    return options
+
+
 def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = False,
                  hold_lens: bool = False, threads: int = 1, hold_distortion: bool = False) -> dict:
     """``rec`` bundle-adjusted once more (a new Reconstruction; lens, poses and points)
@@ -1426,13 +1439,7 @@ def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = Fal
     line's ``line_length`` and ``path_off_line``."""
     import pycolmap
 
-    options = pycolmap.BundleAdjustmentOptions()
-    options.print_summary = False
-    options.ceres.solver_options.num_threads = threads
-    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
-    options.refine_focal_length = not hold_lens
-    options.refine_extra_params = not (hold_lens or hold_distortion)
+    options = robust_adjustment_options(threads, hold_lens=hold_lens, hold_distortion=hold_distortion)
     info: dict = {}
     if hold_path:
         images = [image for image in rec.images.values() if image.has_pose]
