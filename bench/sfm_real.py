@@ -578,9 +578,11 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "sfm_real.json"))
     parser.add_argument("--sequences", default="euroc,tum",
-                        help="comma-separated: euroc, tum (../shared/data/sfm); temple, herzjesu, castle (--realgt)")
+                        help="comma-separated: euroc, tum (../shared/data/sfm); temple, herzjesu, castle, fountain, "
+                             "entry (--realgt)")
     parser.add_argument("--realgt", default=str(REAL_GT),
-                        help="folder holding templeRing/, strecha_Herz-Jesus-P25/, strecha_castle-P30/ "
+                        help="folder holding templeRing/, strecha_Herz-Jesus-P25/, strecha_castle-P30/, "
+                             "strecha_fountain-P11/, strecha_entry-P10/ "
                              "(bench/real_gt.md)")
     parser.add_argument("--fresh", action="store_true",
                         help="write --out anew instead of merging into it (default: the sequences run replace "
