@@ -601,7 +601,9 @@ def main() -> int:
     loaders = {"euroc": euroc_sequence, "tum": tum_sequence,
                "temple": lambda: temple_sequence(realgt),
                "herzjesu": lambda: strecha_sequence(realgt, "strecha_Herz-Jesus-P25", "strecha_herzjesu_P25"),
-               "castle": lambda: strecha_sequence(realgt, "strecha_castle-P30", "strecha_castle_P30")}
+               "castle": lambda: strecha_sequence(realgt, "strecha_castle-P30", "strecha_castle_P30"),
+               "fountain": lambda: strecha_sequence(realgt, "strecha_fountain-P11", "strecha_fountain_P11"),
+               "entry": lambda: strecha_sequence(realgt, "strecha_entry-P10", "strecha_entry_P10")}
     keys = args.sequences.split(",")
     unknown = [k for k in keys if k not in loaders]
     if unknown:
