@@ -546,6 +546,21 @@ PAIRED_BLOCK = 4
 localised frame's error), so they are drawn together."""
 
 
+def step_pairs(a: dict, b: dict, column: int) -> np.ndarray:
+    """(ours, theirs) per step both measured, from two ``rpe_by_step`` dicts' ``column``;
+    empty when too few steps for the block bootstrap or the reference's mean is 0."""
+    steps = sorted(set(a) & set(b), key=int)
+    pairs = np.array([(a[k][column], b[k][column]) for k in steps
+                      if a[k][column] is not None and b[k][column] is not None]).reshape(-1, 2)
+    return pairs if len(pairs) >= 2 * PAIRED_BLOCK and pairs[:, 1].mean() > 0 else pairs[:0]
+
+
+def block_draws(rng, n: int, rounds: int) -> np.ndarray:
+    """``rounds`` moving-block bootstrap resamples of ``n`` steps (``PAIRED_BLOCK`` long)."""
+    starts = rng.integers(0, n - PAIRED_BLOCK + 1, (rounds, math.ceil(n / PAIRED_BLOCK)))
+    return (starts[:, :, None] + np.arange(PAIRED_BLOCK)).reshape(rounds, -1)[:, :n]
+
+
 def paired_steps(mine: dict, ref: dict, rounds: int = 4000, seed: int = 0) -> dict:
     """Our default against pycolmap's defaults step by step, over the steps both measured
     (``rpe_by_step`` of each one's ``accuracy_common``: both aligned on the frames both
@@ -555,22 +570,56 @@ def paired_steps(mine: dict, ref: dict, rounds: int = 4000, seed: int = 0) -> di
     error. An interval that holds 1: the two cannot be told apart on these steps. Not
     resampled: each method's one Sim(3) scale, which every translation step shares."""
     a, b = mine.get("rpe_by_step") or {}, ref.get("rpe_by_step") or {}
-    steps = sorted(set(a) & set(b), key=int)
-    out = {"steps": len(steps), "block": PAIRED_BLOCK}
+    out = {"steps": len(set(a) & set(b)), "block": PAIRED_BLOCK}
     rng = np.random.default_rng(seed)
     for i, key in enumerate(PAIRED_KEYS):
-        pairs = np.array([(a[k][i], b[k][i]) for k in steps if a[k][i] is not None and b[k][i] is not None])
-        if len(pairs) < 2 * PAIRED_BLOCK or not pairs[:, 1].mean() > 0:
+        pairs = step_pairs(a, b, i)
+        if not len(pairs):
             continue
         n = len(pairs)
-        starts = rng.integers(0, n - PAIRED_BLOCK + 1, (rounds, math.ceil(n / PAIRED_BLOCK)))
-        draws = (starts[:, :, None] + np.arange(PAIRED_BLOCK)).reshape(rounds, -1)[:, :n]
+        draws = block_draws(rng, n, rounds)
         ratio = pairs[draws, 0].mean(axis=1) / np.maximum(pairs[draws, 1].mean(axis=1), 1e-12)
         low, high = np.percentile(ratio, [2.5, 97.5])
         out[key] = {"steps": n, "ratio_of_means": round(float(pairs[:, 0].mean() / pairs[:, 1].mean()), 3),
                     "ratio_ci95": [round(float(low), 3), round(float(high), 3)],
                     "ratio_of_medians": round(float(np.median(pairs[:, 0]) / max(np.median(pairs[:, 1]), 1e-12)), 3),
                     "steps_ours_smaller": int(np.sum(pairs[:, 0] < pairs[:, 1]))}
+    return out
+
+
+def pooled_over_sequences(sequences: dict, rounds: int = 4000, seed: int = 0) -> dict:
+    """Our default against pycolmap's defaults over every moving sequence with true poses
+    at once: per measure, the geometric mean over the sequences of each one's ratio of
+    means (``paired_steps``), so each sequence counts once whatever its length or its
+    error's size, with a 95 % interval from the same moving-block bootstrap drawn within
+    each sequence; the per-sequence ratios, the worst one, and how many are below 1."""
+    pairs_by_set = {}
+    for name, entry in sequences.items():
+        methods = entry.get("methods") or {}
+        a = ((methods.get("default") or {}).get("accuracy_common") or {}).get("rpe_by_step")
+        b = ((methods.get("pycolmap_defaults") or {}).get("accuracy_common") or {}).get("rpe_by_step")
+        if a and b:
+            pairs_by_set[name] = (a, b)
+    out = {"sequences": sorted(pairs_by_set), "block": PAIRED_BLOCK}
+    rng = np.random.default_rng(seed)
+    for i, key in enumerate(PAIRED_KEYS):
+        logs, draws_log, per_set = [], [], {}
+        for name, (a, b) in sorted(pairs_by_set.items()):
+            pairs = step_pairs(a, b, i)
+            if not len(pairs):
+                continue
+            draws = block_draws(rng, len(pairs), rounds)
+            ratio = pairs[:, 0].mean() / pairs[:, 1].mean()
+            per_set[name] = round(float(ratio), 3)
+            logs.append(math.log(ratio))
+            draws_log.append(np.log(np.maximum(pairs[draws, 0].mean(axis=1), 1e-12)
+                                    / np.maximum(pairs[draws, 1].mean(axis=1), 1e-12)))
+        if not logs:
+            continue
+        low, high = np.exp(np.percentile(np.mean(draws_log, axis=0), [2.5, 97.5]))
+        out[key] = {"sequences": len(logs), "geometric_mean_ratio": round(math.exp(float(np.mean(logs))), 3),
+                    "ratio_ci95": [round(float(low), 3), round(float(high), 3)], "per_sequence": per_set,
+                    "worst": max(per_set.values()), "sequences_ours_smaller": sum(v < 1 for v in per_set.values())}
     return out
 
 
@@ -589,10 +638,19 @@ def main() -> int:
                              "their entries, the others are kept)")
     parser.add_argument("--timeout-s", type=float, default=1800.0,
                         help="wall-time limit per method and sequence (pycolmap's child; the ladder's timeout_s)")
+    parser.add_argument("--pool", action="store_true",
+                        help="only recompute --out's pooled summary over its sequences (pooled_over_sequences)")
     parser.add_argument("--defaults-child", metavar="SPEC", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.defaults_child:
         return defaults_child(args.defaults_child)
+    if args.pool:  # the pooled summary of --out's sequences, recomputed in place
+        out = Path(args.out)
+        written = json.loads(out.read_text())
+        written["pooled"] = pooled_over_sequences(written["sequences"])
+        out.write_text(json.dumps(written, indent=1, default=str))
+        print(json.dumps(written["pooled"], indent=1))
+        return 0
     import cv2
     import pycolmap
 
@@ -691,8 +749,10 @@ def main() -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     written = report if args.fresh or not out.exists() else merge_report(json.loads(out.read_text()), report)
+    written["pooled"] = pooled_over_sequences(written["sequences"])
     out.write_text(json.dumps(written, indent=1, default=str))
     print_table(report)
+    print(f"pooled over {written['pooled']['sequences']} | {json.dumps(written['pooled'])}")
     return 0
 
 
