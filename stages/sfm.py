@@ -24,6 +24,12 @@ structure whose frames' pairs show no parallax and agree with its rotations (a h
 rotation-only row: rotations measured at every frame, centres at the origin,
 ``translation_observable`` false.
 
+A rung that maps only some frames (keyframes, a stride) then localises every other
+frame in its map (``localise_frames``): the map's points are followed into it by optical
+flow, or, where that fails, matched by SIFT; absolute pose; then the frames are
+bundle-adjusted with the map (``adjust_with_localised``). Only a frame neither way can
+pose is interpolated, and flagged.
+
 Files per clip (under the item's key folder): ``model/`` (COLMAP), ``trajectory.parquet``
 (``poses.io.trajectory_schema``: one row per 15-fps frame, gaps explicit) and
 ``trajectory.tum``. Scratch frames and the database live in a per-attempt scratch folder.
@@ -730,42 +736,158 @@ MAX_INTERPOLATED_RUN = 3
 interpolation (0.2 s: at most what ``fast``'s stride of 4 leaves between its frames)."""
 
 
+FLOW_WINDOW_PX = 21
+"""Lucas–Kanade window, pixels a side (OpenCV's default)."""
+FLOW_LEVELS = 3
+"""Pyramid levels above the frame (OpenCV's default): motions of tens of pixels a step."""
+FLOW_MAX_FB_PX = 0.5
+"""A point followed into the next frame and back must land this close to where it was."""
+FLOW_MAX_DISAGREEMENT_PX = 1.0
+"""A point both chains reach in a frame (forward from the map frame before it, backward
+from the one after) must land this close in both, or it is dropped; else the mean."""
+
+
+def tracked_into_frames(image_dir: Path, rec, clip_names: list[str]) -> dict:
+    """2-D–3-D matches by optical flow for each frame of ``clip_names`` the model ``rec``
+    has no pose for: every map frame's keypoints that have a 3-D point are followed frame
+    by frame (pyramidal Lucas–Kanade, kept where the flow back returns within
+    ``FLOW_MAX_FB_PX``) forward to the next map frame and backward to the one before; a
+    frame the points do not survive (fewer than ``LOCALISE_MIN_INLIERS``: black, noise) is
+    stepped over, the chain going on from the frame before it. A point both chains reach
+    is kept if they agree (``FLOW_MAX_DISAGREEMENT_PX``). Returns, by name, (pixels,
+    point ids), each point once."""
+    import cv2
+
+    mapped = {image.name: image for image in rec.images.values() if image.has_pose}
+    chains: dict[str, list[dict]] = {name: [] for name in clip_names if name not in mapped}
+    flow = dict(winSize=(FLOW_WINDOW_PX, FLOW_WINDOW_PX), maxLevel=FLOW_LEVELS,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+
+    def grey(name):
+        return cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
+
+    def follow(order):
+        source = None  # the last frame the chain reached: its image, pixels and point ids
+        for name in order:
+            if name in mapped:
+                seeds = [(p.xy, p.point3D_id) for p in mapped[name].points2D if p.has_point3D()]
+                source = (grey(name), np.array([xy for xy, _ in seeds], np.float32).reshape(-1, 2),
+                          np.array([pid for _, pid in seeds], np.int64))
+                continue
+            if source is None or len(source[1]) < LOCALISE_MIN_INLIERS:
+                continue
+            image = grey(name)
+            before, xy, ids = source
+            if image is None or image.shape != before.shape:
+                continue
+            moved, found, _ = cv2.calcOpticalFlowPyrLK(before, image, xy, None, **flow)
+            back, found_back, _ = cv2.calcOpticalFlowPyrLK(image, before, moved, None, **flow)
+            good = ((found.ravel() == 1) & (found_back.ravel() == 1)
+                    & (np.linalg.norm(back - xy, axis=1) < FLOW_MAX_FB_PX))
+            if good.sum() < LOCALISE_MIN_INLIERS:
+                continue
+            chains[name].append(dict(zip(ids[good].tolist(), moved[good].astype(np.float64))))
+            source = (image, moved[good], ids[good])
+
+    follow(clip_names)
+    follow(clip_names[::-1])
+    out = {}
+    for name, reached in chains.items():
+        merged = dict(reached[0]) if reached else {}
+        for pid, xy in (reached[1].items() if len(reached) == 2 else ()):
+            if pid not in merged:
+                merged[pid] = xy
+            elif np.linalg.norm(merged[pid] - xy) <= FLOW_MAX_DISAGREEMENT_PX:
+                merged[pid] = (merged[pid] + xy) / 2
+            else:
+                del merged[pid]
+        if merged:
+            ids = np.array(sorted(merged), np.int64)
+            out[name] = (np.array([merged[pid] for pid in ids]), ids)
+    return out
+
+
 def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip_names: list[str],
                     rotation_only: bool = False, correspondences: dict | None = None) -> tuple[dict, dict]:
     """Register each frame of ``clip_names`` that the model ``rec`` has no pose for into
-    the model, which stays fixed: its SIFT features (``extraction``, as the map's) are
-    matched against the keypoints with a 3-D point of the ``LOCALISE_NEIGHBOURS`` nearest
-    registered map frames on either side, then pycolmap's LO-RANSAC absolute pose (P3P)
-    with non-linear refinement of the pose on the inliers
-    (``estimate_and_refine_absolute_pose``), with the map's camera. A frame without enough
-    inliers (``LOCALISE_MIN_INLIERS``, ``LOCALISE_MIN_INLIER_RATIO``: a black or noise
-    frame, a blur, no overlap) stays without a pose; the stage interpolates it or, in a long
-    run, leaves a gap. Why not the incremental mapper's own image registration: it
-    triangulates and bundle-adjusts as it goes, so the keyframe map (and its consistency
-    checks) would change under the frames it localises, at several times the cost.
+    the model, which stays fixed, by pycolmap's LO-RANSAC absolute pose (P3P) with
+    non-linear refinement of the pose on the inliers (``estimate_and_refine_absolute_pose``),
+    with the map's camera, from 2-D–3-D matches found in one of two ways:
+
+    1. Optical flow (``tracked_into_frames``): the map frames' keypoints with a 3-D point,
+       followed into the frames between them. A flow point is the map's own observation
+       carried along, so the pose agrees with the map's; and it is several times cheaper
+       than new features (bench/sfm.py: per-step rotation 0.0133 → 0.0077° on the gimbal
+       jitter, 0.0312 → 0.0188° on the FPV vibration; localisation 3.5 → 1.3 CPU-s a clip).
+    2. Where that gives no pose: SIFT features of the frame (``extraction``, as the map's),
+       matched (``LOCALISE_RATIO``) against the keypoints with a 3-D point of the
+       ``LOCALISE_NEIGHBOURS`` nearest registered map frames on either side.
+
+    A frame without enough inliers either way (``LOCALISE_MIN_INLIERS``,
+    ``LOCALISE_MIN_INLIER_RATIO``: a black or noise frame, a blur, no overlap) stays without
+    a pose; the stage interpolates it or, in a long run, leaves a gap. Why not the
+    incremental mapper's own image registration: it triangulates and bundle-adjusts as it
+    goes, so the keyframe map (and its consistency checks) would change under the frames it
+    localises, at several times the cost.
     ``rotation_only``: the map has no 3-D points (``rotation_only_check``), so each frame
-    is turned, not placed: its matches with each neighbour's keypoints are filtered by a
+    is turned, not placed: its SIFT matches with each neighbour's keypoints are filtered by a
     RANSAC homography (a turning camera's exact model; same threshold), the rotation
     between their bearings (Kabsch) is applied to the neighbour's, the neighbours'
     results are averaged (weighted by inliers), and the camera centre is the origin, as
     for the map's frames (the row's translation is not measured).
-    Returns the poses (``qvec``/``tvec`` world→camera, ``inliers``, ``matches``) by name
-    and a summary (``tried``, ``localised``, ``method``, median inliers, the failures'
-    reasons)."""
+    ``correspondences``, when given, receives each localised frame's inliers (pixels and
+    point ids, each point once) for ``adjust_with_localised``.
+    Returns the poses (``qvec``/``tvec`` world→camera, ``inliers``, ``matches``, ``source``
+    flow / sift / rotation) by name and a summary (``tried``, ``localised``, ``tracked``: by
+    flow, ``method``, median inliers, the failures' reasons)."""
     import cv2
     import pycolmap
 
     mapped = {img.name: img for img in rec.images.values() if img.has_pose}
     order = {name: k for k, name in enumerate(clip_names)}
     todo = [n for n in clip_names if n not in mapped]
-    summary = {"tried": len(todo), "localised": 0, "method": "rotation" if rotation_only else "absolute pose"}
+    summary = {"tried": len(todo), "localised": 0, "tracked": 0,
+               "method": "rotation" if rotation_only else "absolute pose"}
     if not todo or not mapped:
         return {}, summary
+    camera = model_camera(rec)
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.max_error = LOCALISE_MAX_ERROR_PX
+    estimation.ransac.random_seed = 0
+    poses, inliers_seen, failures = {}, [], {}
+
+    def absolute_pose(name: str, xy: np.ndarray, xyz: np.ndarray, point_ids: np.ndarray, source: str) -> str | None:
+        # the pose from these matches, or why there is none
+        found = pycolmap.estimate_and_refine_absolute_pose(xy, xyz, camera, estimation)
+        inliers = int(found["num_inliers"]) if found else 0
+        if inliers < LOCALISE_MIN_INLIERS or inliers < LOCALISE_MIN_INLIER_RATIO * len(xy):
+            return f"{inliers} inliers of {len(xy)} matches"
+        if correspondences is not None:  # the inliers, each 3-D point once (adjust_with_localised)
+            mask = np.asarray(found["inlier_mask"], bool)
+            _, first = np.unique(point_ids[mask], return_index=True)
+            correspondences[name] = (xy[mask][first], point_ids[mask][first])
+        pose = found["cam_from_world"]
+        x, y, z, w = pose.rotation.quat  # [x, y, z, w]
+        poses[name] = {"qvec": [float(w), float(x), float(y), float(z)],
+                       "tvec": [float(v) for v in pose.translation],
+                       "inliers": inliers, "matches": len(xy), "source": source}
+        inliers_seen.append(inliers)
+        return None
+
+    if not rotation_only:
+        for name, (xy, point_ids) in tracked_into_frames(image_dir, rec, clip_names).items():
+            if len(point_ids) >= LOCALISE_MIN_INLIERS:
+                xyz = np.array([rec.points3D[int(pid)].xyz for pid in point_ids])
+                absolute_pose(name, xy, xyz, point_ids, "flow")
+        summary["tracked"] = len(poses)
+        todo = [n for n in todo if n not in poses]
+    if not todo:
+        summary.update(localised=len(poses), median_inliers=float(np.median(inliers_seen)), failed={})
+        return poses, summary
     local_db = work / "localise.db"
     local_db.unlink(missing_ok=True)
     pycolmap.extract_features(local_db, image_dir, image_names=todo, camera_mode=pycolmap.CameraMode.SINGLE,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
-    camera = model_camera(rec)
     keys = sorted((order[n], n) for n in mapped if n in order)
     key_index = np.array([k for k, _ in keys])
     map_features: dict[str, tuple] = {}
@@ -816,13 +938,9 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
         R = consistency.nearest_rotation(total)  # the inlier-weighted mean rotation (chordal)
         w, x, y, z = from_matrix(R)
         return {"qvec": [float(w), float(x), float(y), float(z)], "tvec": [0.0, 0.0, 0.0],  # centre at the origin
-                "inliers": int(inliers), "matches": int(matched)}
+                "inliers": int(inliers), "matches": int(matched), "source": "rotation"}
 
-    estimation = pycolmap.AbsolutePoseEstimationOptions()
-    estimation.ransac.max_error = LOCALISE_MAX_ERROR_PX
-    estimation.ransac.random_seed = 0
     matcher = cv2.BFMatcher(cv2.NORM_L2)
-    poses, inliers_seen, failures = {}, [], {}
     main, local = pycolmap.Database.open(db), pycolmap.Database.open(local_db)
     try:
         for name in todo:
@@ -837,7 +955,7 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
                     poses[name] = found
                     inliers_seen.append(found["inliers"])
                 continue
-            best: dict[int, tuple] = {}  # query keypoint -> (distance, xyz): each keypoint once
+            best: dict[int, tuple] = {}  # query keypoint -> (distance, xyz, point id): each keypoint once
             for neighbour in neighbours if len(descriptors) else []:
                 map_desc, xyz, point_ids = map_frame(neighbour)
                 if len(map_desc) < 2:
@@ -851,23 +969,10 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
                 failures[name] = f"{len(best)} matches"
                 continue
             query = np.array(sorted(best))
-            found = pycolmap.estimate_and_refine_absolute_pose(
-                keypoints[query], np.array([best[q][1] for q in query]), camera, estimation)
-            inliers = int(found["num_inliers"]) if found else 0
-            if inliers < LOCALISE_MIN_INLIERS or inliers < LOCALISE_MIN_INLIER_RATIO * len(query):
-                failures[name] = f"{inliers} inliers of {len(query)} matches"
-                continue
-            if correspondences is not None:  # the inliers, each 3-D point once (adjust_with_localised)
-                mask = np.asarray(found["inlier_mask"], bool)
-                ids = np.array([best[q][2] for q in query])[mask]
-                _, first = np.unique(ids, return_index=True)
-                correspondences[name] = (keypoints[query][mask][first], ids[first])
-            pose = found["cam_from_world"]
-            x, y, z, w = pose.rotation.quat  # [x, y, z, w]
-            poses[name] = {"qvec": [float(w), float(x), float(y), float(z)],
-                           "tvec": [float(v) for v in pose.translation],
-                           "inliers": inliers, "matches": len(query)}
-            inliers_seen.append(inliers)
+            why = absolute_pose(name, keypoints[query], np.array([best[q][1] for q in query]),
+                                np.array([best[q][2] for q in query], np.int64), "sift")
+            if why:
+                failures[name] = why
     finally:
         main.close()
         local.close()
@@ -1570,6 +1675,8 @@ class Sfm(Stage):
                                        "localise": [LOCALISE_NEIGHBOURS, LOCALISE_RATIO, LOCALISE_MAX_ERROR_PX,
                                                     LOCALISE_MIN_INLIERS, LOCALISE_MIN_INLIER_RATIO,
                                                     MAX_INTERPOLATED_RUN],
+                                       # ... first by optical flow from the map frames' keypoints
+                                       "flow": [FLOW_WINDOW_PX, FLOW_LEVELS, FLOW_MAX_FB_PX, FLOW_MAX_DISAGREEMENT_PX],
                                        "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
                                        "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS],

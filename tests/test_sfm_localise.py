@@ -68,8 +68,9 @@ def default_ladder_on(kind: str, tmp_path, until: str):
 
 def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(tmp_path):
     """Gimbal jitter (0.5–2° at 2–8 Hz) on an 8 m/s flight: the default ladder's row
-    measures at least 95 % of the 15-fps poses, and each step's rotation is right to a
-    fraction of what interpolating between keyframes would miss."""
+    measures at least 95 % of the 15-fps poses (those between its keyframes nearly all
+    localised from the map's points followed by optical flow), and each step's rotation is
+    right to a fraction of what interpolating between keyframes would miss."""
     clip, pipe = default_ladder_on("gimbal_jitter", tmp_path, until="sfm")
     [row] = pipe.current_view("sfm").to_pylist()
     assert row["status"] == "ok", (row["error_message"], row["reason"])
@@ -79,6 +80,8 @@ def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(
         row["registered"] / row["frames"], abs=1e-4)
     if row["mapped"] < row["frames"]:  # a cheap rung: the rest were localised in its map
         assert row["localised"] >= row["registered"] - row["map_registered"] > 0
+        # ... nearly all of them from the map's own points followed by optical flow
+        assert json.loads(row["localisation"])["tracked"] >= 0.9 * row["localised"], row["localisation"]
     table = pq.read_table(row["trajectory_path"])
     assert sum(table["interpolated"].to_pylist()) == round(row["interpolated_share"] * row["frames"])
     errors = step_rotation_errors(row["trajectory_path"], clip.truth())
@@ -484,3 +487,62 @@ def test_a_localised_frame_adjusted_with_its_map_comes_to_its_true_pose(monkeypa
     joint, record = adjust_with_localised(rec, result, correspondences, sorted(true))
     assert joint is None and record["kept"] is False and "Unable to perform dense Cholesky" in record["why"]
     assert result == untouched
+
+
+def test_map_points_are_followed_into_the_frames_between_by_optical_flow(tmp_path):
+    """``tracked_into_frames`` on six frames of a textured scene drifting 2.5 px right and
+    0.75 px down a frame, map frames 0 and 5, frame 2 black: the map's 300 keypoints are
+    followed into frames 1, 3 and 4 to a fraction of a pixel of where they truly are (on
+    this machine 0.02–0.06 px median; frames 1 and 3 by chains that step over the black
+    frame); the black frame gets no matches; and the 20 points whose keypoints in map
+    frame 5 are 4 px off reach every frame from both chains disagreeing, so they are
+    dropped."""
+    import cv2
+    import pycolmap
+
+    from stages.sfm import LOCALISE_MIN_INLIERS, tracked_into_frames
+
+    rng = np.random.default_rng(0)
+    h, w, drift = 360, 640, np.array([2.5, 0.75])
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (h + 80, w + 80)).astype(np.float32), (0, 0), 2.0)
+    texture = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX)
+    names = [f"{k:05d}.png" for k in range(6)]
+    for k, name in enumerate(names):
+        dx, dy = drift * k
+        shift = np.float32([[1, 0, dx - 40], [0, 1, dy - 40]])  # content moves by (dx, dy)
+        frame = cv2.warpAffine(texture, shift, (w, h), flags=cv2.INTER_CUBIC)
+        cv2.imwrite(str(tmp_path / name), np.zeros_like(frame) if k == 2 else np.clip(frame, 0, 255).astype(np.uint8))
+    seeds = np.column_stack([rng.uniform(40, w - 60, 300), rng.uniform(40, h - 40, 300)])
+    wrong = np.arange(20)  # their keypoints in map frame 5 are 4 px off
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[400.0, w / 2, h / 2, 0.0])
+    camera.camera_id = 1
+    rec.add_camera_with_trivial_rig(camera)
+    for image_id, k in ((1, 0), (2, 5)):
+        keypoints = seeds + drift * k
+        if k == 5:
+            keypoints[wrong] += [4.0, 0.0]
+        image = pycolmap.Image(name=names[k], keypoints=keypoints, camera_id=1, image_id=image_id)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+    point_ids = []
+    for j in range(len(seeds)):
+        track = pycolmap.Track()
+        track.add_element(1, j)
+        track.add_element(2, j)
+        point_ids.append(rec.add_point3D(rng.uniform(-1, 1, 3) + [0, 0, 10], track))
+    index = {pid: j for j, pid in enumerate(point_ids)}
+
+    tracked = tracked_into_frames(tmp_path, rec, names)
+    assert set(tracked) <= {names[1], names[3], names[4]} and names[2] not in tracked
+    bad = {point_ids[j] for j in wrong}
+    for k in (1, 3, 4):
+        xy, ids = tracked[names[k]]
+        right = np.array([pid not in bad for pid in ids])
+        truth = seeds[[index[pid] for pid in ids]] + drift * k
+        error = np.linalg.norm(xy - truth, axis=1)[right]
+        print(f"frame {k}: {len(ids)} points, {np.sum(~right)} of the wrong ones; "
+              f"error median {np.median(error):.3f} px, max {error.max():.3f} px")
+        assert len(ids) >= LOCALISE_MIN_INLIERS and right.sum() >= 0.9 * (len(seeds) - len(wrong))
+        assert np.median(error) < 0.1 and error.max() < 0.25
+        assert len(set(ids.tolist())) == len(ids)  # each point once
+        assert not set(ids.tolist()) & bad  # both chains reach it: the wrong points disagree by 4 px
