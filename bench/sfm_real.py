@@ -592,7 +592,8 @@ def pooled_over_sequences(sequences: dict, rounds: int = 4000, seed: int = 0) ->
     at once: per measure, the geometric mean over the sequences of each one's ratio of
     means (``paired_steps``), so each sequence counts once whatever its length or its
     error's size, with a 95 % interval from the same moving-block bootstrap drawn within
-    each sequence; the per-sequence ratios, the worst one, and how many are below 1."""
+    each sequence; the per-sequence ratios, the worst one, and how many are below 1; and
+    which ``stages/sfm.py`` the entries ran with (``one_code_version``: all the same)."""
     pairs_by_set = {}
     for name, entry in sequences.items():
         methods = entry.get("methods") or {}
@@ -600,7 +601,11 @@ def pooled_over_sequences(sequences: dict, rounds: int = 4000, seed: int = 0) ->
         b = ((methods.get("pycolmap_defaults") or {}).get("accuracy_common") or {}).get("rpe_by_step")
         if a and b:
             pairs_by_set[name] = (a, b)
-    out = {"sequences": sorted(pairs_by_set), "block": PAIRED_BLOCK}
+    # which stages/sfm.py each pooled entry ran with: more than one, and the pool mixes versions
+    versions = sorted({(sequences[name].get("run") or {}).get("stages_sfm_sha256_after", "unknown")
+                       for name in pairs_by_set})
+    out = {"sequences": sorted(pairs_by_set), "block": PAIRED_BLOCK, "stages_sfm_sha256": versions,
+           "one_code_version": len(versions) == 1}
     rng = np.random.default_rng(seed)
     for i, key in enumerate(PAIRED_KEYS):
         logs, draws_log, per_set = [], [], {}
@@ -609,8 +614,8 @@ def pooled_over_sequences(sequences: dict, rounds: int = 4000, seed: int = 0) ->
             if not len(pairs):
                 continue
             draws = block_draws(rng, len(pairs), rounds)
-            ratio = pairs[:, 0].mean() / pairs[:, 1].mean()
-            per_set[name] = round(float(ratio), 3)
+            ratio = max(pairs[:, 0].mean(), 1e-12) / pairs[:, 1].mean()
+            per_set[name] = float(ratio)
             logs.append(math.log(ratio))
             draws_log.append(np.log(np.maximum(pairs[draws, 0].mean(axis=1), 1e-12)
                                     / np.maximum(pairs[draws, 1].mean(axis=1), 1e-12)))
@@ -618,8 +623,10 @@ def pooled_over_sequences(sequences: dict, rounds: int = 4000, seed: int = 0) ->
             continue
         low, high = np.exp(np.percentile(np.mean(draws_log, axis=0), [2.5, 97.5]))
         out[key] = {"sequences": len(logs), "geometric_mean_ratio": round(math.exp(float(np.mean(logs))), 3),
-                    "ratio_ci95": [round(float(low), 3), round(float(high), 3)], "per_sequence": per_set,
-                    "worst": max(per_set.values()), "sequences_ours_smaller": sum(v < 1 for v in per_set.values())}
+                    "ratio_ci95": [round(float(low), 3), round(float(high), 3)],
+                    "per_sequence": {k: round(v, 3) for k, v in per_set.items()},
+                    "worst": round(max(per_set.values()), 3),
+                    "sequences_ours_smaller": sum(v < 1 for v in per_set.values())}
     return out
 
 

@@ -745,6 +745,8 @@ FLOW_MAX_FB_PX = 0.5
 FLOW_MAX_DISAGREEMENT_PX = 1.0
 """A point both chains reach in a frame (forward from the map frame before it, backward
 from the one after) must land this close in both, or it is dropped; else the mean."""
+FLOW_ITERATIONS, FLOW_EPSILON = 30, 0.01
+"""Lucas–Kanade stops after this many iterations or a step this small (OpenCV's defaults)."""
 
 
 def tracked_into_frames(image_dir: Path, rec, clip_names: list[str]) -> dict:
@@ -753,41 +755,51 @@ def tracked_into_frames(image_dir: Path, rec, clip_names: list[str]) -> dict:
     by frame (pyramidal Lucas–Kanade, kept where the flow back returns within
     ``FLOW_MAX_FB_PX``) forward to the next map frame and backward to the one before; a
     frame the points do not survive (fewer than ``LOCALISE_MIN_INLIERS``: black, noise) is
-    stepped over, the chain going on from the frame before it. A point both chains reach
-    is kept if they agree (``FLOW_MAX_DISAGREEMENT_PX``). Returns, by name, (pixels,
-    point ids), each point once."""
+    stepped over, the chain going on from the frame before it, for at most
+    ``MAX_INTERPOLATED_RUN`` frames in a row (then the chain ends: more would be a gap).
+    A point that leaves the image is dropped. A point both chains reach is kept if they
+    agree (``FLOW_MAX_DISAGREEMENT_PX``). Returns, by name, (pixels, point ids), each
+    point once."""
     import cv2
 
     mapped = {image.name: image for image in rec.images.values() if image.has_pose}
     chains: dict[str, list[dict]] = {name: [] for name in clip_names if name not in mapped}
     flow = dict(winSize=(FLOW_WINDOW_PX, FLOW_WINDOW_PX), maxLevel=FLOW_LEVELS,
-                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, FLOW_ITERATIONS, FLOW_EPSILON))
 
     def grey(name):
         return cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
 
     def follow(order):
-        source = None  # the last frame the chain reached: its image, pixels and point ids
+        source, stepped = None, 0  # the last frame the chain reached (image, pixels, point ids)
         for name in order:
             if name in mapped:
                 seeds = [(p.xy, p.point3D_id) for p in mapped[name].points2D if p.has_point3D()]
-                source = (grey(name), np.array([xy for xy, _ in seeds], np.float32).reshape(-1, 2),
-                          np.array([pid for _, pid in seeds], np.int64))
+                image = grey(name)
+                source = None if image is None or len(seeds) < LOCALISE_MIN_INLIERS else (
+                    image, np.array([xy for xy, _ in seeds], np.float32).reshape(-1, 2),
+                    np.array([pid for _, pid in seeds], np.int64))
+                stepped = 0
                 continue
-            if source is None or len(source[1]) < LOCALISE_MIN_INLIERS:
+            if source is None:
                 continue
             image = grey(name)
             before, xy, ids = source
-            if image is None or image.shape != before.shape:
-                continue
-            moved, found, _ = cv2.calcOpticalFlowPyrLK(before, image, xy, None, **flow)
-            back, found_back, _ = cv2.calcOpticalFlowPyrLK(image, before, moved, None, **flow)
-            good = ((found.ravel() == 1) & (found_back.ravel() == 1)
-                    & (np.linalg.norm(back - xy, axis=1) < FLOW_MAX_FB_PX))
+            good = np.zeros(len(xy), bool)
+            if image is not None and image.shape == before.shape:
+                moved, found, _ = cv2.calcOpticalFlowPyrLK(before, image, xy, None, **flow)
+                back, found_back, _ = cv2.calcOpticalFlowPyrLK(image, before, moved, None, **flow)
+                height, width = image.shape
+                good = ((found.ravel() == 1) & (found_back.ravel() == 1)
+                        & (np.linalg.norm(back - xy, axis=1) < FLOW_MAX_FB_PX)
+                        & (moved[:, 0] >= 0) & (moved[:, 0] <= width - 1)
+                        & (moved[:, 1] >= 0) & (moved[:, 1] <= height - 1))
             if good.sum() < LOCALISE_MIN_INLIERS:
+                stepped += 1
+                source = None if stepped > MAX_INTERPOLATED_RUN else source
                 continue
             chains[name].append(dict(zip(ids[good].tolist(), moved[good].astype(np.float64))))
-            source = (image, moved[good], ids[good])
+            source, stepped = (image, moved[good], ids[good]), 0
 
     follow(clip_names)
     follow(clip_names[::-1])
@@ -817,8 +829,8 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
     1. Optical flow (``tracked_into_frames``): the map frames' keypoints with a 3-D point,
        followed into the frames between them. A flow point is the map's own observation
        carried along, so the pose agrees with the map's; and it is several times cheaper
-       than new features (bench/sfm.py: per-step rotation 0.0133 → 0.0077° on the gimbal
-       jitter, 0.0312 → 0.0188° on the FPV vibration; localisation 3.5 → 1.3 CPU-s a clip).
+       than new features (README "Localised by optical flow": the stress clips' per-step
+       rotation error 0.6–0.7× what SIFT matching gave, localisation a third of its CPU).
     2. Where that gives no pose: SIFT features of the frame (``extraction``, as the map's),
        matched (``LOCALISE_RATIO``) against the keypoints with a 3-D point of the
        ``LOCALISE_NEIGHBOURS`` nearest registered map frames on either side.
@@ -875,7 +887,11 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
         return None
 
     if not rotation_only:
-        for name, (xy, point_ids) in tracked_into_frames(image_dir, rec, clip_names).items():
+        try:
+            tracked = tracked_into_frames(image_dir, rec, clip_names)
+        except Exception as exc:  # noqa: BLE001 - the flow is a shortcut: SIFT localises every frame without it
+            tracked, summary["flow_error"] = {}, f"{type(exc).__name__}: {exc}"[:300]
+        for name, (xy, point_ids) in tracked.items():
             if len(point_ids) >= LOCALISE_MIN_INLIERS:
                 xyz = np.array([rec.points3D[int(pid)].xyz for pid in point_ids])
                 absolute_pose(name, xy, xyz, point_ids, "flow")
@@ -1676,7 +1692,8 @@ class Sfm(Stage):
                                                     LOCALISE_MIN_INLIERS, LOCALISE_MIN_INLIER_RATIO,
                                                     MAX_INTERPOLATED_RUN],
                                        # ... first by optical flow from the map frames' keypoints
-                                       "flow": [FLOW_WINDOW_PX, FLOW_LEVELS, FLOW_MAX_FB_PX, FLOW_MAX_DISAGREEMENT_PX],
+                                       "flow": [FLOW_WINDOW_PX, FLOW_LEVELS, FLOW_MAX_FB_PX, FLOW_MAX_DISAGREEMENT_PX,
+                                                FLOW_ITERATIONS, FLOW_EPSILON],
                                        "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
                                        "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS],

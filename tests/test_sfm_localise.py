@@ -489,52 +489,62 @@ def test_a_localised_frame_adjusted_with_its_map_comes_to_its_true_pose(monkeypa
     assert result == untouched
 
 
-def test_map_points_are_followed_into_the_frames_between_by_optical_flow(tmp_path):
-    """``tracked_into_frames`` on six frames of a textured scene drifting 2.5 px right and
-    0.75 px down a frame, map frames 0 and 5, frame 2 black: the map's 300 keypoints are
-    followed into frames 1, 3 and 4 to a fraction of a pixel of where they truly are (on
-    this machine 0.02–0.06 px median; frames 1 and 3 by chains that step over the black
-    frame); the black frame gets no matches; and the 20 points whose keypoints in map
-    frame 5 are 4 px off reach every frame from both chains disagreeing, so they are
-    dropped."""
+def drifting_plane(folder, black=(), wrong=0):
+    """Six frames (640×360, PNG) of a textured plane 10 m ahead, fronto-parallel, seen by a
+    camera (focal 400 px) sliding so that the image drifts 2.5 px right and 0.75 px down a
+    frame: each frame is the texture shifted exactly so (cubic interpolation). Map frames 0
+    and 5 in a pycolmap model with 300 keypoints each on the plane's 3-D points and their
+    true poses; the frames in ``black`` are black; the first ``wrong`` points' keypoints in
+    frame 5 are 4 px off. Returns (names, model, the keypoints of frame 0, drift, point
+    ids, the true camera centres)."""
     import cv2
     import pycolmap
 
-    from stages.sfm import LOCALISE_MIN_INLIERS, tracked_into_frames
-
     rng = np.random.default_rng(0)
-    h, w, drift = 360, 640, np.array([2.5, 0.75])
+    h, w, f, depth, drift = 360, 640, 400.0, 10.0, np.array([2.5, 0.75])
     texture = cv2.GaussianBlur(rng.uniform(0, 255, (h + 80, w + 80)).astype(np.float32), (0, 0), 2.0)
     texture = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX)
     names = [f"{k:05d}.png" for k in range(6)]
+    centres = [np.array([-depth * dx / f, -depth * dy / f, 0.0]) for dx, dy in (drift * k for k in range(6))]
     for k, name in enumerate(names):
         dx, dy = drift * k
         shift = np.float32([[1, 0, dx - 40], [0, 1, dy - 40]])  # content moves by (dx, dy)
-        frame = cv2.warpAffine(texture, shift, (w, h), flags=cv2.INTER_CUBIC)
-        cv2.imwrite(str(tmp_path / name), np.zeros_like(frame) if k == 2 else np.clip(frame, 0, 255).astype(np.uint8))
+        frame = np.clip(cv2.warpAffine(texture, shift, (w, h), flags=cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(folder / name), np.zeros_like(frame) if k in black else frame)
     seeds = np.column_stack([rng.uniform(40, w - 60, 300), rng.uniform(40, h - 40, 300)])
-    wrong = np.arange(20)  # their keypoints in map frame 5 are 4 px off
     rec = pycolmap.Reconstruction()
-    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[400.0, w / 2, h / 2, 0.0])
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
     camera.camera_id = 1
     rec.add_camera_with_trivial_rig(camera)
     for image_id, k in ((1, 0), (2, 5)):
         keypoints = seeds + drift * k
-        if k == 5:
-            keypoints[wrong] += [4.0, 0.0]
+        keypoints[:wrong] += [4.0, 0.0] if k == 5 else [0.0, 0.0]
         image = pycolmap.Image(name=names[k], keypoints=keypoints, camera_id=1, image_id=image_id)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(), -centres[k]))
     point_ids = []
-    for j in range(len(seeds)):
+    for j, (u, v) in enumerate(seeds):
         track = pycolmap.Track()
         track.add_element(1, j)
         track.add_element(2, j)
-        point_ids.append(rec.add_point3D(rng.uniform(-1, 1, 3) + [0, 0, 10], track))
-    index = {pid: j for j, pid in enumerate(point_ids)}
+        xyz = [(u - w / 2) * depth / f, (v - h / 2) * depth / f, depth]  # seen from frame 0's centre, the origin
+        point_ids.append(rec.add_point3D(np.array(xyz), track))
+    return names, rec, seeds, drift, point_ids, centres
 
+
+def test_map_points_are_followed_into_the_frames_between_by_optical_flow(tmp_path):
+    """``tracked_into_frames`` on ``drifting_plane`` with frame 2 black and 20 points 4 px
+    off in map frame 5: the map's keypoints are followed into frames 1, 3 and 4 to a
+    fraction of a pixel of where they truly are (on this machine 0.02–0.06 px median;
+    frames 1 and 3 by chains that step over the black frame); the black frame gets no
+    matches; and the 20 wrong points reach every frame from both chains disagreeing, so
+    they are dropped."""
+    from stages.sfm import LOCALISE_MIN_INLIERS, tracked_into_frames
+
+    names, rec, seeds, drift, point_ids, _ = drifting_plane(tmp_path, black=(2,), wrong=20)
+    index = {pid: j for j, pid in enumerate(point_ids)}
     tracked = tracked_into_frames(tmp_path, rec, names)
     assert set(tracked) <= {names[1], names[3], names[4]} and names[2] not in tracked
-    bad = {point_ids[j] for j in wrong}
+    bad = set(point_ids[:20])
     for k in (1, 3, 4):
         xy, ids = tracked[names[k]]
         right = np.array([pid not in bad for pid in ids])
@@ -542,7 +552,34 @@ def test_map_points_are_followed_into_the_frames_between_by_optical_flow(tmp_pat
         error = np.linalg.norm(xy - truth, axis=1)[right]
         print(f"frame {k}: {len(ids)} points, {np.sum(~right)} of the wrong ones; "
               f"error median {np.median(error):.3f} px, max {error.max():.3f} px")
-        assert len(ids) >= LOCALISE_MIN_INLIERS and right.sum() >= 0.9 * (len(seeds) - len(wrong))
+        assert len(ids) >= LOCALISE_MIN_INLIERS and right.sum() >= 0.9 * (len(seeds) - len(bad))
         assert np.median(error) < 0.1 and error.max() < 0.25
         assert len(set(ids.tolist())) == len(ids)  # each point once
         assert not set(ids.tolist()) & bad  # both chains reach it: the wrong points disagree by 4 px
+
+
+def test_frames_followed_by_optical_flow_are_localised_at_their_true_poses(tmp_path):
+    """``localise_frames`` on ``drifting_plane`` (no black frame): the four frames between
+    the two map frames are all localised from the flow (``tracked`` 4, source ``flow``, no
+    SIFT extraction: no database is opened), each centre within 3 mm of the truth (the
+    camera slides 6 cm a frame) and its rotation within 0.02°, and each frame's inliers are
+    handed on for the joint adjustment: pixels and ids of points the map has, each once."""
+    from stages.sfm import localise_frames
+
+    names, rec, _, _, _, centres = drifting_plane(tmp_path)
+    correspondences: dict = {}
+    poses, summary = localise_frames(tmp_path / "no.db", tmp_path, tmp_path / "work", rec, None, names,
+                                     correspondences=correspondences)
+    assert summary["tracked"] == summary["localised"] == summary["tried"] == 4, summary
+    assert not (tmp_path / "no.db").exists() and summary["failed"] == {}
+    for k in range(1, 5):
+        pose = poses[names[k]]
+        assert pose["source"] == "flow" and pose["inliers"] >= 0.9 * 300
+        R = to_matrix(np.array([pose["qvec"]]))[0]  # world→camera
+        centre = -R.T @ np.array(pose["tvec"])
+        turned = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+        print(f"frame {k}: centre {1000 * np.linalg.norm(centre - centres[k]):.2f} mm off, turned {turned:.4f}°")
+        assert np.linalg.norm(centre - centres[k]) < 0.003 and turned < 0.02
+        xy, ids = correspondences[names[k]]
+        assert len(xy) == len(ids) == pose["inliers"] == len(set(ids.tolist()))
+        assert all(rec.exists_point3D(int(pid)) for pid in ids)
