@@ -747,6 +747,32 @@ FLOW_MAX_DISAGREEMENT_PX = 1.0
 from the one after) must land this close in both, or it is dropped; else the mean."""
 FLOW_ITERATIONS, FLOW_EPSILON = 30, 0.01
 """Lucas–Kanade stops after this many iterations or a step this small (OpenCV's defaults)."""
+FLOW_MAX_VIEW_CHANGE = 0.05
+"""The flow is used only when the camera moves less than this share of the scene's depth
+from one 15-fps frame to the next (``view_change_per_frame``): a Lucas–Kanade patch
+keeps its shape only while the viewpoint barely changes. Measured: 0.004–0.013 on every
+rendered video clip (the 1080p forward flight at 20 m/s the most), where the flow gave
+0.57–1.02× SIFT's per-step rotation error; 0.13 on the Middlebury temple's still images
+(7.5 cm a step 0.6 m from the object), where it gave 1.15× on the steps it touched
+(0.130° against 0.113°), and 0.11 on the castle's. The bound sits between the two; no
+clip between them was measured."""
+
+
+def view_change_per_frame(rec, clip_names: list[str]) -> float:
+    """How far the map's camera moves from one 15-fps frame to the next, as a share of the
+    scene's depth: the median over consecutive map frames (in ``clip_names`` order) of
+    their centres' distance over the frames between them, divided by the median distance
+    from a camera to the points it sees. NaN without two map frames or points."""
+    order = {name: k for k, name in enumerate(clip_names)}
+    images = sorted((order[image.name], image) for image in rec.images.values()
+                    if image.has_pose and image.name in order)
+    steps = [np.linalg.norm(b.projection_center() - a.projection_center()) / (j - i)
+             for (i, a), (j, b) in zip(images, images[1:])]
+    depths = [np.linalg.norm(rec.points3D[p.point3D_id].xyz - image.projection_center())
+              for _, image in images for p in image.points2D if p.has_point3D()]
+    if not steps or not depths or not np.median(depths) > 0:
+        return float("nan")
+    return float(np.median(steps) / np.median(depths))
 
 
 def tracked_into_frames(image_dir: Path, rec, clip_names: list[str]) -> dict:
@@ -827,7 +853,8 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
     with the map's camera, from 2-D–3-D matches found in one of two ways:
 
     1. Optical flow (``tracked_into_frames``): the map frames' keypoints with a 3-D point,
-       followed into the frames between them. A flow point is the map's own observation
+       followed into the frames between them, when the camera moves little from frame to
+       frame against the scene's depth (``FLOW_MAX_VIEW_CHANGE``: video, not still images). A flow point is the map's own observation
        carried along, so the pose agrees with the map's; and it is several times cheaper
        than new features (README "Localised by optical flow": the stress clips' per-step
        rotation error 0.6–0.7× what SIFT matching gave, localisation a third of its CPU).
@@ -887,10 +914,14 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
         return None
 
     if not rotation_only:
+        change = view_change_per_frame(rec, clip_names)
+        summary["view_change_per_frame"] = round(change, 4) if np.isfinite(change) else None
+        tracked = {}
         try:
-            tracked = tracked_into_frames(image_dir, rec, clip_names)
+            if change <= FLOW_MAX_VIEW_CHANGE:  # NaN: not
+                tracked = tracked_into_frames(image_dir, rec, clip_names)
         except Exception as exc:  # noqa: BLE001 - the flow is a shortcut: SIFT localises every frame without it
-            tracked, summary["flow_error"] = {}, f"{type(exc).__name__}: {exc}"[:300]
+            summary["flow_error"] = f"{type(exc).__name__}: {exc}"[:300]
         for name, (xy, point_ids) in tracked.items():
             if len(point_ids) >= LOCALISE_MIN_INLIERS:
                 xyz = np.array([rec.points3D[int(pid)].xyz for pid in point_ids])
@@ -1693,7 +1724,7 @@ class Sfm(Stage):
                                                     MAX_INTERPOLATED_RUN],
                                        # ... first by optical flow from the map frames' keypoints
                                        "flow": [FLOW_WINDOW_PX, FLOW_LEVELS, FLOW_MAX_FB_PX, FLOW_MAX_DISAGREEMENT_PX,
-                                                FLOW_ITERATIONS, FLOW_EPSILON],
+                                                FLOW_ITERATIONS, FLOW_EPSILON, FLOW_MAX_VIEW_CHANGE],
                                        "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
                                        "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS],

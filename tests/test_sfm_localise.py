@@ -583,3 +583,29 @@ def test_frames_followed_by_optical_flow_are_localised_at_their_true_poses(tmp_p
         xy, ids = correspondences[names[k]]
         assert len(xy) == len(ids) == pose["inliers"] == len(set(ids.tolist()))
         assert all(rec.exists_point3D(int(pid)) for pid in ids)
+
+
+def test_the_flow_is_for_frames_whose_viewpoint_barely_changes(tmp_path):
+    """``view_change_per_frame`` on ``drifting_plane``: the camera slides 6.5 cm a frame
+    (frames 0 and 5 of the map are 33 cm apart) with the points 10–13 m away, about 0.006
+    of the depth a frame, well under ``FLOW_MAX_VIEW_CHANGE`` (the rendered video clips
+    measured 0.004–0.013); with the centres 20 times further apart, 20 times that, over it
+    (the temple's still images: 0.13); and NaN for a map without points."""
+    import pycolmap
+
+    from stages.sfm import FLOW_MAX_VIEW_CHANGE, view_change_per_frame
+
+    names, rec, _, drift, _, centres = drifting_plane(tmp_path)
+    change = view_change_per_frame(rec, names)
+    depths = [np.linalg.norm(p.xyz - centre) for p in rec.points3D.values() for centre in (centres[0], centres[5])]
+    expected = np.linalg.norm(centres[5] - centres[0]) / 5 / np.median(depths)
+    print(f"view change {change:.5f} of the depth a frame (expected {expected:.5f})")
+    assert change == pytest.approx(expected, rel=0.02) and change < FLOW_MAX_VIEW_CHANGE / 5
+    for image in rec.images.values():
+        if image.name == names[5]:
+            rec.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(), -20 * centres[5])
+    far = view_change_per_frame(rec, names)
+    assert far == pytest.approx(20 * expected, rel=0.1) and far > FLOW_MAX_VIEW_CHANGE
+    for point_id in list(rec.point3D_ids()):
+        rec.delete_point3D(point_id)
+    assert np.isnan(view_change_per_frame(rec, names))
