@@ -8,6 +8,8 @@ From a checkout of each source repository, this writes what the bench reads unde
     python bench/real_gt_prepare.py temple  SRC/Structure-From-Motion/templeRing  [OUT]
     python bench/real_gt_prepare.py strecha SRC/SfM_quality_evaluation/Benchmarking_Camera_Calibration_2008/Herz-Jesus-P25 [OUT]
     python bench/real_gt_prepare.py strecha SRC/.../castle-P30 [OUT]
+    python bench/real_gt_prepare.py strecha SRC/.../fountain-P11 [OUT]
+    python bench/real_gt_prepare.py strecha SRC/.../entry-P10 [OUT]
 
 - ``temple``: that repository stores the Middlebury images turned 90° (480×640). They are
   turned back losslessly to the 640×480 that ``templeR_par.txt`` describes: templeR0001–0031
