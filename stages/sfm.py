@@ -857,7 +857,7 @@ def localise_frames(db: Path, image_dir: Path, work: Path, rec, extraction, clip
        frame against the scene's depth (``FLOW_MAX_VIEW_CHANGE``: video, not still images). A flow point is the map's own observation
        carried along, so the pose agrees with the map's; and it is several times cheaper
        than new features (README "Localised by optical flow": the stress clips' per-step
-       rotation error 0.6–0.7× what SIFT matching gave, localisation a third of its CPU).
+       rotation error 0.57–0.78× what SIFT matching gave, localisation 0.2–0.4× its CPU).
     2. Where that gives no pose: SIFT features of the frame (``extraction``, as the map's),
        matched (``LOCALISE_RATIO``) against the keypoints with a 3-D point of the
        ``LOCALISE_NEIGHBOURS`` nearest registered map frames on either side.
