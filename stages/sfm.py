@@ -750,11 +750,11 @@ FLOW_ITERATIONS, FLOW_EPSILON = 30, 0.01
 FLOW_MAX_VIEW_CHANGE = 0.05
 """The flow is used only when the camera moves less than this share of the scene's depth
 from one 15-fps frame to the next (``view_change_per_frame``): a Lucas–Kanade patch
-keeps its shape only while the viewpoint barely changes. Measured: 0.004–0.013 on every
-rendered video clip (the 1080p forward flight at 20 m/s the most), where the flow gave
-0.57–1.02× SIFT's per-step rotation error; 0.13 on the Middlebury temple's still images
+keeps its shape only while the viewpoint barely changes. Measured (the row's ``localisation.view_change_per_frame``): 0.002–0.012 on
+every rendered video clip (the FPV roll and the 1080p forward flight at 20 m/s the most), where the flow gave
+0.57–1.02× SIFT's per-step rotation error; 0.14 on the Middlebury temple's still images
 (7.5 cm a step 0.6 m from the object), where it gave 1.15× on the steps it touched
-(0.130° against 0.113°), and 0.11 on the castle's. The bound sits between the two; no
+(0.130° against 0.113°), and 0.12 on the castle's. The bound sits between the two; no
 clip between them was measured."""
 
 

@@ -589,7 +589,7 @@ def test_the_flow_is_for_frames_whose_viewpoint_barely_changes(tmp_path):
     """``view_change_per_frame`` on ``drifting_plane``: the camera slides 6.5 cm a frame
     (frames 0 and 5 of the map are 33 cm apart) with the points 10–13 m away, about 0.006
     of the depth a frame, well under ``FLOW_MAX_VIEW_CHANGE`` (the rendered video clips
-    measured 0.004–0.013); with the centres 20 times further apart, 20 times that, over it
+    measured 0.002–0.012); with the centres 20 times further apart, 20 times that, over it
     (the temple's still images: 0.13); and NaN for a map without points."""
     import pycolmap
 
