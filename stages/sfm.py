@@ -203,6 +203,10 @@ FOCAL_RANGE = (0.3, 3.0)
 """Focal length, as a multiple of the larger image side, outside this range."""
 MAX_REPROJ_ERROR_PX = 2.0
 """Mean reprojection error above this (pixels)."""
+MAX_PRINCIPAL_POINT_OFFSET = 0.05
+"""Principal point further than this share of the image's width (height) from its centre:
+a lens's is within about 1 % (the Strecha sets' Canon D60: 1.0 % and 1.7 %), so more is a
+refinement that slid along the principal point's ambiguity with the rotations."""
 MIN_TRACK_LENGTH = 2.5
 """Mean observations per 3-D point below this."""
 MIN_OBSERVATIONS_PER_FRAME = 30.0
@@ -1347,6 +1351,31 @@ the held model passed the reprojection bound (1.21×) with every camera turned (
 the truth after alignment)."""
 
 
+PRINCIPAL_POINT_MIN_VIEW_CHANGE = 0.05
+"""``refine_model`` adjusts the principal point too only in a map whose camera moves more
+than this share of the scene's depth a frame (``view_change_per_frame``): still
+photographs, not video. Measured (research runs, 2026-12-25, the final adjustment with the
+principal point freed on every map): on the five real still sets of bench/sfm_real.py
+(0.12–0.14) the per-step rotation error went to 0.41–0.69× and the step direction's to
+0.31–0.58× of what the centred principal point gave (Strecha fountain: 0.280° → 0.086°,
+its true principal point 1.0 % and 1.7 % off centre, found within 1 px and 3.4 px); on
+the rendered 4-s video clips (0.002–0.012; rendered with it centred) it made the
+rotation worse where it moved at all (orbit 0.0074° → 0.068° a step, gimbal jitter
+0.0077° → 0.016°) and the forward flight's step direction (1.34° → 4.44°): a few
+seconds of video turn the camera too little to tell a shifted principal point from a
+turned camera. The same split as ``FLOW_MAX_VIEW_CHANGE``, and the bound sits in the
+same unmeasured gap between the two."""
+
+
+def frees_principal_point(rec, clip_names: list[str] | None) -> tuple[bool, float]:
+    """Whether ``keep_refined`` frees the principal point of ``rec`` (its frames in
+    ``clip_names`` order, else by name): ``view_change_per_frame`` above
+    ``PRINCIPAL_POINT_MIN_VIEW_CHANGE`` (NaN: not). Also returns the view change."""
+    names = clip_names or sorted(image.name for image in rec.images.values())
+    change = view_change_per_frame(rec, names)
+    return bool(change > PRINCIPAL_POINT_MIN_VIEW_CHANGE), change
+
+
 def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str] | None,
                  path_prior: bool, threads: int = 1):
     """``rec`` (sound, summarised in ``result``) refined by ``refine_model``, with its path
@@ -1359,17 +1388,21 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     if its per-step rotations moved at most ``PATH_PRIOR_MAX_STEP_TURN_DEG`` (``step_turn``);
     else ``rec``, and a refinement that raises leaves ``rec`` standing too. A refused line
     is followed by the plain robust adjustment (``refinement.path_prior_refused`` keeps the
-    line's attempt). A model held to the line, or refined after a refused one, keeps the
+    line's attempt). The principal point is adjusted too in a map of still photographs
+    (``frees_principal_point``; ``refinement.principal_point_freed``), and a refinement that
+    takes it more than ``MAX_PRINCIPAL_POINT_OFFSET`` off centre is not kept (suspect). A model held to the line, or refined after a refused one, keeps the
     mapper's observability verdict (translation not observable): the adjustment is no new
     measurement. ``result["refinement"]`` says what was tried and found."""
     hold = path_prior and result["observability"].get("translation_observable") is False
+    free_point, change = frees_principal_point(rec, clip_names)
 
     def attempt(hold_path: bool):
         refined, check = {"model": None, "held": False}, None
         try:
             refined = refine_model(rec, clip_names, hold_path=hold_path, threads=threads,
                                    hold_lens=result["mapper"].endswith("(fixed intrinsics)"),
-                                   hold_distortion=result["mapper"].endswith("(distortion held)"))
+                                   hold_distortion=result["mapper"].endswith("(distortion held)"),
+                                   free_principal_point=free_point)
             model = refined["model"]
             centres = [image.projection_center() for image in model.images.values() if image.has_pose]
             if not (np.isfinite(centres).all() and np.isfinite([p.xyz for p in model.points3D.values()]).all()):
@@ -1383,12 +1416,17 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
         if check and refined.get("held"):
             refined["step_turn_deg"] = round(step_turn(rec, model, clip_names), 4)
             turned_ok = refined["step_turn_deg"] <= PATH_PRIOR_MAX_STEP_TURN_DEG
-        refined.update(path_prior=hold_path, focal_before_px=round(result["focal_px"], 2),
+        refined.update(path_prior=hold_path, principal_point_freed=free_point,
+                       view_change_per_frame=round(change, 4) if np.isfinite(change) else None,
+                       focal_before_px=round(result["focal_px"], 2),
                        reproj_before_px=round(result["reproj_error"], 4),
                        kept=bool(check and turned_ok and not suspect_reasons(check)
                                  and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
         if check:
             refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
+            if free_point:
+                refined["principal_point_px"] = [round(check["camera_params"][k], 2) for k in
+                                                 model_camera(model).principal_point_idxs()]
         return refined, check, model
 
     refined, check, model = attempt(hold)
@@ -1551,10 +1589,12 @@ def path_line_priors(images: list, clip_names: list[str] | None = None) -> tuple
     return priors, info
 
 
-def robust_adjustment_options(threads: int, hold_lens: bool = False, hold_distortion: bool = False):
+def robust_adjustment_options(threads: int, hold_lens: bool = False, hold_distortion: bool = False,
+                              free_principal_point: bool = False):
     """Bundle-adjustment options of the final robust adjustments (``refine_model``,
     ``adjust_with_localised``): a Cauchy loss of ``REFINE_LOSS_SCALE_PX``; the focal length
-    and distortion held with ``hold_lens``, the distortion alone with ``hold_distortion``."""
+    and distortion held with ``hold_lens``, the distortion alone with ``hold_distortion``;
+    the principal point held unless ``free_principal_point`` (and not ``hold_lens``)."""
     import pycolmap
 
     options = pycolmap.BundleAdjustmentOptions()
@@ -1564,11 +1604,13 @@ def robust_adjustment_options(threads: int, hold_lens: bool = False, hold_distor
     options.ceres.loss_function_scale = REFINE_LOSS_SCALE_PX
     options.refine_focal_length = not hold_lens
     options.refine_extra_params = not (hold_lens or hold_distortion)
+    options.refine_principal_point = free_principal_point and not hold_lens
     return options
 
 
 def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = False,
-                 hold_lens: bool = False, threads: int = 1, hold_distortion: bool = False) -> dict:
+                 hold_lens: bool = False, threads: int = 1, hold_distortion: bool = False,
+                 free_principal_point: bool = False) -> dict:
     """``rec`` bundle-adjusted once more (a new Reconstruction; lens, poses and points)
     with a Cauchy loss of ``REFINE_LOSS_SCALE_PX`` on the reprojection errors. Why: the
     mappers' models are not at the robust optimum of their own tracks; on the 4-s forward
@@ -1586,12 +1628,14 @@ def refine_model(rec, clip_names: list[str] | None = None, hold_path: bool = Fal
     applied (COLMAP could not align the model to them), the plain robust adjustment is
     done instead and ``why`` says so. ``hold_lens``: focal length and distortion stay as
     they are (a model the fixed-intrinsics fallback mapped: freeing them would undo it);
-    ``hold_distortion``: the distortion alone stays (a model mapped with it held).
+    ``hold_distortion``: the distortion alone stays (a model mapped with it held);
+    ``free_principal_point``: the principal point is adjusted too (``frees_principal_point``).
     Returns ``model``, ``held`` (the path prior was applied) and, with ``hold_path``, the
     line's ``line_length`` and ``path_off_line``."""
     import pycolmap
 
-    options = robust_adjustment_options(threads, hold_lens=hold_lens, hold_distortion=hold_distortion)
+    options = robust_adjustment_options(threads, hold_lens=hold_lens, hold_distortion=hold_distortion,
+                                        free_principal_point=free_principal_point)
     info: dict = {}
     if hold_path:
         images = [image for image in rec.images.values() if image.has_pose]
@@ -1649,12 +1693,28 @@ def freed_focal(rec) -> float:
     return float(next(iter(freed.cameras.values())).mean_focal_length())
 
 
+def principal_point_offset(summary: dict) -> float:
+    """How far the summary's principal point is from the image's centre, as the larger of
+    its shares of the width and the height (0 without one in ``camera_params``)."""
+    import pycolmap
+
+    if "camera_params" not in summary or "camera_model" not in summary:
+        return 0.0
+    camera = pycolmap.Camera(model=summary["camera_model"], width=summary["width"], height=summary["height"],
+                             params=summary["camera_params"])
+    cx, cy = (summary["camera_params"][k] for k in camera.principal_point_idxs())
+    return max(abs(cx / summary["width"] - 0.5), abs(cy / summary["height"] - 0.5))
+
+
 def suspect_reasons(summary: dict) -> list[str]:
     reasons = []
     if summary.get("camera_model") in ("SIMPLE_RADIAL", "RADIAL") and len(summary["camera_params"]) > 3:
         k1 = summary["camera_params"][3]
         if abs(k1) > MAX_ABS_K1:
             reasons.append(f"radial distortion k1={k1:.2f} beyond ±{MAX_ABS_K1}")
+    offset = principal_point_offset(summary)
+    if offset > MAX_PRINCIPAL_POINT_OFFSET:
+        reasons.append(f"principal point {offset:.3f} of the image off its centre > {MAX_PRINCIPAL_POINT_OFFSET}")
     ratio = summary["focal_px"] / max(summary["width"], summary["height"])
     low, high = FOCAL_RANGE
     if not low <= ratio <= high:
@@ -1725,6 +1785,8 @@ class Sfm(Stage):
                                        # ... first by optical flow from the map frames' keypoints
                                        "flow": [FLOW_WINDOW_PX, FLOW_LEVELS, FLOW_MAX_FB_PX, FLOW_MAX_DISAGREEMENT_PX,
                                                 FLOW_ITERATIONS, FLOW_EPSILON, FLOW_MAX_VIEW_CHANGE],
+                                       # the principal point adjusted in maps of still photographs
+                                       "principal_point": [PRINCIPAL_POINT_MIN_VIEW_CHANGE, MAX_PRINCIPAL_POINT_OFFSET],
                                        "relaxed": RELAXED, "overlap": asdict(OVERLAP_BOUNDS),
                                        "tracking": [TRACK_HEIGHT, TRACK_FOCAL_FACTOR],
                                        "focal": [FOCAL_SWEEP, FOCAL_SHARPNESS, FOCAL_MIN_PAIRS],

@@ -609,3 +609,99 @@ def test_the_flow_is_for_frames_whose_viewpoint_barely_changes(tmp_path):
     for point_id in list(rec.point3D_ids()):
         rec.delete_point3D(point_id)
     assert np.isnan(view_change_per_frame(rec, names))
+
+
+def arc_of_views(step_m, views=10, noise_px=0.3):
+    """A model of ``views`` cameras on an arc 10 m around 400 points in a 6-m box, each
+    ``step_m`` from the last along it and as far up or down (a view
+    turning about one axis only cannot tell the principal point across that axis from a
+    turn), turned to look at the box, seen by a 936×624 camera whose
+    principal point is 4.5 px left of and 5 px above the image's centre (as the Strecha
+    sets' lens at this size), with ``noise_px`` of noise; the model's camera has it at the
+    centre. Returns (model, names, true world→camera rotations, true principal point)."""
+    import pycolmap
+
+    rng = np.random.default_rng(1)
+    f, w, h, radius = 800.0, 936, 624, 10.0
+    true_point = np.array([w / 2 - 4.5, h / 2 - 5.0])
+    points = rng.uniform(-3, 3, (400, 3))
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
+    camera.camera_id = 1
+    rec.add_camera_with_trivial_rig(camera)
+    names, rotations, seen = [f"{k:05d}.png" for k in range(views)], [], []
+    for k, name in enumerate(names):
+        a = (k - (views - 1) / 2) * step_m / radius
+        centre = radius * np.array([np.sin(a), 0.0, -np.cos(a)]) + [0.0, 0.5 * step_m * (-1) ** k, 0.0]
+        forward = -centre / np.linalg.norm(centre)
+        right = np.cross([0.0, 1.0, 0.0], forward)
+        right /= np.linalg.norm(right)
+        R = np.stack([right, np.cross(forward, right), forward])  # world→camera
+        cam = (points - centre) @ R.T
+        xy = f * cam[:, :2] / cam[:, 2:] + true_point + rng.normal(0, noise_px, (len(points), 2))
+        seen.append(((xy >= 0) & (xy < [w, h])).all(axis=1))
+        image = pycolmap.Image(name=name, keypoints=xy, camera_id=1, image_id=k + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre))
+        rotations.append(R)
+    for j, xyz in enumerate(points):
+        track = pycolmap.Track()
+        for k in range(views):
+            if seen[k][j]:
+                track.add_element(k + 1, j)
+        if track.length() >= 2:
+            rec.add_point3D(xyz, track)
+    rec.update_point_3d_errors()
+    return rec, names, rotations, true_point
+
+
+def test_the_principal_point_is_adjusted_in_a_map_of_still_photographs_and_held_in_videos():
+    """``keep_refined`` on ``arc_of_views``: with 1 m between views (still photographs: the
+    camera moves 0.14 of the scene's depth a view, above ``PRINCIPAL_POINT_MIN_VIEW_CHANGE``)
+    the principal point is adjusted and found within 2.5 px of the truth (the centre is 5 px
+    off; on this machine 0.2 and 1.6 px), and each view-to-view
+    rotation comes out closer to the truth than with it held at the centre (on this machine
+    0.018° against 0.044° a step); with 0.3 m between views (0.04: a video's) it is held
+    at the centre. A refinement that takes it further off centre than
+    ``MAX_PRINCIPAL_POINT_OFFSET`` is suspect and not kept."""
+    from stages import sfm
+
+    def step_error(model, truth):
+        by_name = sorted(model.images.values(), key=lambda image: image.name)
+        Rs = [image.cam_from_world().rotation.matrix() for image in by_name]
+        errors = []
+        for k in range(len(Rs) - 1):
+            est, true = Rs[k + 1] @ Rs[k].T, truth[k + 1] @ truth[k].T
+            errors.append(np.degrees(np.arccos(np.clip((np.trace(est @ true.T) - 1) / 2, -1, 1))))
+        return float(np.mean(errors))
+
+    def refined(step_m):
+        rec, names, truth, true_point = arc_of_views(step_m)
+        mapped = sfm.refine_model(rec, names)["model"]  # as a mapper leaves it: the centre held
+        result = {**sfm.summarise(mapped), "mapper": "global", "suspect_reasons": [],
+                  "observability": {"translation_observable": True}}
+        model = sfm.keep_refined(mapped, result, db=None, window=0, clip_names=names, path_prior=False)
+        return model, result, truth, true_point, mapped
+
+    model, result, truth, true_point, held = refined(1.0)
+    record = result["refinement"]
+    assert record["kept"] and record["principal_point_freed"], record
+    assert 0.1 < record["view_change_per_frame"] < 0.17
+    point = np.array(record["principal_point_px"])
+    freed_error, held_error = step_error(model, truth), step_error(held, truth)
+    print(f"still photographs: principal point {point} (true {true_point}); rotation a step "
+          f"{freed_error:.4f}° freed, {held_error:.4f}° held")
+    assert np.abs(point - true_point).max() < 2.5  # the centre is 4.5 and 5 px off
+    assert freed_error < 0.5 * held_error
+
+    model, result, *_ = refined(0.3)
+    assert result["refinement"]["kept"] and not result["refinement"]["principal_point_freed"]
+    assert 0.03 < result["refinement"]["view_change_per_frame"] < 0.05
+    cx, cy = (sfm.model_camera(model).params[k] for k in sfm.model_camera(model).principal_point_idxs())
+    assert (cx, cy) == (936 / 2, 624 / 2)
+
+    summary = {"camera_model": "SIMPLE_RADIAL", "camera_params": [800.0, 936 * 0.56, 312.0, 0.0],
+               "width": 936, "height": 624, "focal_px": 800.0, "reproj_error": 0.3, "track_length": 5.0}
+    assert sfm.principal_point_offset(summary) == pytest.approx(0.06)
+    assert any(r.startswith("principal point") for r in sfm.suspect_reasons(summary))
+    assert not any(r.startswith("principal point")
+                   for r in sfm.suspect_reasons({**summary, "camera_params": [800.0, 468.0, 312.0, 0.0]}))
