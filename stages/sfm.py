@@ -205,8 +205,9 @@ MAX_REPROJ_ERROR_PX = 2.0
 """Mean reprojection error above this (pixels)."""
 MAX_PRINCIPAL_POINT_OFFSET = 0.05
 """Principal point further than this share of the image's width (height) from its centre:
-a lens's is within about 1 % (the Strecha sets' Canon D60: 1.0 % and 1.7 %), so more is a
-refinement that slid along the principal point's ambiguity with the rotations."""
+the calibrated lenses of bench/sfm_real.py have it 0.5 % / 0.9 % (the Strecha sets), 2.7 %
+/ 1.4 % (the Middlebury temple) and 0.0 % / 1.6 % (TUM) off, so more is a refinement that
+slid along the principal point's ambiguity with the rotations."""
 MIN_TRACK_LENGTH = 2.5
 """Mean observations per 3-D point below this."""
 MIN_OBSERVATIONS_PER_FRAME = 30.0
@@ -1354,17 +1355,16 @@ the truth after alignment)."""
 PRINCIPAL_POINT_MIN_VIEW_CHANGE = 0.05
 """``refine_model`` adjusts the principal point too only in a map whose camera moves more
 than this share of the scene's depth a frame (``view_change_per_frame``): still
-photographs, not video. Measured (research runs, 2026-12-25, the final adjustment with the
-principal point freed on every map): on the five real still sets of bench/sfm_real.py
-(0.12–0.14) the per-step rotation error went to 0.41–0.69× and the step direction's to
-0.31–0.58× of what the centred principal point gave (Strecha fountain: 0.280° → 0.086°,
-its true principal point 1.0 % and 1.7 % off centre, found within 1 px and 3.4 px); on
-the rendered 4-s video clips (0.002–0.012; rendered with it centred) it made the
-rotation worse where it moved at all (orbit 0.0074° → 0.068° a step, gimbal jitter
-0.0077° → 0.016°) and the forward flight's step direction (1.34° → 4.44°): a few
-seconds of video turn the camera too little to tell a shifted principal point from a
-turned camera. The same split as ``FLOW_MAX_VIEW_CHANGE``, and the bound sits in the
-same unmeasured gap between the two."""
+photographs, not video. Measured (2026-12-25; README "Still photographs: the principal
+point"): on the five real still sets of bench/sfm_real.py (0.12–0.21) the per-step
+rotation error went to 0.41–0.69× and the step direction's (median) to 0.31–0.64× of what
+the centred principal point gave (Strecha fountain: 0.280° → 0.086°; its true principal
+point 5.0 / 5.6 px off centre, found 0.5 / 2.9 px from it). Freed on every map (a research
+run), on the rendered 4-s video clips (0.004–0.013; rendered with it centred) it made the
+orbit's per-step rotation 0.0074° → 0.068°, the gimbal jitter's 0.0077° → 0.016° and the
+forward flight's step direction 1.34° → 4.44°: a few seconds of video turn the camera too
+little to tell a shifted principal point from a turned camera. The same split as
+``FLOW_MAX_VIEW_CHANGE``, and the bound sits in the same unmeasured gap between the two."""
 
 
 def frees_principal_point(rec, clip_names: list[str] | None) -> tuple[bool, float]:
