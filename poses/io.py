@@ -121,13 +121,18 @@ def trajectory_schema():
     """One row per 15-fps frame of a clip: ``frame, t`` (seconds in the video),
     ``video_frame``, ``registered`` (SfM gave the pose), ``interpolated`` (between
     registered neighbours), world→camera ``qw qx qy qz tx ty tz`` (COLMAP's convention)
-    and the camera centre ``cx cy cz``; pose columns are null in gaps."""
+    and the camera centre ``cx cy cz``; pose columns are null in gaps. ``pose_source``
+    says how a registered pose was measured: ``map`` (reconstructed by the mapper),
+    ``flow`` / ``sift`` (localised in the map from the map's points followed by optical
+    flow / from SIFT matches), ``rotation`` (turned, in a rotation-only map), ``truth`` (a
+    rendered clip's true pose); null when not registered."""
     import pyarrow as pa
 
     return pa.schema([
         ("frame", pa.int32()), ("t", pa.float64()), ("video_frame", pa.int64()),
         ("registered", pa.bool_()), ("interpolated", pa.bool_()),
         *[(c, pa.float64()) for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz", "cx", "cy", "cz")],
+        ("pose_source", pa.string()),
     ])
 
 

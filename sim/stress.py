@@ -233,7 +233,8 @@ def write_truth_table(clip: StressClip, path: str | Path, fps: float = FPS) -> P
                "interpolated": np.zeros(len(ticks), bool),
                **{c: q_w2c[:, k] for k, c in enumerate(("qw", "qx", "qy", "qz"))},
                **{c: t_w2c[:, k] for k, c in enumerate(("tx", "ty", "tz"))},
-               **{c: centers[:, k] for k, c in enumerate(("cx", "cy", "cz"))}}
+               **{c: centers[:, k] for k, c in enumerate(("cx", "cy", "cz"))},
+               "pose_source": ["truth"] * len(ticks)}
     pq.write_table(pa.Table.from_pydict(columns, schema=trajectory_schema()), path)
     return Path(path)
 

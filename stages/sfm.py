@@ -205,7 +205,7 @@ MAX_REPROJ_ERROR_PX = 2.0
 """Mean reprojection error above this (pixels)."""
 MAX_PRINCIPAL_POINT_OFFSET = 0.05
 """Principal point further than this share of the image's width (height) from its centre:
-the calibrated lenses of bench/sfm_real.py have it 0.5 % / 0.9 % (the Strecha sets), 2.7 %
+the calibrated lenses of bench/sfm_real.py have it 0.5 % / 0.9 % (the Strecha sets), 2.8 %
 / 1.4 % (the Middlebury temple) and 0.0 % / 1.6 % (TUM) off, so more is a refinement that
 slid along the principal point's ambiguity with the rotations."""
 MIN_TRACK_LENGTH = 2.5
@@ -1359,12 +1359,16 @@ photographs, not video. Measured (2026-12-25; README "Still photographs: the pri
 point"): on the five real still sets of bench/sfm_real.py (0.12–0.21) the per-step
 rotation error went to 0.41–0.69× and the step direction's (median) to 0.31–0.64× of what
 the centred principal point gave (Strecha fountain: 0.280° → 0.086°; its true principal
-point 5.0 / 5.6 px off centre, found 0.5 / 2.9 px from it). Freed on every map (a research
+point 5.0 / 5.6 px off centre, found 0.5 / 2.9 px from it). On TUM's office frames (0.13;
+no true poses) the principal point found is further from the calibration's than the centre
+is (5.0 / 9.6 px against 0.1 / 7.6 px). Freed on every map (a research
 run), on the rendered 4-s video clips (0.004–0.013; rendered with it centred) it made the
 orbit's per-step rotation 0.0074° → 0.068°, the gimbal jitter's 0.0077° → 0.016° and the
 forward flight's step direction 1.34° → 4.44°: a few seconds of video turn the camera too
 little to tell a shifted principal point from a turned camera. The same split as
-``FLOW_MAX_VIEW_CHANGE``, and the bound sits in the same unmeasured gap between the two."""
+``FLOW_MAX_VIEW_CHANGE``, and the bound sits in the same unmeasured gap between the two.
+It is a rate, not the map's whole spread of views: a fast, low video (20 m/s at 20 m:
+about 0.07) would be freed, a long slow orbit held; neither was measured."""
 
 
 def frees_principal_point(rec, clip_names: list[str] | None) -> tuple[bool, float]:
@@ -1389,18 +1393,22 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
     else ``rec``, and a refinement that raises leaves ``rec`` standing too. A refused line
     is followed by the plain robust adjustment (``refinement.path_prior_refused`` keeps the
     line's attempt). The principal point is adjusted too in a map of still photographs
-    (``frees_principal_point``; ``refinement.principal_point_freed``), and a refinement that
-    takes it more than ``MAX_PRINCIPAL_POINT_OFFSET`` off centre is not kept (suspect). A model held to the line, or refined after a refused one, keeps the
-    mapper's observability verdict (translation not observable): the adjustment is no new
-    measurement. ``result["refinement"]`` says what was tried and found."""
+    (``frees_principal_point``, not with the lens held; ``refinement.principal_point_freed``);
+    a refinement so adjusted that is not kept (a principal point more than
+    ``MAX_PRINCIPAL_POINT_OFFSET`` off centre is suspect) is done again with it held
+    (``refinement.principal_point_refused`` keeps the first). A model held to the line, or
+    refined after a refused one, keeps the mapper's observability verdict (translation not
+    observable): the adjustment is no new measurement. ``result["refinement"]`` says what
+    was tried and found, and ``why`` one was not kept."""
     hold = path_prior and result["observability"].get("translation_observable") is False
+    hold_lens = result["mapper"].endswith("(fixed intrinsics)")
     free_point, change = frees_principal_point(rec, clip_names)
+    free_point = free_point and not hold_lens
 
-    def attempt(hold_path: bool):
+    def attempt(hold_path: bool, free_point: bool):
         refined, check = {"model": None, "held": False}, None
         try:
-            refined = refine_model(rec, clip_names, hold_path=hold_path, threads=threads,
-                                   hold_lens=result["mapper"].endswith("(fixed intrinsics)"),
+            refined = refine_model(rec, clip_names, hold_path=hold_path, threads=threads, hold_lens=hold_lens,
                                    hold_distortion=result["mapper"].endswith("(distortion held)"),
                                    free_principal_point=free_point)
             model = refined["model"]
@@ -1416,12 +1424,17 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
         if check and refined.get("held"):
             refined["step_turn_deg"] = round(step_turn(rec, model, clip_names), 4)
             turned_ok = refined["step_turn_deg"] <= PATH_PRIOR_MAX_STEP_TURN_DEG
+        reasons = suspect_reasons(check) if check else []
+        within = bool(check) and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]
         refined.update(path_prior=hold_path, principal_point_freed=free_point,
                        view_change_per_frame=round(change, 4) if np.isfinite(change) else None,
                        focal_before_px=round(result["focal_px"], 2),
                        reproj_before_px=round(result["reproj_error"], 4),
-                       kept=bool(check and turned_ok and not suspect_reasons(check)
-                                 and check["reproj_error"] <= REFINE_MAX_REPROJ_RATIO * result["reproj_error"]))
+                       kept=bool(check and turned_ok and not reasons and within))
+        if check and not refined["kept"]:
+            refined["why"] = "; ".join(reasons + ([] if within else [
+                f"reprojection error beyond {REFINE_MAX_REPROJ_RATIO}× the mapper's"]) + ([] if turned_ok else [
+                f"steps turned beyond {PATH_PRIOR_MAX_STEP_TURN_DEG}°"]))
         if check:
             refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
             if free_point:
@@ -1429,13 +1442,21 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
                                                  model_camera(model).principal_point_idxs()]
         return refined, check, model
 
-    refined, check, model = attempt(hold)
-    if refined["held"] and not refined["kept"]:
-        # the line did not fit this path (a ring around an object is no line): the plain
-        # robust adjustment instead, the line's attempt kept in the record
-        line = {k: v for k, v in refined.items() if k not in ("focal_before_px", "reproj_before_px")}
-        refined, check, model = attempt(False)
-        refined["path_prior_refused"] = line
+    def attempts(free_point: bool):
+        refined, check, model = attempt(hold, free_point)
+        if refined["held"] and not refined["kept"]:
+            # the line did not fit this path (a ring around an object is no line): the plain
+            # robust adjustment instead, the line's attempt kept in the record
+            line = {k: v for k, v in refined.items() if k not in ("focal_before_px", "reproj_before_px")}
+            refined, check, model = attempt(False, free_point)
+            refined["path_prior_refused"] = line
+        return refined, check, model
+
+    refined, check, model = attempts(free_point)
+    if free_point and not refined["kept"]:
+        freed = {k: v for k, v in refined.items() if k not in ("focal_before_px", "reproj_before_px")}
+        refined, check, model = attempts(False)
+        refined["principal_point_refused"] = freed
     mapper, verdict = result["mapper"], result["observability"]
     if refined["kept"]:
         result.update(check)
@@ -1462,7 +1483,8 @@ def adjust_with_localised(rec, result: dict, correspondences: dict, clip_names: 
     """The map ``rec`` and the frames localised in it bundle-adjusted together: each
     localised frame's PnP inliers (``correspondences``: keypoints and the map's 3-D point
     ids) become observations of those points, and one robust adjustment
-    (``refine_model``'s loss and lens rules, ``JOINT_MAX_ITERATIONS``) moves every pose and
+    (``refine_model``'s loss and lens rules, the principal point held where the map's
+    refinement left it; ``JOINT_MAX_ITERATIONS``) moves every pose and
     point; COLMAP holds the gauge at the first map frames, so a localised frame left out
     (fewer than ``JOINT_MIN_OBSERVATIONS`` inliers, or a name the model already has) keeps
     its PnP pose in the same frame. Why: a localised frame was posed against a map held
@@ -1713,7 +1735,7 @@ def suspect_reasons(summary: dict) -> list[str]:
         if abs(k1) > MAX_ABS_K1:
             reasons.append(f"radial distortion k1={k1:.2f} beyond ±{MAX_ABS_K1}")
     offset = principal_point_offset(summary)
-    if offset > MAX_PRINCIPAL_POINT_OFFSET:
+    if not offset <= MAX_PRINCIPAL_POINT_OFFSET:  # NaN too
         reasons.append(f"principal point {offset:.3f} of the image off its centre > {MAX_PRINCIPAL_POINT_OFFSET}")
     ratio = summary["focal_px"] / max(summary["width"], summary["height"])
     low, high = FOCAL_RANGE
@@ -1777,7 +1799,8 @@ class Sfm(Stage):
     name = "sfm"
     upstream = "caption-filter"
     # A preset (or a suspect threshold) is code: editing one must re-run the clips it made.
-    code_version = "11-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
+    # The prefix moves with what the outputs hold (12: trajectory.parquet's pose_source).
+    code_version = "12-" + sha256_json({"presets": {k: asdict(v) for k, v in PRESETS.items()},
                                        # every frame localised in the map (issue 21)
                                        "localise": [LOCALISE_NEIGHBOURS, LOCALISE_RATIO, LOCALISE_MAX_ERROR_PX,
                                                     LOCALISE_MIN_INLIERS, LOCALISE_MIN_INLIER_RATIO,
@@ -2015,7 +2038,8 @@ def _children_cpu_s() -> float:
 def trajectory_table(records: list[dict], poses: dict, step: int | None = None,
                      max_run: int | None = None) -> tuple[pa.Table, list]:
     """One row per 15-fps frame. A frame with a pose in ``poses`` (reconstructed in the map
-    or localised in it) is ``registered``. Any other frame is interpolated between its
+    or localised in it) is ``registered``, its ``pose_source`` the pose's ``source`` (flow,
+    sift, rotation: how it was localised) or ``map``. Any other frame is interpolated between its
     registered neighbours when, given ``max_run``, at most that many frames without a pose
     lie between them (every frame was tried: a short run is a frame SfM could not measure,
     e.g. a black one); without ``max_run``, when no reconstructed frame (``written``) between
@@ -2051,7 +2075,8 @@ def trajectory_table(records: list[dict], poses: dict, step: int | None = None,
             rows.append({"frame": r["frame"], "t": r["t"], "video_frame": r["video_frame"],
                          "registered": bool(exact), "interpolated": not exact,
                          "qw": q_w2c[0], "qx": q_w2c[1], "qy": q_w2c[2], "qz": q_w2c[3],
-                         "tx": tvec[0], "ty": tvec[1], "tz": tvec[2], "cx": c[0], "cy": c[1], "cz": c[2]})
+                         "tx": tvec[0], "ty": tvec[1], "tz": tvec[2], "cx": c[0], "cy": c[1], "cz": c[2],
+                         "pose_source": known[pos][1].get("source", "map") if exact else None})
             if gap_start is not None:
                 gaps.append([gap_start, r["frame"]])
                 gap_start = None

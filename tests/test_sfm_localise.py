@@ -84,6 +84,12 @@ def test_a_shaken_clip_is_measured_at_every_frame_with_per_step_rotations_right(
         assert json.loads(row["localisation"])["tracked"] >= 0.9 * row["localised"], row["localisation"]
     table = pq.read_table(row["trajectory_path"])
     assert sum(table["interpolated"].to_pylist()) == round(row["interpolated_share"] * row["frames"])
+    # each measured pose says how: the map's frames, the flow's, SIFT's
+    sources = table["pose_source"].to_pylist()
+    assert sources.count("map") == row["map_registered"]
+    assert sources.count("flow") == json.loads(row["localisation"] or "{}").get("tracked", 0)
+    assert sources.count("map") + sources.count("flow") + sources.count("sift") == row["registered"]
+    assert all((s is None) == (not r) for s, r in zip(sources, table["registered"].to_pylist()))
     errors = step_rotation_errors(row["trajectory_path"], clip.truth())
     missed = interpolation_rotation_errors(clip.truth(), 8)  # keyframes at most 8 steps apart
     print(f"per-step rotation error: mean {errors.mean():.3f}°, max {errors.max():.3f}°; "
@@ -179,6 +185,7 @@ def test_frames_that_cannot_be_localised_are_interpolated_flagged_and_left_out_o
     table = pq.read_table(row["trajectory_path"]).to_pylist()
     assert [r["frame"] for r in table if r["interpolated"]] == sorted(bad)
     assert all(r["registered"] for r in table if r["frame"] not in bad)
+    assert all(r["pose_source"] is None for r in table if r["frame"] in bad)
     assert all(r["qw"] is not None for r in table) and json.loads(row["frame_gaps"]) == []
     assert row["registered"] == row["frames"] - 2
     assert row["interpolated_share"] == pytest.approx(2 / row["frames"], abs=1e-4)
@@ -611,20 +618,20 @@ def test_the_flow_is_for_frames_whose_viewpoint_barely_changes(tmp_path):
     assert np.isnan(view_change_per_frame(rec, names))
 
 
-def arc_of_views(step_m, views=10, noise_px=0.3):
-    """A model of ``views`` cameras on an arc 10 m around 400 points in a 6-m box, each
-    ``step_m`` from the last along it and as far up or down (a view
-    turning about one axis only cannot tell the principal point across that axis from a
-    turn), turned to look at the box, seen by a 936×624 camera whose
-    principal point is 4.5 px left of and 5 px above the image's centre (as the Strecha
-    sets' lens at this size), with ``noise_px`` of noise; the model's camera has it at the
-    centre. Returns (model, names, true world→camera rotations, true principal point)."""
+def arc_of_views(step_m, views=12, noise_px=0.3, seed=0):
+    """A model of ``views`` cameras on an arc 10 m around 600 points in a 6-m box, each
+    ``step_m`` from the last along it and alternately ``step_m`` above and below its plane
+    (views turning about one axis only cannot tell the principal point across that axis
+    from a turn), turned to look at the box, seen by a 936×624 camera whose principal point
+    is 4.5 px left of and 5 px above the image's centre (as the Strecha sets' lens at this
+    size), with ``noise_px`` of noise; the model's camera has it at the centre. Returns
+    (model, names, true world→camera rotations, true principal point)."""
     import pycolmap
 
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
     f, w, h, radius = 800.0, 936, 624, 10.0
     true_point = np.array([w / 2 - 4.5, h / 2 - 5.0])
-    points = rng.uniform(-3, 3, (400, 3))
+    points = rng.uniform(-3, 3, (600, 3))
     rec = pycolmap.Reconstruction()
     camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
     camera.camera_id = 1
@@ -632,7 +639,7 @@ def arc_of_views(step_m, views=10, noise_px=0.3):
     names, rotations, seen = [f"{k:05d}.png" for k in range(views)], [], []
     for k, name in enumerate(names):
         a = (k - (views - 1) / 2) * step_m / radius
-        centre = radius * np.array([np.sin(a), 0.0, -np.cos(a)]) + [0.0, 0.5 * step_m * (-1) ** k, 0.0]
+        centre = radius * np.array([np.sin(a), 0.0, -np.cos(a)]) + [0.0, step_m * (-1) ** k, 0.0]
         forward = -centre / np.linalg.norm(centre)
         right = np.cross([0.0, 1.0, 0.0], forward)
         right /= np.linalg.norm(right)
@@ -654,51 +661,75 @@ def arc_of_views(step_m, views=10, noise_px=0.3):
     return rec, names, rotations, true_point
 
 
-def test_the_principal_point_is_adjusted_in_a_map_of_still_photographs_and_held_in_videos():
-    """``keep_refined`` on ``arc_of_views``: with 1 m between views (still photographs: the
-    camera moves 0.14 of the scene's depth a view, above ``PRINCIPAL_POINT_MIN_VIEW_CHANGE``)
-    the principal point is adjusted and found within 2.5 px of the truth (the centre is 5 px
-    off; on this machine 0.2 and 1.6 px), and each view-to-view
-    rotation comes out closer to the truth than with it held at the centre (on this machine
-    0.018° against 0.044° a step); with 0.3 m between views (0.04: a video's) it is held
-    at the centre. A refinement that takes it further off centre than
-    ``MAX_PRINCIPAL_POINT_OFFSET`` is suspect and not kept."""
+def _step_rotation_error(model, truth):
+    """Mean angle (°) between the model's and the truth's view-to-view rotations."""
+    by_name = sorted(model.images.values(), key=lambda image: image.name)
+    Rs = [image.cam_from_world().rotation.matrix() for image in by_name]
+    errors = [np.degrees(np.arccos(np.clip((np.trace((Rs[k + 1] @ Rs[k].T) @ (truth[k + 1] @ truth[k].T).T) - 1) / 2,
+                                           -1, 1))) for k in range(len(Rs) - 1)]
+    return float(np.mean(errors))
+
+
+def _mapped_and_refined(step_m, seed=0):
+    """``arc_of_views`` adjusted once with the principal point held at the centre (as a
+    mapper leaves it), then through ``keep_refined``: (its model, the result, the truth's
+    rotations, the true principal point, the held model)."""
     from stages import sfm
 
-    def step_error(model, truth):
-        by_name = sorted(model.images.values(), key=lambda image: image.name)
-        Rs = [image.cam_from_world().rotation.matrix() for image in by_name]
-        errors = []
-        for k in range(len(Rs) - 1):
-            est, true = Rs[k + 1] @ Rs[k].T, truth[k + 1] @ truth[k].T
-            errors.append(np.degrees(np.arccos(np.clip((np.trace(est @ true.T) - 1) / 2, -1, 1))))
-        return float(np.mean(errors))
+    rec, names, truth, true_point = arc_of_views(step_m, seed=seed)
+    mapped = sfm.refine_model(rec, names)["model"]
+    result = {**sfm.summarise(mapped), "mapper": "global", "suspect_reasons": [],
+              "observability": {"translation_observable": True}}
+    model = sfm.keep_refined(mapped, result, db=None, window=0, clip_names=names, path_prior=False)
+    return model, result, truth, true_point, mapped
 
-    def refined(step_m):
-        rec, names, truth, true_point = arc_of_views(step_m)
-        mapped = sfm.refine_model(rec, names)["model"]  # as a mapper leaves it: the centre held
-        result = {**sfm.summarise(mapped), "mapper": "global", "suspect_reasons": [],
-                  "observability": {"translation_observable": True}}
-        model = sfm.keep_refined(mapped, result, db=None, window=0, clip_names=names, path_prior=False)
-        return model, result, truth, true_point, mapped
 
-    model, result, truth, true_point, held = refined(1.0)
+def test_the_principal_point_is_adjusted_in_a_map_of_still_photographs_and_held_in_videos():
+    """``keep_refined`` on ``arc_of_views``: with 1 m between views (still photographs: the
+    camera moves about 0.2 of the scene's depth a view, above
+    ``PRINCIPAL_POINT_MIN_VIEW_CHANGE``) the principal point is adjusted and found within
+    2.5 px of the truth (the centre is 5 px off), and the view-to-view rotations come out
+    under half as far from the truth as with it held at the centre (seeds 0–7 of this
+    scene, on this machine: 0.3–1.6 px, 0.14–0.25×; seed 0 here); with 0.15 m between views
+    (0.03: a video's rate) it is held at the centre."""
+    from stages import sfm
+
+    model, result, truth, true_point, held = _mapped_and_refined(1.0)
     record = result["refinement"]
     assert record["kept"] and record["principal_point_freed"], record
-    assert 0.1 < record["view_change_per_frame"] < 0.17
+    assert 0.15 < record["view_change_per_frame"] < 0.3
     point = np.array(record["principal_point_px"])
-    freed_error, held_error = step_error(model, truth), step_error(held, truth)
+    freed_error, held_error = _step_rotation_error(model, truth), _step_rotation_error(held, truth)
     print(f"still photographs: principal point {point} (true {true_point}); rotation a step "
           f"{freed_error:.4f}° freed, {held_error:.4f}° held")
-    assert np.abs(point - true_point).max() < 2.5  # the centre is 4.5 and 5 px off
+    assert np.abs(point - true_point).max() < 2.5
     assert freed_error < 0.5 * held_error
 
-    model, result, *_ = refined(0.3)
+    model, result, *_ = _mapped_and_refined(0.15)
     assert result["refinement"]["kept"] and not result["refinement"]["principal_point_freed"]
-    assert 0.03 < result["refinement"]["view_change_per_frame"] < 0.05
-    cx, cy = (sfm.model_camera(model).params[k] for k in sfm.model_camera(model).principal_point_idxs())
-    assert (cx, cy) == (936 / 2, 624 / 2)
+    assert 0.02 < result["refinement"]["view_change_per_frame"] < 0.05
+    camera = sfm.model_camera(model)
+    assert [camera.params[k] for k in camera.principal_point_idxs()] == [936 / 2, 624 / 2]
 
+
+def test_a_principal_point_adjusted_too_far_off_centre_is_refused_and_the_map_refined_with_it_held(monkeypatch):
+    """A refinement whose principal point lands more than ``MAX_PRINCIPAL_POINT_OFFSET`` off
+    the centre is suspect: with the bound made 0.1 % (the arc's true point is 0.5 % / 0.8 %
+    off) the freed attempt on ``arc_of_views`` is refused and kept in the record with why,
+    and the map is refined again with the principal point held, and kept. The check itself:
+    6 % off is suspect, the centre is not."""
+    from stages import sfm
+
+    monkeypatch.setattr(sfm, "MAX_PRINCIPAL_POINT_OFFSET", 0.001)
+    model, result, *_ = _mapped_and_refined(1.0)
+    record = result["refinement"]
+    refused = record["principal_point_refused"]
+    assert refused["principal_point_freed"] and not refused["kept"] and "principal point" in refused["why"]
+    assert record["kept"] and not record["principal_point_freed"] and result["mapper"] == "global (refined)"
+    camera = sfm.model_camera(model)
+    assert [camera.params[k] for k in camera.principal_point_idxs()] == [936 / 2, 624 / 2]
+
+    monkeypatch.undo()
     summary = {"camera_model": "SIMPLE_RADIAL", "camera_params": [800.0, 936 * 0.56, 312.0, 0.0],
                "width": 936, "height": 624, "focal_px": 800.0, "reproj_error": 0.3, "track_length": 5.0}
     assert sfm.principal_point_offset(summary) == pytest.approx(0.06)
