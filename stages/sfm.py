@@ -1431,10 +1431,10 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
                        focal_before_px=round(result["focal_px"], 2),
                        reproj_before_px=round(result["reproj_error"], 4),
                        kept=bool(check and turned_ok and not reasons and within))
-        if check and not refined["kept"]:
-            refined["why"] = "; ".join(reasons + ([] if within else [
-                f"reprojection error beyond {REFINE_MAX_REPROJ_RATIO}× the mapper's"]) + ([] if turned_ok else [
-                f"steps turned beyond {PATH_PRIOR_MAX_STEP_TURN_DEG}°"]))
+        if check and not refined["kept"]:  # added to what refine_model said (priors not applied)
+            refined["why"] = "; ".join(([refined["why"]] if refined.get("why") else []) + reasons + (
+                [] if within else [f"reprojection error beyond {REFINE_MAX_REPROJ_RATIO}× the mapper's"]) + (
+                [] if turned_ok else [f"steps turned beyond {PATH_PRIOR_MAX_STEP_TURN_DEG}°"]))
         if check:
             refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
             if free_point:
