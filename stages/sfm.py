@@ -1295,6 +1295,7 @@ def summarise(rec, db: Path | None = None, window: int = 0) -> dict:
             "reproj_error": float(rec.compute_mean_reprojection_error()),
             "track_length": float(rec.compute_mean_track_length()),
             "camera_model": camera.model_name, "camera_params": params,
+            "principal_point": [float(camera.principal_point_x), float(camera.principal_point_y)],
             "width": camera.width, "height": camera.height,
             "focal_px": float(camera.mean_focal_length()), "poses": poses,
             "observations_per_frame": rec.compute_num_observations() / max(len(poses), 1),
@@ -1438,8 +1439,7 @@ def keep_refined(rec, result: dict, db: Path, window: int, clip_names: list[str]
         if check:
             refined.update(focal_px=round(check["focal_px"], 2), reproj_px=round(check["reproj_error"], 4))
             if free_point:
-                refined["principal_point_px"] = [round(check["camera_params"][k], 2) for k in
-                                                 model_camera(model).principal_point_idxs()]
+                refined["principal_point_px"] = [round(v, 2) for v in check["principal_point"]]
         return refined, check, model
 
     def attempts(free_point: bool):
@@ -1716,15 +1716,11 @@ def freed_focal(rec) -> float:
 
 
 def principal_point_offset(summary: dict) -> float:
-    """How far the summary's principal point is from the image's centre, as the larger of
-    its shares of the width and the height (0 without one in ``camera_params``)."""
-    import pycolmap
-
-    if "camera_params" not in summary or "camera_model" not in summary:
+    """How far the summary's ``principal_point`` is from the image's centre, as the larger
+    of its shares of the width and the height (0 without one)."""
+    if "principal_point" not in summary:
         return 0.0
-    camera = pycolmap.Camera(model=summary["camera_model"], width=summary["width"], height=summary["height"],
-                             params=summary["camera_params"])
-    cx, cy = (summary["camera_params"][k] for k in camera.principal_point_idxs())
+    cx, cy = summary["principal_point"]
     return max(abs(cx / summary["width"] - 0.5), abs(cy / summary["height"] - 0.5))
 
 

@@ -624,8 +624,8 @@ def arc_of_views(step_m, views=12, noise_px=0.3, seed=0):
     (views turning about one axis only cannot tell the principal point across that axis
     from a turn), turned to look at the box, seen by a 936×624 camera whose principal point
     is 4.5 px left of and 5 px above the image's centre (as the Strecha sets' lens at this
-    size), with ``noise_px`` of noise; the model's camera has it at the centre. Returns
-    (model, names, true world→camera rotations, true principal point)."""
+    size), with ``noise_px`` of noise; the model (true poses and points) has its camera's
+    at the centre. Returns (model, names, true principal point)."""
     import pycolmap
 
     rng = np.random.default_rng(seed)
@@ -636,7 +636,7 @@ def arc_of_views(step_m, views=12, noise_px=0.3, seed=0):
     camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
     camera.camera_id = 1
     rec.add_camera_with_trivial_rig(camera)
-    names, rotations, seen = [f"{k:05d}.png" for k in range(views)], [], []
+    names, seen = [f"{k:05d}.png" for k in range(views)], []
     for k, name in enumerate(names):
         a = (k - (views - 1) / 2) * step_m / radius
         centre = radius * np.array([np.sin(a), 0.0, -np.cos(a)]) + [0.0, step_m * (-1) ** k, 0.0]
@@ -649,7 +649,6 @@ def arc_of_views(step_m, views=12, noise_px=0.3, seed=0):
         seen.append(((xy >= 0) & (xy < [w, h])).all(axis=1))
         image = pycolmap.Image(name=name, keypoints=xy, camera_id=1, image_id=k + 1)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre))
-        rotations.append(R)
     for j, xyz in enumerate(points):
         track = pycolmap.Track()
         for k in range(views):
@@ -658,30 +657,21 @@ def arc_of_views(step_m, views=12, noise_px=0.3, seed=0):
         if track.length() >= 2:
             rec.add_point3D(xyz, track)
     rec.update_point_3d_errors()
-    return rec, names, rotations, true_point
-
-
-def _step_rotation_error(model, truth):
-    """Mean angle (°) between the model's and the truth's view-to-view rotations."""
-    by_name = sorted(model.images.values(), key=lambda image: image.name)
-    Rs = [image.cam_from_world().rotation.matrix() for image in by_name]
-    errors = [np.degrees(np.arccos(np.clip((np.trace((Rs[k + 1] @ Rs[k].T) @ (truth[k + 1] @ truth[k].T).T) - 1) / 2,
-                                           -1, 1))) for k in range(len(Rs) - 1)]
-    return float(np.mean(errors))
+    return rec, names, true_point
 
 
 def _mapped_and_refined(step_m, seed=0):
     """``arc_of_views`` adjusted once with the principal point held at the centre (as a
-    mapper leaves it), then through ``keep_refined``: (its model, the result, the truth's
-    rotations, the true principal point, the held model)."""
+    mapper leaves it), then through ``keep_refined``: (its model, the result, the true
+    model, the true principal point, the held model). Adjustments copy: ``rec`` stays true."""
     from stages import sfm
 
-    rec, names, truth, true_point = arc_of_views(step_m, seed=seed)
+    rec, names, true_point = arc_of_views(step_m, seed=seed)
     mapped = sfm.refine_model(rec, names)["model"]
     result = {**sfm.summarise(mapped), "mapper": "global", "suspect_reasons": [],
               "observability": {"translation_observable": True}}
     model = sfm.keep_refined(mapped, result, db=None, window=0, clip_names=names, path_prior=False)
-    return model, result, truth, true_point, mapped
+    return model, result, rec, true_point, mapped
 
 
 def test_the_principal_point_is_adjusted_in_a_map_of_still_photographs_and_held_in_videos():
@@ -689,17 +679,18 @@ def test_the_principal_point_is_adjusted_in_a_map_of_still_photographs_and_held_
     camera moves about 0.2 of the scene's depth a view, above
     ``PRINCIPAL_POINT_MIN_VIEW_CHANGE``) the principal point is adjusted and found within
     2.5 px of the truth (the centre is 5 px off), and the view-to-view rotations come out
-    under half as far from the truth as with it held at the centre (seeds 0–7 of this
-    scene, on this machine: 0.3–1.6 px, 0.14–0.25×; seed 0 here); with 0.15 m between views
-    (0.03: a video's rate) it is held at the centre."""
+    under half as far from the truth (``step_turn``: the median step) as with it held at
+    the centre (seeds 0–7 of this scene, on this machine: 0.3–1.6 px, 0.08–0.17×; seed 0
+    here); with 0.15 m between views (0.03: a video's rate) it is held at the centre."""
     from stages import sfm
 
     model, result, truth, true_point, held = _mapped_and_refined(1.0)
+    names = sorted(image.name for image in truth.images.values())
     record = result["refinement"]
     assert record["kept"] and record["principal_point_freed"], record
     assert 0.15 < record["view_change_per_frame"] < 0.3
     point = np.array(record["principal_point_px"])
-    freed_error, held_error = _step_rotation_error(model, truth), _step_rotation_error(held, truth)
+    freed_error, held_error = sfm.step_turn(truth, model, names), sfm.step_turn(truth, held, names)
     print(f"still photographs: principal point {point} (true {true_point}); rotation a step "
           f"{freed_error:.4f}° freed, {held_error:.4f}° held")
     assert np.abs(point - true_point).max() < 2.5
@@ -731,8 +722,9 @@ def test_a_principal_point_adjusted_too_far_off_centre_is_refused_and_the_map_re
 
     monkeypatch.undo()
     summary = {"camera_model": "SIMPLE_RADIAL", "camera_params": [800.0, 936 * 0.56, 312.0, 0.0],
-               "width": 936, "height": 624, "focal_px": 800.0, "reproj_error": 0.3, "track_length": 5.0}
+               "principal_point": [936 * 0.56, 312.0], "width": 936, "height": 624, "focal_px": 800.0,
+               "reproj_error": 0.3, "track_length": 5.0}
     assert sfm.principal_point_offset(summary) == pytest.approx(0.06)
     assert any(r.startswith("principal point") for r in sfm.suspect_reasons(summary))
     assert not any(r.startswith("principal point")
-                   for r in sfm.suspect_reasons({**summary, "camera_params": [800.0, 468.0, 312.0, 0.0]}))
+                   for r in sfm.suspect_reasons({**summary, "principal_point": [468.0, 312.0]}))
